@@ -1,0 +1,79 @@
+"""Native (C++) XLA FFI kernel for linear-tet internal forces on the CPU backend.
+
+XLA's CPU backend gathers and scatters element by element (≈1–2 ns per value here) and re-emits a
+fused expression once per output of a concatenation, so the pure-JAX kernel costs 60–170 ns per
+tet-step.  ``tet_forces.cc`` computes the same eq 8 in one vectorised element loop plus a
+conflict-free node gather, on XLA's own intra-op thread pool.
+
+The library is compiled on first use with the system C++ compiler into a per-user cache
+(``$HEARTFEM_CACHE`` or ``~/.cache/heartfem``), keyed by the source, the jaxlib version and the
+flags.  Where no compiler is found, :func:`available` is False and heartfem uses the pure-JAX
+kernel, which is always the reference for derivatives.  ``HEARTFEM_NATIVE=0`` disables it.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+__all__ = ["available", "load", "TARGETS"]
+
+_SRC = Path(__file__).with_name("tet_forces.cc")
+_FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-ffp-contract=fast", "-std=c++17", "-shared", "-fPIC"]
+TARGETS = {"float32": "heartfem_tet_forces_f32", "float64": "heartfem_tet_forces_f64"}
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("HEARTFEM_CACHE", Path.home() / ".cache" / "heartfem"))
+
+
+def _build() -> Path:
+    import jax
+    import jaxlib
+
+    cxx = os.environ.get("CXX") or shutil.which("g++") or shutil.which("c++") or shutil.which("clang++")
+    if cxx is None:
+        raise RuntimeError("no C++ compiler found (set CXX)")
+    src = _SRC.read_bytes()
+    key = hashlib.sha256(src + jaxlib.__version__.encode() + " ".join(_FLAGS + [cxx]).encode()).hexdigest()[:16]
+    lib = _cache_dir() / f"tet_forces-{key}.so"
+    if lib.exists():
+        return lib
+    lib.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=lib.parent) as tmp:
+        out = Path(tmp) / lib.name
+        cmd = [cxx, *_FLAGS, f"-I{jax.ffi.include_dir()}", str(_SRC), "-o", str(out)]
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode != 0:
+            raise RuntimeError(f"compiling {_SRC.name} failed:\n{res.stderr[-2000:]}")
+        os.replace(out, lib)  # atomic: parallel test workers may build at once
+    return lib
+
+
+@functools.cache
+def load() -> bool:
+    """Build (if needed), load and register the FFI targets; True on success."""
+    if os.environ.get("HEARTFEM_NATIVE", "1") == "0":
+        return False
+    import jax
+
+    try:
+        lib = ctypes.cdll.LoadLibrary(str(_build()))
+        for name in TARGETS.values():
+            jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, name)), platform="cpu")
+    except Exception as exc:  # no compiler, old jaxlib headers...: fall back, loudly
+        warnings.warn(f"heartfem native CPU kernel unavailable, using the pure-JAX kernel: {exc}", stacklevel=2)
+        return False
+    return True
+
+
+def available() -> bool:
+    """Whether the native CPU kernel can be used in this process."""
+    return load()

@@ -1,0 +1,193 @@
+"""Quadrature groups and lumped masses: the data the force kernel runs on (DESIGN.md decision 1).
+
+Every internal force in heartfem comes from quadrature points.  A group holds, per point q,
+
+* ``support (Q, K)``: indices of the K nodes whose shape functions are non-zero at q,
+* ``grad (Q, K, 3)``: rest gradients ``∇N_k`` of those shape functions [1/length],
+* ``weight (Q,)``: the rest volume the point integrates [length³].
+
+A linear tet is one point with K = 4 (``∇N_a`` = first three entries of row a of β, MODEL.md §1);
+an EFG patch is a group with K = its largest support, padded with zero gradients.  The
+deformation gradient at a point is ``F = Σ_k x_k ⊗ ∇N_k`` whatever the group came from.
+
+:class:`Discretization` stacks the groups for the kernel and precomputes the *gather assembly*:
+every node lists the (point, slot) pairs it appears in, padded to the largest count, so nodal
+forces are a gather + sum (used by the native CPU kernel, :mod:`heartfem._native`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "QuadratureGroup",
+    "Discretization",
+    "tet_group",
+    "tet_gradients",
+    "lumped_masses",
+    "discretize",
+]
+
+
+@dataclasses.dataclass(frozen=True)
+class QuadratureGroup:
+    """Host-side (numpy) quadrature group: ``support (Q,K)``, ``grad (Q,K,3)``, ``weight (Q,)``."""
+
+    support: np.ndarray
+    grad: np.ndarray
+    weight: np.ndarray
+    name: str = "tets"
+
+    def __post_init__(self):
+        support = np.asarray(self.support, dtype=np.int32)
+        grad = np.asarray(self.grad, dtype=np.float64)
+        weight = np.asarray(self.weight, dtype=np.float64)
+        if support.ndim != 2 or grad.shape != support.shape + (3,) or weight.shape != support.shape[:1]:
+            raise ValueError(
+                f"quadrature group {self.name!r}: expected support (Q,K), grad (Q,K,3), weight (Q,); "
+                f"got {support.shape}, {grad.shape}, {weight.shape}"
+            )
+        object.__setattr__(self, "support", support)
+        object.__setattr__(self, "grad", grad)
+        object.__setattr__(self, "weight", weight)
+
+    @property
+    def n_points(self) -> int:
+        return self.support.shape[0]
+
+    @property
+    def support_size(self) -> int:
+        return self.support.shape[1]
+
+
+def tet_gradients(points: np.ndarray, tets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rest shape-function gradients and volumes of linear tets.
+
+    ``points (N,3)``, ``tets (E,4)`` → ``grad (E,4,3)`` with ``grad[e,a] = ∇N_a`` (the first three
+    entries of row a of ``β = [[m1 m2 m3 m4],[1 1 1 1]]⁻¹``, MODEL.md §1), and signed volumes (E,).
+    """
+    X = np.asarray(points, dtype=np.float64)[np.asarray(tets)]  # (E,4,3)
+    Dm = np.swapaxes(X[:, 1:] - X[:, :1], 1, 2)  # columns x_a - x_0, (E,3,3)
+    det = np.linalg.det(Dm)
+    if np.any(det == 0):
+        bad = int(np.flatnonzero(det == 0)[0])
+        raise ValueError(f"tet {bad} is degenerate (zero volume): vertices {np.asarray(tets)[bad].tolist()}")
+    inv = np.linalg.inv(Dm)  # rows: ∇N_1..∇N_3
+    grad = np.concatenate([-inv.sum(axis=1, keepdims=True), inv], axis=1)
+    return grad, det / 6.0
+
+
+def tet_group(points: np.ndarray, tets: np.ndarray) -> QuadratureGroup:
+    """One-point quadrature group of linear tets (exact for P1: F is constant per element)."""
+    grad, vol = tet_gradients(points, tets)
+    if np.any(vol <= 0):
+        bad = int(np.flatnonzero(vol <= 0)[0])
+        raise ValueError(f"tet {bad} has non-positive volume {vol[bad]:.3e}; orient the mesh first")
+    return QuadratureGroup(np.asarray(tets), grad, vol, name="tets")
+
+
+def lumped_masses(points: np.ndarray, tets: np.ndarray, density: float) -> np.ndarray:
+    """Lumped nodal masses ``m_a = ρ Σ_{e∋a} V_e / 4`` (MODEL.md §4), shape (N,)."""
+    _, vol = tet_gradients(points, tets)
+    m = np.zeros(len(points))
+    np.add.at(m, np.asarray(tets), np.repeat(density * vol[:, None] / 4.0, 4, axis=1))
+    return m
+
+
+def _slot_incidence(support: np.ndarray, n_nodes: int) -> np.ndarray:
+    """Incidence table ``(N, V)`` of a K=4 group, in the native kernel's slot-major numbering.
+
+    Entry ``inc[a, s] = k*Q + q`` for every point q whose slot k holds node a; padding entries
+    point at ``4Q``, a zero entry the kernel appends.
+    """
+    Q, K = support.shape
+    rows = (np.arange(K)[:, None] * Q + np.arange(Q)[None, :]).reshape(-1)
+    nodes = support.T.reshape(-1)
+    order = np.argsort(nodes, kind="stable")
+    rows, nodes = rows[order], nodes[order]
+    counts = np.bincount(nodes, minlength=n_nodes)
+    width = max(int(counts.max(initial=0)), 1)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    inc = np.full((n_nodes, width), K * Q, dtype=np.int32)
+    inc[nodes, np.arange(nodes.size) - starts[nodes]] = rows
+    return inc
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class NativeTets:
+    """The first tet group in the native kernel's layout: ``tets (4,Q)``, ``grad (12,Q)`` with row
+    ``3k+j`` = ∂N_k/∂u_j, ``weight (Q,)``, slot-major incidence ``inc (N,V)``."""
+
+    tets: jax.Array
+    grad: jax.Array
+    weight: jax.Array
+    inc: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Discretization:
+    """Kernel-ready device arrays of a list of quadrature groups (a pytree).
+
+    ``supports[g] (Q_g, K_g)`` int32, ``grads[g] (Q_g, K_g, 3)``, ``weights[g] (Q_g,)``;
+    ``mass (N,)`` lumped nodal masses; ``native``: group 0 again in the native CPU kernel's layout
+    when it is a linear-tet group (else None).  ``n_nodes`` is static.
+    """
+
+    supports: tuple
+    grads: tuple
+    weights: tuple
+    mass: jax.Array
+    native: NativeTets | None
+    n_nodes: int = dataclasses.field(metadata=dict(static=True))
+
+    @property
+    def dtype(self):
+        return self.mass.dtype
+
+    def astype(self, dtype) -> "Discretization":
+        nat = self.native
+        if nat is not None:
+            nat = dataclasses.replace(nat, grad=nat.grad.astype(dtype), weight=nat.weight.astype(dtype))
+        return dataclasses.replace(
+            self,
+            grads=tuple(g.astype(dtype) for g in self.grads),
+            weights=tuple(w.astype(dtype) for w in self.weights),
+            mass=self.mass.astype(dtype),
+            native=nat,
+        )
+
+
+def discretize(groups: Sequence[QuadratureGroup], mass: np.ndarray, dtype=jnp.float32) -> Discretization:
+    """Stack host groups and masses into a :class:`Discretization` of ``dtype``."""
+    mass = np.asarray(mass, dtype=np.float64)
+    n_nodes = int(len(mass))
+    for g in groups:
+        if g.support.max(initial=-1) >= n_nodes:
+            raise ValueError(f"group {g.name!r} references node {g.support.max()} but there are {n_nodes} nodes")
+    if np.any(mass <= 0):
+        bad = int(np.flatnonzero(mass <= 0)[0])
+        raise ValueError(f"node {bad} has non-positive mass {mass[bad]}: is it used by any element?")
+    native = None
+    g0 = groups[0]
+    if g0.support_size == 4 and np.all(g0.support >= 0):
+        native = NativeTets(
+            tets=jnp.asarray(g0.support.T, jnp.int32),
+            grad=jnp.asarray(g0.grad.reshape(g0.n_points, 12).T, dtype),
+            weight=jnp.asarray(g0.weight, dtype),
+            inc=jnp.asarray(_slot_incidence(g0.support, n_nodes)),
+        )
+    return Discretization(
+        supports=tuple(jnp.asarray(np.maximum(g.support, 0), jnp.int32) for g in groups),
+        grads=tuple(jnp.asarray(g.grad, dtype) for g in groups),
+        weights=tuple(jnp.asarray(g.weight, dtype) for g in groups),
+        mass=jnp.asarray(mass, dtype),
+        native=native,
+        n_nodes=n_nodes,
+    )

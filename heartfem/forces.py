@@ -1,0 +1,181 @@
+"""The internal-force kernel (MODEL.md §3, eq 8), one code path for FE and EFG groups.
+
+At every quadrature point (rest volume ``w``, support nodes k with rest gradients ``∇N_k``):
+
+    F = Σ_k x_k ⊗ ∇N_k,   Ḟ = Σ_k v_k ⊗ ∇N_k                      (MODEL.md §1)
+    ε = FᵀF − I,  σ = λ tr(ε) I + 2μ ε  [+ φ tr(ν) I + 2ψ ν,  ν = FᵀḞ + ḞᵀF]
+    f_k = −(w/2) F σ ∇N_k                                           (eq 8)
+
+Two implementations of the same formula:
+
+* :func:`point_forces` — pure JAX, written component by component so XLA fuses the point
+  computation into one loop; it is the reference, works for any group and any backend, and is
+  what every derivative (``jax.grad``, ``jax.jacfwd``) goes through.
+* the native CPU kernel (:mod:`heartfem._native`) for the linear-tet group, used for the primal
+  value on CPU; its ``custom_jvp`` rule differentiates the JAX reference, so derivatives are
+  exactly those of :func:`point_forces`.
+
+``damping`` is a static switch: without it the viscous stress is never traced (DESIGN.md
+decision 3).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from . import _native
+from .discretize import Discretization, NativeTets
+from .material import Params, energy_density
+
+__all__ = ["point_forces", "internal_force", "elastic_energy", "use_native"]
+
+_NATIVE_MIN_PARALLEL = 6000  # points per call above which the native kernel uses 2+ threads
+
+
+@jax.custom_jvp
+def _fused(outs):
+    """Identity on a list of equal-shape arrays that makes XLA compute them in ONE loop.
+
+    A concatenation (or separate outputs) of a deep elementwise expression makes XLA re-emit the
+    shared expression once per output; a variadic reduce over a dummy axis of two
+    (value, 0) entries evaluates all outputs from one shared per-element computation.
+    """
+    ops = [jnp.stack([c, jnp.zeros_like(c)]) for c in outs]
+    inits = [jnp.zeros((), c.dtype) for c in outs]
+    return list(jax.lax.reduce(ops, inits, lambda a, b: tuple(p + q for p, q in zip(a, b)), (0,)))
+
+
+@_fused.defjvp
+def _fused_jvp(primals, tangents):
+    return _fused(primals[0]), list(tangents[0])
+
+
+def _grad_outer(xg, grad):
+    """``A_ij = Σ_k xg[..., k, i] grad[..., k, j]`` as a 3×3 nested list of (...) arrays."""
+    K = xg.shape[-2]
+    if K <= 8:  # unrolled: pure elementwise work
+        return [[sum(xg[..., k, i] * grad[..., k, j] for k in range(K)) for j in range(3)] for i in range(3)]
+    return [[jnp.sum(xg[..., :, i] * grad[..., :, j], axis=-1) for j in range(3)] for i in range(3)]
+
+
+def _isotropic_sym(T, a, b):
+    """``a tr(T) I + 2 b T`` for a symmetric nested-list 3×3 T."""
+    tr = T[0][0] + T[1][1] + T[2][2]
+    return [[(a * tr if i == j else 0.0) + 2.0 * b * T[i][j] for j in range(3)] for i in range(3)]
+
+
+def point_forces(
+    xg: Float[Array, "... K 3"],
+    vg: Float[Array, "... K 3"] | None,
+    grad: Float[Array, "... K 3"],
+    weight: Float[Array, "..."],
+    params: Params,
+    damping: bool = True,
+) -> Float[Array, "... K 3"]:
+    """Slot forces ``f_k = −(w/2) F σ ∇N_k`` at quadrature points (eq 8), pure JAX.
+
+    ``xg``, ``vg``: gathered world positions / velocities of each point's support [length,
+    length/time]; ``grad``: rest gradients [1/length]; ``weight``: rest volumes [length³].
+    Leading axes broadcast (a single element is ``(K, 3)``).  Returns forces [force].
+    """
+    F = _grad_outer(xg, grad)
+    eps = [[sum(F[m][i] * F[m][j] for m in range(3)) - (1.0 if i == j else 0.0) for j in range(3)] for i in range(3)]
+    sig = _isotropic_sym(eps, params.lam, params.mu)
+    if damping:
+        Fd = _grad_outer(vg, grad)
+        A = [[sum(F[m][i] * Fd[m][j] for m in range(3)) for j in range(3)] for i in range(3)]
+        nu = [[A[i][j] + A[j][i] for j in range(3)] for i in range(3)]
+        sv = _isotropic_sym(nu, params.phi, params.psi)
+        sig = [[sig[i][j] + sv[i][j] for j in range(3)] for i in range(3)]
+    h = -0.5 * weight
+    P = [[h * sum(F[i][m] * sig[m][j] for m in range(3)) for j in range(3)] for i in range(3)]
+    K = grad.shape[-2]
+    flat = [sum(P[i][j] * grad[..., k, j] for j in range(3)) for k in range(K) for i in range(3)]
+    flat = [jnp.broadcast_to(c, jnp.shape(weight)) for c in flat]
+    flat = _fused(flat)
+    return jnp.stack(flat, axis=-1).reshape(*jnp.shape(weight), K, 3)
+
+
+def _group_force_xla(x, v, params, support, grad, weight, n_nodes, damping):
+    fk = point_forces(x[support], v[support] if damping else None, grad, weight, params, damping)
+    return jnp.zeros((n_nodes, 3), fk.dtype).at[support].add(fk)
+
+
+def _native_primal(x, v, p, nat: NativeTets, damping: bool):
+    name = _native.TARGETS[jnp.dtype(x.dtype).name]
+    call = jax.ffi.ffi_call(name, jax.ShapeDtypeStruct(x.shape, x.dtype), vmap_method="sequential")
+    return call(x, v, nat.tets, nat.grad, nat.weight, p, nat.inc, damping=damping,
+                min_parallel=_NATIVE_MIN_PARALLEL)
+
+
+def _native_reference(x, v, p, nat: NativeTets, damping: bool):
+    """The XLA formula on the native layout (for derivatives and non-CPU backends)."""
+    Q = nat.weight.shape[0]
+    support = nat.tets.T
+    grad = nat.grad.T.reshape(Q, 4, 3)
+    return _group_force_xla(x, v, Params(*p), support, grad, nat.weight, x.shape[0], damping)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
+def _native_force(x, v, p, nat, damping):
+    return jax.lax.platform_dependent(
+        x, v, p, nat, damping,
+        cpu=lambda *a: _native_primal(*a[:4], damping),
+        default=lambda *a: _native_reference(*a[:4], damping),
+    )
+
+
+@_native_force.defjvp
+def _native_force_jvp(damping, primals, tangents):
+    out = _native_force(*primals, damping)
+    ref = lambda x, v, p, nat: _native_reference(x, v, p, nat, damping)  # noqa: E731
+    _, dout = jax.jvp(ref, primals, tangents)
+    return out, dout
+
+
+_use_native = [True]
+
+
+def use_native(flag: bool | None = None) -> bool:
+    """Get (or set) whether the native CPU kernel is used when available (for A/B benchmarks)."""
+    if flag is not None:
+        _use_native[0] = bool(flag)
+    return _use_native[0] and _native.available()
+
+
+def internal_force(
+    x: Float[Array, "N 3"],
+    v: Float[Array, "N 3"] | None,
+    params: Params,
+    disc: Discretization,
+    damping: bool = True,
+) -> Float[Array, "N 3"]:
+    """Internal (elastic + viscous) nodal forces ``(N, 3)`` of all groups of ``disc`` (eq 8).
+
+    ``x``: (N,3) world positions; ``v``: (N,3) velocities (ignored when ``damping`` is False).
+    """
+    if damping and v is None:
+        raise ValueError("damping=True needs velocities v")
+    total = None
+    groups = list(zip(disc.supports, disc.grads, disc.weights))
+    if disc.native is not None and use_native() and x.dtype in (jnp.float32, jnp.float64):
+        p = jnp.stack([jnp.asarray(q, x.dtype) for q in params])
+        total = _native_force(x, v if damping else x, p, disc.native, damping)
+        groups = groups[1:]
+    for sup, grad, w in groups:
+        f = _group_force_xla(x, v, params, sup, grad, w, disc.n_nodes, damping)
+        total = f if total is None else total + f
+    return total
+
+
+def elastic_energy(x: Float[Array, "N 3"], params: Params, disc: Discretization) -> Float[Array, ""]:
+    """Total elastic energy ``Σ_q w_q W(F_q)`` [energy] (St Venant–Kirchhoff, MODEL.md §2)."""
+    total = 0.0
+    for sup, grad, w in zip(disc.supports, disc.grads, disc.weights):
+        F = jnp.einsum("qki,qkj->qij", x[sup], grad)
+        total = total + jnp.sum(w * energy_density(F, params))
+    return total
