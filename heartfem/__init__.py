@@ -1,0 +1,27 @@
+"""heartfem: a differentiable, jit-compiled JAX simulator of soft tissue (MODEL.md).
+
+The public surface is listed explicitly in ``__all__``.
+"""
+
+from .discretize import Discretization, QuadratureGroup, discretize, from_mesh, lumped_masses, tet_group
+from .effects import FixedNodes, Gravity, NodalLoad, Pressure, SphereTool
+from .forces import elastic_energy, internal_force, point_forces
+from .integrators import ForwardEuler, SemiImplicit, State, SymplecticEuler, courant_dt, get_integrator
+from .jacobian import element_jacobians, force_jacobian, nodal_blocks
+from .material import Params, lame_from_young, young_poisson
+from .mesh import MeshError, MeshQuality, TetMesh, cavity_volume, read_mesh, write_mesh
+from .scene import Model, Scene, StabilityError, Trajectory, simulate
+from . import shapes
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Params", "lame_from_young", "young_poisson",
+    "TetMesh", "MeshError", "MeshQuality", "read_mesh", "write_mesh", "cavity_volume", "shapes",
+    "QuadratureGroup", "Discretization", "discretize", "from_mesh", "tet_group", "lumped_masses",
+    "point_forces", "internal_force", "elastic_energy",
+    "element_jacobians", "nodal_blocks", "force_jacobian",
+    "State", "ForwardEuler", "SymplecticEuler", "SemiImplicit", "courant_dt", "get_integrator",
+    "Gravity", "FixedNodes", "NodalLoad", "Pressure", "SphereTool",
+    "Scene", "Model", "Trajectory", "simulate", "StabilityError",
+]

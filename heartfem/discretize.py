@@ -31,6 +31,8 @@ __all__ = [
     "tet_gradients",
     "lumped_masses",
     "discretize",
+    "from_mesh",
+    "NativeTets",
 ]
 
 
@@ -191,3 +193,10 @@ def discretize(groups: Sequence[QuadratureGroup], mass: np.ndarray, dtype=jnp.fl
         native=native,
         n_nodes=n_nodes,
     )
+
+
+def from_mesh(mesh, density: float = 1.0, dtype=jnp.float32) -> Discretization:
+    """The linear-tet discretization of a :class:`~heartfem.mesh.TetMesh` (rest volumes, β, masses)."""
+    if not np.isfinite(density) or density <= 0:
+        raise ValueError(f"density must be a positive number, got {density!r}")
+    return discretize([tet_group(mesh.points, mesh.tets)], lumped_masses(mesh.points, mesh.tets, density), dtype)

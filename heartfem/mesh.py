@@ -81,20 +81,20 @@ class MeshError(ValueError):
 
 
 def _signed_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """(E,) signed volumes ``det[p1 − p0, p2 − p0, p3 − p0] / 6`` of tets (E, 4) over points (N, 3)."""
+    """(E,) signed volumes ``det[p1 − p0, p2 − p0, p3 − p0] / 6`` of tets (E, 4) on points (N,3)."""
     p = points[tets]
     a, b, c = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0], p[:, 3] - p[:, 0]
     return np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0
 
 
 def _face_normals(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
-    """(E, 4, 3) outward area-weighted normals (length = 2 × face area) of the 4 faces of each tet."""
+    """(E, 4, 3) outward normals, of length 2 × face area, of the 4 faces of each tet."""
     p = points[tets[:, _TET_FACES]]  # (E, 4, 3 vertices, 3 coords)
     return np.cross(p[:, :, 1] - p[:, :, 0], p[:, :, 2] - p[:, :, 0])
 
 
 def _lookup_rows(table: np.ndarray, query: np.ndarray) -> np.ndarray:
-    """Index of each row of ``query`` (Q, k) in ``table`` (T, k, rows unique), or −1 when absent."""
+    """Index of each row of ``query`` (Q, k) in ``table`` (T, k; rows unique), −1 when absent."""
     if len(query) == 0:
         return np.zeros(0, dtype=np.int64)
     both = np.concatenate([table, query])
@@ -154,7 +154,7 @@ def _check_range(idx: np.ndarray, n_nodes: int, what: str, item: str) -> None:
         )
 
 
-def _check_repeated_vertices(points: np.ndarray, tets: np.ndarray) -> None:
+def _check_repeated_vertices(tets: np.ndarray) -> None:
     s = np.sort(tets, axis=1)
     rep = np.flatnonzero((s[:, 1:] == s[:, :-1]).any(axis=1))
     if len(rep):
@@ -263,14 +263,14 @@ class TetMesh:
         if len(tets) == 0:
             raise MeshError("tets: the mesh has no tets")
         _check_range(tets, len(pts), "tets", "tet")
-        _check_repeated_vertices(pts, tets)
+        _check_repeated_vertices(tets)
         vol = _signed_volumes(pts, tets)
         bad = np.flatnonzero(~(vol > 0))
         if len(bad):
             e = bad[0]
             raise MeshError(
                 f"tet {e} (nodes {tets[e].tolist()}) has non-positive volume {vol[e]:.6g} "
-                f"({len(bad)} such tets: {_fmt_list(bad)}); build the mesh with "
+                f"(tets with volume <= 0: {_fmt_list(bad)}); build the mesh with "
                 "TetMesh.from_arrays(..., fix_orientation=True) to re-orient inverted tets"
             )
         set_ = object.__setattr__
@@ -281,11 +281,11 @@ class TetMesh:
         self._cache["topology"] = topo
 
         face_sets = {}
-        for name, faces in dict(self.face_sets).items():
+        for name, faces in dict(self.face_sets or {}).items():
             idx = self._boundary_index(name, faces, reorient=False)
             face_sets[str(name)] = _readonly(topo["boundary_faces"][idx])
         node_sets = {}
-        for name, nodes in dict(self.node_sets).items():
+        for name, nodes in dict(self.node_sets or {}).items():
             what = f"node set {name!r}"
             arr = _as_index_array(nodes, what, None)
             _check_range(arr, len(pts), what, "entry")
@@ -327,7 +327,7 @@ class TetMesh:
         if len(t) == 0:
             raise MeshError("tets: the mesh has no tets")
         _check_range(t, len(pts), "tets", "tet")
-        _check_repeated_vertices(pts, t)
+        _check_repeated_vertices(t)
         vol = _signed_volumes(pts, t)
         limit = min_volume_ratio * np.mean(np.abs(vol))
         degenerate = np.flatnonzero(np.abs(vol) <= limit)
@@ -344,7 +344,7 @@ class TetMesh:
                 e = inverted[0]
                 raise MeshError(
                     f"tet {e} (nodes {t[e].tolist()}) is inverted: volume {vol[e]:.6g} < 0 "
-                    f"({len(inverted)} inverted tets: {_fmt_list(inverted)}); pass "
+                    f"(inverted tets: {_fmt_list(inverted)}); pass "
                     "fix_orientation=True to swap two vertices of each"
                 )
             t = t.copy()
@@ -393,7 +393,7 @@ class TetMesh:
             k = missing[0]
             raise MeshError(
                 f"{what}: face {k} (nodes {f[k].tolist()}) is not a boundary face of the mesh "
-                f"({len(missing)} such faces: {_fmt_list(missing)})"
+                f"(faces of the set not on the boundary: {_fmt_list(missing)})"
             )
         if not reorient and len(f):
             b = topo["boundary_faces"][idx]
@@ -405,13 +405,17 @@ class TetMesh:
                 k = inward[0]
                 raise MeshError(
                     f"{what}: face {k} (nodes {f[k].tolist()}) points into the body "
-                    f"({len(inward)} such faces); use TetMesh.from_arrays or with_sets to "
+                    f"(inward faces: {_fmt_list(inward)}); use TetMesh.from_arrays or with_sets to "
                     "re-orient face sets"
                 )
         return np.unique(idx)
 
     def _topology(self) -> dict:
         return self._cache["topology"]
+
+    def __reduce__(self):
+        # mapping proxies do not pickle; rebuild (and re-validate) from plain dicts
+        return (type(self), (self.points, self.tets, dict(self.node_sets), dict(self.face_sets)))
 
     # ---------------------------------------------------------------- sizes and sets
 
@@ -574,11 +578,11 @@ def cavity_volume(mesh: TetMesh, endo: str = "ENDO", points=None) -> float:
     The cap is the fan of triangles from the centroid ``c`` of the open-boundary nodes (edges used
     by one face of the set) to each open-boundary edge; for a planar loop such as the LV base
     ring this is the flat base cap. By the divergence theorem the enclosed volume is
-    ``V = −Σ_f det(a − c, b − c, d − c) / 6`` over the set's triangles (a, b, d); the cap triangles
-    contain ``c`` and contribute nothing. The minus sign is because the set's normals point out of
-    the body, i.e. into the cavity. For a face set on the outer surface (e.g. "EPI") the result is
-    minus the volume it encloses. With several open loops the fan from the common centroid closes
-    them all (exact only if they are coplanar). A closed set needs no cap.
+    ``V = −Σ_f det(a − c, b − c, d − c) / 6`` over the set's triangles (a, b, d); the cap
+    triangles contain ``c`` and contribute nothing. The minus sign is because the set's normals
+    point out of the body, i.e. into the cavity. For a face set on the outer surface (e.g. "EPI")
+    the result is minus the volume it encloses. With several open loops the fan from the common
+    centroid closes them all (a flat cap only if they are coplanar). A closed set needs no cap.
 
     Args:
         mesh: the mesh holding face set ``endo``.
@@ -591,7 +595,9 @@ def cavity_volume(mesh: TetMesh, endo: str = "ENDO", points=None) -> float:
     faces = mesh.face_set(endo)
     x = mesh.points if points is None else np.asarray(points, dtype=np.float64)
     if x.shape != mesh.points.shape:
-        raise MeshError(f"cavity_volume: points must have shape {mesh.points.shape}, got {x.shape}")
+        raise MeshError(
+            f"cavity_volume: points must have shape {mesh.points.shape}, got {x.shape}"
+        )
     if len(faces) == 0:
         return 0.0
     edges = np.sort(faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
@@ -624,8 +630,8 @@ def _add(store: dict, name: str, array: np.ndarray) -> None:
     store.setdefault(name, []).append(array)
 
 
-def _sets_from_meshio(m, path: str) -> tuple[dict, dict]:
-    """Node and face sets (lists of arrays per name) from a meshio Mesh, by the module's conventions."""
+def _sets_from_meshio(m) -> tuple[dict, dict]:
+    """Node and face sets {name: array} from a meshio Mesh, by the module's conventions."""
     node_parts: dict = {}
     face_parts: dict = {}
     names = _gmsh_names(m.field_data)
@@ -720,16 +726,21 @@ def read_mesh(path: str | os.PathLike) -> TetMesh:
         )
     blocks = [np.asarray(b.data) for b in m.cells if b.type == "tetra"]
     if not blocks:
-        raise MeshError(f"{path}: no tetra cells (cell types found: {sorted(set(types)) or 'none'})")
+        found = sorted(set(types)) or "none"
+        raise MeshError(f"{path}: no tetra cells (cell types found: {found})")
     points = np.asarray(m.points, dtype=np.float64)
     if points.ndim != 2 or points.shape[1] != 3:
         raise MeshError(f"{path}: points must be 3-D, got shape {points.shape}")
     try:
-        node_sets, face_sets = _sets_from_meshio(m, path)
-        mesh = TetMesh.from_arrays(points, np.concatenate(blocks), node_sets, face_sets)
-        return mesh.compact()
+        node_sets, face_sets = _sets_from_meshio(m)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            mesh = TetMesh.from_arrays(points, np.concatenate(blocks), node_sets, face_sets)
     except MeshError as exc:
         raise MeshError(f"{path}: {exc}") from None
+    for w in caught:  # name the file in repair warnings
+        warnings.warn(f"{path}: {w.message}", w.category, stacklevel=2)
+    return mesh.compact()
 
 
 def _meshio_read(path: str, meshio):
@@ -755,7 +766,8 @@ def _meshio_read(path: str, meshio):
         try:
             return reader(path)
         except Exception as exc:  # meshio raises ReadError, ValueError, KeyError, ... on bad files
-            reasons.append(f"as {fmt}: {type(exc).__name__}: {exc or 'not a valid ' + fmt + ' file'}")
+            why = str(exc) or f"not a valid {fmt} file"
+            reasons.append(f"as {fmt}: {type(exc).__name__}: {why}")
     raise MeshError(f"{path}: cannot read mesh ({'; '.join(reasons)})")
 
 

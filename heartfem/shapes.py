@@ -48,7 +48,8 @@ LV_WALL_VOLUME = 3234.73
 LV_CAVITY_VOLUME = 2492.13
 """Benchmark cavity volume [mm³] enclosed by the endocardium and the base plane."""
 LV_35K = MappingProxyType({"n_circ": 48, "n_long": 31, "n_trans": 4})
-"""``lv_ellipsoid(**LV_35K)``: 35,136 tets, edges of about 0.6–1.3 mm, for convergence runs."""
+"""``lv_ellipsoid(**LV_35K)``: 35,136 tets (7445 nodes), typical edges 0.75–1.5 mm, for
+convergence runs; the shortest edges (0.10 mm) are on the first ring around the apex."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -57,7 +58,7 @@ LV_35K = MappingProxyType({"n_circ": 48, "n_long": 31, "n_trans": 4})
 
 
 def _kuhn_paths() -> tuple[np.ndarray, np.ndarray]:
-    """(6, 4, 3) corner offsets of the six Kuhn tets of the unit cube, and (6,) permutation signs."""
+    """(6, 4, 3) corner offsets of the six Kuhn tets of the unit cube, (6,) permutation signs."""
     paths, signs = [], []
     for perm in itertools.permutations(range(3)):
         corner = np.zeros(3, dtype=np.int64)
@@ -113,14 +114,16 @@ def _orient(points: np.ndarray, tets: np.ndarray, shape: str) -> np.ndarray:
     return tets
 
 
-def _classify_faces(faces: np.ndarray, tests: dict, shape: str) -> dict:
-    """Split boundary faces (B, 3) into named sets by per-node predicates; each face exactly once."""
-    sets = {name: faces[pred[faces].all(axis=1)] for name, pred in tests.items()}
-    count = sum(pred[faces].all(axis=1).astype(int) for pred in tests.values())
+def _classify_faces(faces: np.ndarray, predicates: dict, shape: str) -> dict:
+    """Split boundary faces (B, 3) into named sets: a face is in set k when all its nodes satisfy
+    the (N,) bool predicate k. Raises unless every face lands in exactly one set."""
+    member = {name: pred[faces].all(axis=1) for name, pred in predicates.items()}
+    count = sum(m.astype(int) for m in member.values())
     if not (count == 1).all():
-        raise MeshError(f"{shape}: boundary face {faces[np.argmax(count != 1)].tolist()} "
-                        f"belongs to {count[np.argmax(count != 1)]} of the sets {list(tests)}")
-    return sets
+        f = int(np.argmax(count != 1))
+        raise MeshError(f"{shape}: boundary face {f} (nodes {faces[f].tolist()}) belongs to "
+                        f"{count[f]} of the sets {list(predicates)}")
+    return {name: faces[m] for name, m in member.items()}
 
 
 def _check_count(name: str, value, minimum: int) -> int:
@@ -195,7 +198,8 @@ def _meridian_arc_spacing(r_s: np.ndarray, r_l: np.ndarray, t0, t1, u: np.ndarra
     for a in range(len(r_s)):
         t = t0[a] + (t1[a] - t0[a]) * tau
         speed = np.hypot(r_s[a] * np.cos(t), r_l[a] * np.sin(t))
-        arc = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.abs(np.diff(t)))])
+        steps = 0.5 * (speed[1:] + speed[:-1]) * np.abs(np.diff(t))  # trapezoid rule
+        arc = np.concatenate([[0.0], np.cumsum(steps)])
         out[a] = np.interp(u * arc[-1], arc, t)
         out[a, 0], out[a, -1] = t0[a], t1[a]
     return out
@@ -227,8 +231,12 @@ def lv_ellipsoid(
     r_l(α) = 17 + 3α; u ∈ [0, 1] from apex (t = π) to base (t_base(α) = arccos(5 / r_l(α)));
     s = 2πk / n_circ. The u levels are equally spaced in arc length along each meridian (not in
     t), which makes the longitudinal edges uniform from apex to base: uniform t would shrink them
-    near the apex by the ratio of the meridian speeds r_s/r_l there. Endo and epi nodes lie on
+    near the apex by the ratio of the meridian speeds r_s/r_l there (for ``LV_35K`` the worst
+    aspect ratio is 3.9 with arc-length spacing, 5.7 with uniform t). Endo and epi nodes lie on
     their ellipsoids to round-off, base nodes have z = 5 exactly, apex nodes lie on the z axis.
+    The apex prisms meet at the axis edge with a dihedral angle of 360°/n_circ, which bounds the
+    smallest dihedral angle (7.5° for ``LV_35K``) and makes the first ring's circumferential
+    edges the shortest of the mesh.
 
     Tet count: n_trans · n_circ · (6 (n_long − 1) + 3) (the apex hexes are 3-tet prisms); the
     default is 1326 tets, near the paper's 1352. ``LV_35K`` gives 35,136 tets.
@@ -258,7 +266,8 @@ def lv_ellipsoid(
     r_s = LV_ENDO[0] + (LV_EPI[0] - LV_ENDO[0]) * alpha
     r_l = LV_ENDO[1] + (LV_EPI[1] - LV_ENDO[1]) * alpha
     t_base = np.arccos(LV_BASE_Z / r_l)
-    t = _meridian_arc_spacing(r_s, r_l, np.full_like(r_l, np.pi), t_base, np.linspace(0, 1, n_long + 1))
+    u = np.linspace(0.0, 1.0, n_long + 1)
+    t = _meridian_arc_spacing(r_s, r_l, np.full_like(r_l, np.pi), t_base, u)
     s = 2.0 * np.pi * np.arange(n_circ) / n_circ
 
     per_level = 1 + n_long * n_circ
@@ -292,7 +301,7 @@ def lv_ellipsoid(
 
 
 def ellipsoid_shell_volume(outer=(1.5, 1.0, 1.0), inner_ratio: float = 0.6) -> float:
-    """Exact wall volume 4/3 π a b c (1 − inner_ratio³) of :func:`ellipsoid_shell` [length³]."""
+    """Exact wall volume 4/3 π a b c (1 − inner_ratio³) of :func:`ellipsoid_shell` [length³]"""
     a, b, c = outer
     return float(4.0 / 3.0 * np.pi * a * b * c * (1.0 - inner_ratio**3))
 
@@ -352,7 +361,8 @@ def ellipsoid_shell(
     for a in range(n):
         base = a * per_level
         node_id[a, 0, :] = base
-        node_id[a, 1:-1, :] = base + 1 + np.arange((n_long - 1) * n_circ).reshape(n_long - 1, n_circ)
+        rings = np.arange((n_long - 1) * n_circ).reshape(n_long - 1, n_circ)
+        node_id[a, 1:-1, :] = base + 1 + rings
         node_id[a, -1, :] = base + per_level - 1
         ra, rb, rc = rho[a] * axes
         tt, ss = t[a, 1:-1, None], s[None, :]

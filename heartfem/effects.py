@@ -1,0 +1,228 @@
+"""Effects a scene can contain (DESIGN.md decision 3): each adds forces or constraints.
+
+An :class:`Effect` is a small frozen description (hashable, config-friendly: set *names* or
+index lists, numbers, waveform tables).  :meth:`Effect.bind` resolves it against a mesh into a
+:class:`Bound` effect holding device arrays, which the compiled step calls:
+
+* ``force(x, v, t) → (N,3)`` external force [force], or None when the effect has none;
+* ``constrain(x, v, t) → (x, v)`` projection applied after each update (fixed nodes);
+* ``local_terms()`` → ``[(support (M,K), fn(x_local (K,3), t) → (K,3))]``, the force as a sum of
+  local terms, so the static solver gets its tangent from ``jax.jacfwd`` term by term;
+* ``potential(x)`` for energy accounting (gravity).
+
+Time dependence uses piecewise-linear waveforms ``(times, values)``, held constant outside the
+table: a load ramped up and released is ``times=(0, 0.5, 0.5001), values=(0, 1, 0)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, Sequence
+
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "Effect",
+    "Bound",
+    "Gravity",
+    "FixedNodes",
+    "NodalLoad",
+    "Pressure",
+    "SphereTool",
+    "waveform",
+]
+
+NodeSpec = str | Sequence[int]
+
+
+def waveform(times, values, dtype) -> Callable:
+    """Piecewise-linear ``w(t)`` through ``(times[i], values[i])``; values may be (T,) or (T,D)."""
+    ts = np.asarray(times, dtype=np.float64).reshape(-1)
+    vs = np.asarray(values, dtype=np.float64)
+    if vs.shape[0] != ts.size or ts.size == 0:
+        raise ValueError(f"waveform: {ts.size} times but {vs.shape[0]} values")
+    if np.any(np.diff(ts) < 0):
+        raise ValueError(f"waveform: times must be non-decreasing, got {ts.tolist()}")
+    tj, vj = jnp.asarray(ts, dtype), jnp.asarray(vs, dtype)
+    if vs.ndim == 1:
+        return lambda t: jnp.interp(t, tj, vj)
+    return lambda t: jnp.stack([jnp.interp(t, tj, vj[:, d]) for d in range(vs.shape[1])])
+
+
+def _nodes(mesh, spec: NodeSpec, what: str) -> np.ndarray:
+    if isinstance(spec, str):
+        if spec == "surface":
+            return np.unique(mesh.boundary_faces())
+        return np.asarray(mesh.node_set(spec))
+    idx = np.unique(np.asarray(spec, dtype=np.int64))
+    if idx.size and (idx.min() < 0 or idx.max() >= mesh.n_nodes):
+        raise ValueError(f"{what}: node indices must lie in [0, {mesh.n_nodes}), got {idx.min()}..{idx.max()}")
+    return idx
+
+
+@dataclasses.dataclass
+class Bound:
+    """An effect resolved on a mesh; the compiled step calls these (all optional)."""
+
+    name: str
+    force: Callable | None = None
+    constrain: Callable | None = None
+    potential: Callable | None = None
+    terms: list = dataclasses.field(default_factory=list)
+    fixed: np.ndarray | None = None  # (N,3) bool mask of held components (for the static solver)
+
+    def local_terms(self):
+        return self.terms
+
+
+class Effect:
+    """Abstract effect; subclasses are frozen dataclasses and implement :meth:`bind`."""
+
+    def bind(self, mesh, mass: np.ndarray, dtype) -> Bound:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+def _scatter(support, n_nodes, fn):
+    sup = jnp.asarray(support, jnp.int32)
+
+    def force(x, v, t):
+        fl = fn(x[sup], t)
+        return jnp.zeros((n_nodes, 3), x.dtype).at[sup].add(fl)
+
+    return force
+
+
+@dataclasses.dataclass(frozen=True)
+class Gravity(Effect):
+    """Body force ``f_a = m_a g`` (g [length/time²])."""
+
+    g: tuple[float, float, float] = (0.0, 0.0, -9.81)
+
+    def bind(self, mesh, mass, dtype):
+        mg = jnp.asarray(np.asarray(mass)[:, None] * np.asarray(self.g)[None, :], dtype)
+        return Bound(
+            "gravity",
+            force=lambda x, v, t: mg,
+            potential=lambda x: -jnp.sum(mg * x),
+            terms=[(np.arange(mesh.n_nodes)[:, None], None)],  # constant: no tangent
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class FixedNodes(Effect):
+    """Homogeneous Dirichlet condition: the nodes keep their rest positions, zero velocity.
+
+    ``components``: which of x, y, z (0, 1, 2) are held; a subset gives a sliding condition
+    (e.g. a base held only in z slides in its plane).
+    """
+
+    nodes: NodeSpec = "bottom"
+    components: tuple[int, ...] = (0, 1, 2)
+
+    def bind(self, mesh, mass, dtype):
+        idx = _nodes(mesh, self.nodes, "FixedNodes")
+        if idx.size == 0:
+            raise ValueError(f"FixedNodes({self.nodes!r}) selects no node")
+        comps = sorted(set(int(c) for c in self.components))
+        if not comps or comps[0] < 0 or comps[-1] > 2:
+            raise ValueError(f"FixedNodes.components must be a non-empty subset of (0, 1, 2), got {self.components}")
+        free = np.ones((mesh.n_nodes, 3))
+        free[np.ix_(idx, comps)] = 0.0
+        freej = jnp.asarray(free, dtype)
+        X = jnp.asarray(mesh.points, dtype)
+
+        def constrain(x, v, t):
+            return X + freej * (x - X), freej * v
+
+        return Bound(f"fixed[{self.nodes}]" if isinstance(self.nodes, str) else "fixed", constrain=constrain,
+                     fixed=free == 0.0)
+
+
+@dataclasses.dataclass(frozen=True)
+class NodalLoad(Effect):
+    """A time-varying force on a node set: total ``force · w(t)``, shared equally by its nodes.
+
+    ``force``: (3,) total force [force]; ``times``/``values``: waveform w(t) (dimensionless).
+    """
+
+    nodes: NodeSpec
+    force: tuple[float, float, float]
+    times: tuple[float, ...] = (0.0,)
+    values: tuple[float, ...] = (1.0,)
+
+    def bind(self, mesh, mass, dtype):
+        idx = _nodes(mesh, self.nodes, "NodalLoad")
+        if idx.size == 0:
+            raise ValueError(f"NodalLoad({self.nodes!r}) selects no node")
+        w = waveform(self.times, self.values, dtype)
+        per = jnp.asarray(np.asarray(self.force, np.float64) / idx.size, dtype)
+
+        def fn(xl, t):
+            return jnp.broadcast_to(per * w(t), xl.shape)
+
+        return Bound("load", force=_scatter(idx[:, None], mesh.n_nodes, fn), terms=[(idx[:, None], None)])
+
+
+def _pressure_face_forces(xf, p):
+    """Follower pressure on triangles ``xf (..., 3, 3)``: each vertex gets ``−p A n / 3``.
+
+    ``A n = ½ (x1 − x0) × (x2 − x0)`` from the deformed surface, n the outward normal of the
+    body, so positive p pushes the surface inward (a cavity pressure on ENDO inflates the wall).
+    """
+    an = 0.5 * jnp.cross(xf[..., 1, :] - xf[..., 0, :], xf[..., 2, :] - xf[..., 0, :])
+    f = -(p / 3.0)[..., None] * an if jnp.ndim(p) else -(p / 3.0) * an
+    return jnp.broadcast_to(f[..., None, :], xf.shape)
+
+
+@dataclasses.dataclass(frozen=True)
+class Pressure(Effect):
+    """Follower pressure ``p(t)`` [force/length²] on a face set, normals from the deformed surface."""
+
+    faces: str
+    times: tuple[float, ...] = (0.0,)
+    values: tuple[float, ...] = (1.0,)
+
+    def bind(self, mesh, mass, dtype):
+        tri = np.asarray(mesh.face_set(self.faces))
+        if tri.size == 0:
+            raise ValueError(f"Pressure({self.faces!r}): the face set is empty")
+        w = waveform(self.times, self.values, dtype)
+        fn = lambda xl, t: _pressure_face_forces(xl, w(t))  # noqa: E731
+        return Bound(f"pressure[{self.faces}]", force=_scatter(tri, mesh.n_nodes, fn), terms=[(tri, fn)])
+
+
+@dataclasses.dataclass(frozen=True)
+class SphereTool(Effect):
+    """A rigid sphere moving along a piecewise-linear path, with penalty contact.
+
+    Node a at distance d from the centre c(t) inside the radius R receives
+    ``f_a = k (R − d) (x_a − c)/d`` (k [force/length]); the reaction on the tool is ``−Σ f_a``.
+    ``centers``: (T,3) key positions at ``times``; ``nodes``: set the tool can touch.
+    """
+
+    radius: float
+    stiffness: float
+    times: tuple[float, ...]
+    centers: tuple[tuple[float, float, float], ...]
+    nodes: NodeSpec = "surface"
+
+    def bind(self, mesh, mass, dtype):
+        if not (self.radius > 0 and self.stiffness > 0):
+            raise ValueError(f"SphereTool: radius and stiffness must be positive, got {self.radius}, {self.stiffness}")
+        idx = _nodes(mesh, self.nodes, "SphereTool")
+        c = waveform(self.times, np.asarray(self.centers, np.float64).reshape(-1, 3), dtype)
+        R, k = self.radius, self.stiffness
+
+        def fn(xl, t):
+            d = xl - c(t)
+            r = jnp.sqrt(jnp.sum(d * d, axis=-1, keepdims=True))
+            safe = jnp.where(r > 0, r, 1.0)
+            return k * jnp.maximum(R - r, 0.0) * d / safe
+
+        return Bound("tool", force=_scatter(idx[:, None], mesh.n_nodes, fn), terms=[(idx[:, None], fn)])
+
+    def center(self, t):
+        """Tool centre at time(s) t, (…,3) numpy."""
+        cs = np.asarray(self.centers, np.float64).reshape(-1, 3)
+        return np.stack([np.interp(t, self.times, cs[:, d]) for d in range(3)], axis=-1)

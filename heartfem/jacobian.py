@@ -1,0 +1,125 @@
+"""Force Jacobians by ``jax.jacfwd`` (DESIGN.md decision 4; never hand-derived).
+
+* :func:`element_jacobians` — ``∂f_e/∂x_e`` (or ``∂f_e/∂v_e``), a ``(Q, 3K, 3K)`` block per
+  quadrature point, from ``jax.jacfwd`` of the element force :func:`~heartfem.forces.point_forces`.
+* :func:`nodal_blocks` — each node's own 3×3 block ``∂f_a/∂x_a`` (neighbours held fixed), the
+  ``J`` of the semi-implicit filter (MODEL.md eq 11).
+* :func:`force_jacobian` — the global sparse ``∂f/∂x`` as ``scipy.sparse`` (3N×3N, node-major
+  ordering x0, y0, z0, x1, …), assembled from the element blocks.  A dense global ``jacfwd`` is
+  O(N²) memory and only a test reference.
+
+Everything here is a function of arrays: ``nodal_blocks`` is traced in θ, so the filter can be
+rebuilt for new parameters inside ``jit``/``grad``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse as sp
+from jaxtyping import Array, Float
+
+from .discretize import Discretization, from_mesh
+from .forces import point_forces
+from .material import Params
+
+__all__ = ["element_jacobians", "nodal_blocks", "assemble_sparse", "force_jacobian", "local_jacobians"]
+
+
+def local_jacobians(fn, xl: Float[Array, "M K 3"], *args) -> Float[Array, "M 3K 3K"]:
+    """``jax.jacfwd`` of a local force ``fn(xl_m (K,3), *args_m) → (K,3)``, vmapped over M terms."""
+    K = xl.shape[1]
+
+    def one(xe, *a):
+        return jax.jacfwd(lambda y: fn(y, *a).reshape(-1))(xe).reshape(3 * K, 3 * K)
+
+    return jax.vmap(one)(xl, *args)
+
+
+def element_jacobians(
+    x: Float[Array, "N 3"] | None,
+    v: Float[Array, "N 3"] | None,
+    params: Params,
+    disc: Discretization,
+    group: int = 0,
+    *,
+    damping: bool = False,
+    wrt: str = "x",
+) -> Float[Array, "Q 3K 3K"]:
+    """Per-point Jacobian blocks of group ``group``: ``∂f_q/∂x_q`` (``wrt="x"``) or ``∂f_q/∂v_q``.
+
+    Row/column ``3k + i`` is component i of support slot k.  ``x=None`` means the rest position
+    (the discretization does not store it, so pass it for anything but ``wrt="v"`` at rest).
+    """
+    sup, grad, w = disc.supports[group], disc.grads[group], disc.weights[group]
+    if x is None:
+        raise ValueError("element_jacobians needs positions x (the rest positions for 'at rest')")
+    v = jnp.zeros_like(x) if v is None else v
+    xg, vg = x[sup], v[sup]
+    if wrt == "x":
+        fn = lambda xe, ve, g, we: point_forces(xe, ve, g, we, params, damping)  # noqa: E731
+        return local_jacobians(fn, xg, vg, grad, w)
+    if wrt == "v":
+        if not damping:
+            K = sup.shape[1]
+            return jnp.zeros((sup.shape[0], 3 * K, 3 * K), x.dtype)
+        fn = lambda ve, xe, g, we: point_forces(xe, ve, g, we, params, True)  # noqa: E731
+        return local_jacobians(fn, vg, xg, grad, w)
+    raise ValueError(f"wrt must be 'x' or 'v', got {wrt!r}")
+
+
+def _diag_blocks(blocks, support, n_nodes):
+    Q, K = support.shape
+    b = blocks.reshape(Q, K, 3, K, 3)
+    diag = b[:, jnp.arange(K), :, jnp.arange(K), :]  # (K, Q, 3, 3)
+    diag = jnp.swapaxes(diag, 0, 1)
+    return jnp.zeros((n_nodes, 3, 3), blocks.dtype).at[support].add(diag)
+
+
+def nodal_blocks(
+    x: Float[Array, "N 3"],
+    params: Params,
+    disc: Discretization,
+    *,
+    v: Float[Array, "N 3"] | None = None,
+    damping: bool = False,
+    wrt: str = "x",
+) -> Float[Array, "N 3 3"]:
+    """Each node's own block ``∂f_a/∂x_a`` (or ``∂f_a/∂v_a``), neighbours fixed, summed over groups."""
+    out = jnp.zeros((disc.n_nodes, 3, 3), x.dtype)
+    for g in range(len(disc.supports)):
+        blocks = element_jacobians(x, v, params, disc, g, damping=damping, wrt=wrt)
+        out = out + _diag_blocks(blocks, disc.supports[g], disc.n_nodes)
+    return out
+
+
+def assemble_sparse(blocks, support, n_nodes: int) -> sp.csr_matrix:
+    """Global sparse matrix (3N×3N, node-major) from local ``(M, 3K, 3K)`` blocks on ``support (M,K)``."""
+    blocks = np.asarray(blocks, dtype=np.float64)
+    support = np.asarray(support)
+    M, K = support.shape
+    dof = (3 * support[:, :, None] + np.arange(3)).reshape(M, 3 * K)
+    rows = np.broadcast_to(dof[:, :, None], blocks.shape).reshape(-1)
+    cols = np.broadcast_to(dof[:, None, :], blocks.shape).reshape(-1)
+    A = sp.coo_matrix((blocks.reshape(-1), (rows, cols)), shape=(3 * n_nodes, 3 * n_nodes))
+    A = A.tocsr()
+    A.eliminate_zeros()
+    return A
+
+
+def force_jacobian(mesh, params: Params, density: float = 1.0, x=None, *, v=None, damping: bool = False,
+                   wrt: str = "x") -> sp.csr_matrix:
+    """Global sparse Jacobian ``∂f/∂x`` of the internal force (3N×3N, node-major), float64.
+
+    ``mesh``: a :class:`~heartfem.mesh.TetMesh`; ``x``: (N,3) positions (rest when None);
+    ``density`` only enters the masses (not ∂f/∂x) and is accepted for a uniform signature.
+    At rest this is minus the linear-elasticity stiffness with Lamé (λ, μ).
+    """
+    disc = from_mesh(mesh, density, jnp.float64)
+    X = jnp.asarray(mesh.points if x is None else x, jnp.float64)
+    V = None if v is None else jnp.asarray(v, jnp.float64)
+    p = Params(*(jnp.asarray(q, jnp.float64) for q in params))
+    blocks = jax.jit(element_jacobians, static_argnames=("group", "damping", "wrt"))(
+        X, V, p, disc, 0, damping=damping, wrt=wrt)
+    return assemble_sparse(blocks, mesh.tets, mesh.n_nodes)

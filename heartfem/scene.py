@@ -1,0 +1,196 @@
+"""Scenes: a mesh, a material density, a list of effects and an integrator → one step function.
+
+``Scene(mesh, effects, ...).compile(integrator)`` returns a :class:`Model`.  Compiling composes
+exactly the listed effects at trace time (DESIGN.md decision 3): no damping → the viscous stress
+is never traced; no tool → no contact code.  The model's step is pure,
+
+    model(state, θ, dt, t, aux) → state        (DESIGN.md decision 2)
+
+with θ and Δt traced.  :func:`simulate` runs it under ``lax.scan``, saving every k steps, with
+optional ``jax.checkpoint`` so reverse-mode memory stays bounded; it reports the first saved
+frame whose state stopped being finite instead of raising inside ``jit``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .discretize import Discretization, from_mesh
+from .effects import Bound, Effect
+from .forces import elastic_energy, internal_force
+from .integrators import Integrator, State, courant_dt, get_integrator
+from .jacobian import nodal_blocks
+from .material import Params
+
+__all__ = ["Scene", "Model", "Trajectory", "simulate", "StabilityError"]
+
+
+class StabilityError(ValueError):
+    """Δt beyond a scheme's stability bound, or a state that blew up."""
+
+
+class Trajectory(NamedTuple):
+    """Saved frames: ``t (S,)``, ``x (S,N,3)``, ``v (S,N,3)``; frame 0 is the initial state.
+
+    ``first_bad``: index of the first saved frame that is not finite, or −1 when all are.
+    """
+
+    t: jax.Array
+    x: jax.Array
+    v: jax.Array
+    first_bad: jax.Array
+
+    @property
+    def final(self) -> State:
+        return State(self.x[-1], self.v[-1])
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Scene:
+    """What to simulate: ``mesh`` (TetMesh), ``effects``, rest ``density`` [mass/length³],
+    whether the viscous stress is present (``damping``), and the ``dtype`` of the state."""
+
+    mesh: object
+    effects: Sequence[Effect] = ()
+    density: float = 1.0
+    damping: bool = True
+    dtype: str = "float32"
+
+    def compile(self, integrator="symplectic") -> "Model":
+        return Model(self, get_integrator(integrator))
+
+
+class Model:
+    """A compiled scene; hashable by identity so it can be a static ``jit`` argument."""
+
+    def __init__(self, scene: Scene, integrator: Integrator):
+        self.scene = scene
+        self.integrator = integrator
+        self.dtype = jnp.dtype(scene.dtype)
+        self.damping = bool(scene.damping)
+        mesh = scene.mesh
+        self.mesh = mesh
+        self.disc: Discretization = from_mesh(mesh, scene.density, self.dtype)
+        self.X = jnp.asarray(mesh.points, self.dtype)
+        mass = np.asarray(self.disc.mass, np.float64)
+        self.bound: list[Bound] = [e.bind(mesh, mass, self.dtype) for e in scene.effects]
+        self._forces = [b.force for b in self.bound if b.force is not None]
+        self._constraints = [b.constrain for b in self.bound if b.constrain is not None]
+        self._inv_mass = (1.0 / self.disc.mass)[:, None]
+
+    # -------------------------------------------------------------- physics pieces
+    def initial_state(self, x=None, v=None) -> State:
+        x = self.X if x is None else jnp.asarray(x, self.dtype)
+        v = jnp.zeros_like(x) if v is None else jnp.asarray(v, self.dtype)
+        return State(x, v)
+
+    def params(self, params: Params) -> Params:
+        """θ as arrays of the model dtype."""
+        return Params(*(jnp.asarray(p, self.dtype) for p in params))
+
+    def external_force(self, x, v, t):
+        f = None
+        for fn in self._forces:
+            g = fn(x, v, t)
+            f = g if f is None else f + g
+        return f
+
+    def force(self, x, v, params, t):
+        """Total nodal force (N,3): internal (eq 8) plus every effect's."""
+        f = internal_force(x, v, params, self.disc, self.damping)
+        ext = self.external_force(x, v, t)
+        return f if ext is None else f + ext
+
+    def acceleration(self, x, v, params, t):
+        return self.force(x, v, params, t) * self._inv_mass
+
+    def constrain(self, state: State, t) -> State:
+        x, v = state
+        for c in self._constraints:
+            x, v = c(x, v, t)
+        return State(x, v)
+
+    def rest_blocks(self, params, wrt: str = "x"):
+        """Each node's 3×3 block of ∂f/∂x (or ∂f/∂v) at rest, by ``jax.jacfwd`` (eq 11's J)."""
+        return nodal_blocks(self.X, params, self.disc, damping=self.damping and wrt == "v", wrt=wrt)
+
+    def energy(self, state: State, params) -> dict:
+        """Kinetic, elastic (St Venant–Kirchhoff) and gravity energies of a state."""
+        kin = 0.5 * jnp.sum(self.disc.mass[:, None] * state.v**2)
+        out = {"kinetic": kin, "elastic": elastic_energy(state.x, params, self.disc)}
+        for b in self.bound:
+            if b.potential is not None:
+                out[b.name] = b.potential(state.x)
+        out["total"] = sum(out.values())
+        return out
+
+    # -------------------------------------------------------------- stepping
+    def prepare(self, params, dt):
+        return self.integrator.prepare(self, params, dt)
+
+    def __call__(self, state: State, params, dt, t, aux=None) -> State:
+        return self.integrator.step(self, state, params, dt, t, aux)
+
+    def courant_dt(self, params) -> float:
+        return courant_dt(self.mesh, params, self.scene.density)
+
+    def check_dt(self, dt: float, params) -> None:
+        """Raise :class:`StabilityError` if Δt exceeds this scheme's multiple of eq 10's bound."""
+        limit = self.integrator.courant_factor * self.courant_dt(params)
+        if float(dt) > limit:
+            raise StabilityError(
+                f"Δt = {float(dt):.4g} exceeds the {self.integrator.name} limit {limit:.4g} "
+                f"({self.integrator.courant_factor:g} × Courant Δt {self.courant_dt(params):.4g}, eq 10, "
+                f"λ={float(params.lam):g}, μ={float(params.mu):g}, ρ={self.scene.density:g}); use a smaller Δt"
+            )
+
+    def rhs(self, t, y, params):
+        """ODE right-hand side ``d(x, v)/dt = (v, f/m)`` with constraints, for diffrax."""
+        x, v = y
+        x, v = self.constrain(State(x, v), t)
+        a = self.acceleration(x, v, params, t)
+        _, a = self.constrain(State(x, a), t)  # fixed nodes: zero acceleration
+        _, vv = self.constrain(State(x, v), t)
+        return (vv, a)
+
+
+@functools.partial(jax.jit, static_argnames=("model", "n_steps", "save_every", "checkpoint"))
+def simulate(model: Model, state0: State, params, dt, n_steps: int, save_every: int = 1, t0=0.0,
+             checkpoint: bool = False) -> Trajectory:
+    """Run ``n_steps`` steps of Δt under ``lax.scan``, saving every ``save_every`` steps.
+
+    Returns a :class:`Trajectory` with ``n_steps // save_every + 1`` frames (frame 0 = state0).
+    ``checkpoint=True`` rematerialises each block of ``save_every`` steps in reverse mode, so
+    ``jax.grad`` memory grows with the number of saves, not of steps.  θ, Δt and t0 are traced.
+    """
+    if n_steps % save_every:
+        raise ValueError(f"n_steps ({n_steps}) must be a multiple of save_every ({save_every})")
+    dt = jnp.asarray(dt, model.dtype)
+    params = model.params(params)
+    aux = model.prepare(params, dt)
+    t0 = jnp.asarray(t0, model.dtype)
+
+    def one(carry, _):
+        state, t = carry
+        return (model(state, params, dt, t, aux), t + dt), None
+
+    def block(carry, _):
+        (state, t), _ = jax.lax.scan(one, carry, None, length=save_every)
+        return (state, t), (t, state.x, state.v)
+
+    if checkpoint:
+        block = jax.checkpoint(block)
+    state0 = State(jnp.asarray(state0.x, model.dtype), jnp.asarray(state0.v, model.dtype))
+    _, (ts, xs, vs) = jax.lax.scan(block, (state0, t0), None, length=n_steps // save_every)
+    ts = jnp.concatenate([t0[None], ts])
+    xs = jnp.concatenate([state0.x[None], xs])
+    vs = jnp.concatenate([state0.v[None], vs])
+    finite = jnp.all(jnp.isfinite(xs), axis=(1, 2)) & jnp.all(jnp.isfinite(vs), axis=(1, 2))
+    first_bad = jnp.where(jnp.all(finite), -1, jnp.argmin(finite))
+    return Trajectory(ts, xs, vs, first_bad)
