@@ -215,7 +215,7 @@ class SphereTool(Effect):
         R, k = self.radius, self.stiffness
 
         def fn(xl, t):
-            d = xl - c(t)
+            d = xl - c(t).reshape((1,) * (xl.ndim - 1) + (3,))
             r = jnp.sqrt(jnp.sum(d * d, axis=-1, keepdims=True))
             safe = jnp.where(r > 0, r, 1.0)
             return k * jnp.maximum(R - r, 0.0) * d / safe

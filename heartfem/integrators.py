@@ -33,6 +33,7 @@ __all__ = [
     "SymplecticEuler",
     "SemiImplicit",
     "courant_dt",
+    "omega_max",
     "get_integrator",
     "INTEGRATORS",
 ]
@@ -43,6 +44,26 @@ class State(NamedTuple):
 
     x: jnp.ndarray
     v: jnp.ndarray
+
+
+def omega_max(mesh, params: Params, mass: np.ndarray, fixed: np.ndarray | None = None) -> float:
+    """``sqrt(λ_max(M⁻¹K))`` at rest over free dofs: K = −∂f/∂x from :func:`force_jacobian`,
+    M the lumped masses (N,), ``fixed`` an optional (N,3) mask of held components."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from .jacobian import force_jacobian
+
+    K = -force_jacobian(mesh, Params(params.lam, params.mu, 0.0, 0.0))
+    m = np.repeat(np.asarray(mass, np.float64), 3)
+    free = np.ones(m.size, bool) if fixed is None else ~np.asarray(fixed).reshape(-1)
+    s = sp.diags(1.0 / np.sqrt(m[free]))
+    A = (s @ K[free][:, free] @ s).tocsr()
+    if A.shape[0] <= 3:
+        lam_max = float(np.linalg.eigvalsh(A.toarray()).max())
+    else:
+        lam_max = float(spla.eigsh(A, k=1, which="LA", return_eigenvectors=False, tol=1e-6)[0])
+    return float(np.sqrt(max(lam_max, 0.0)))
 
 
 def courant_dt(mesh, params: Params, density: float = 1.0) -> float:
@@ -99,7 +120,7 @@ class SemiImplicit(Integrator):
     def prepare(self, model, params, dt):
         J = model.rest_blocks(params)  # (N,3,3) ∂f_a/∂x_a at rest
         m = model.disc.mass[:, None, None]
-        A = jnp.eye(3, dtype=J.dtype) - (dt * dt / m) * J
+        A = jnp.eye(3, dtype=J.dtype)[None] - (dt * dt / m) * J
         if self.damping_jacobian and model.damping:
             A = A - (dt / m) * model.rest_blocks(params, wrt="v")
         return jnp.linalg.inv(A)

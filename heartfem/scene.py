@@ -140,13 +140,33 @@ class Model:
     def courant_dt(self, params) -> float:
         return courant_dt(self.mesh, params, self.scene.density)
 
+    def omega_max(self, params) -> float:
+        """Largest angular frequency ω_max = sqrt(λ_max(M⁻¹K)) at rest, free dofs (ARPACK on the
+        sparse jacfwd stiffness, float64)."""
+        from .integrators import omega_max
+
+        fixed = np.zeros((self.mesh.n_nodes, 3), bool)
+        for b in self.bound:
+            if b.fixed is not None:
+                fixed |= b.fixed
+        return omega_max(self.mesh, params, np.asarray(self.disc.mass, np.float64), fixed)
+
+    def stable_dt(self, params) -> float:
+        """``2/ω_max``: the undamped explicit (symplectic Euler) stability limit at rest."""
+        return 2.0 / self.omega_max(params)
+
     def check_dt(self, dt: float, params) -> None:
-        """Raise :class:`StabilityError` if Δt exceeds this scheme's multiple of eq 10's bound."""
-        limit = self.integrator.courant_factor * self.courant_dt(params)
+        """Raise :class:`StabilityError` if Δt exceeds this scheme's limit.
+
+        The limit is ``courant_factor × min(eq 10's Courant Δt, 2/ω_max)``: eq 10 with the
+        shortest edge can overestimate the stable step of tets (by 1.6× on the column).
+        """
+        courant, stable = self.courant_dt(params), self.stable_dt(params)
+        limit = self.integrator.courant_factor * min(courant, stable)
         if float(dt) > limit:
             raise StabilityError(
                 f"Δt = {float(dt):.4g} exceeds the {self.integrator.name} limit {limit:.4g} "
-                f"({self.integrator.courant_factor:g} × Courant Δt {self.courant_dt(params):.4g}, eq 10, "
+                f"({self.integrator.courant_factor:g} × min(Courant Δt {courant:.4g} (eq 10), 2/ω_max {stable:.4g}); "
                 f"λ={float(params.lam):g}, μ={float(params.mu):g}, ρ={self.scene.density:g}); use a smaller Δt"
             )
 

@@ -1,0 +1,58 @@
+"""Where the shipped configs live, and the default run config when they are not there.
+
+``heartfem run`` without a CONFIG runs ``configs/table1_heart.toml`` from the ``configs/`` folder
+next to the package (a source checkout or an editable install).  A wheel does not ship that
+folder, so :data:`TABLE1_HEART` holds the same config as a dict (a test keeps the two equal).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+__all__ = ["DEFAULT_CONFIG", "TABLE1_HEART", "configs_dir", "default_config"]
+
+DEFAULT_CONFIG = "table1_heart.toml"
+
+TABLE1_HEART = {
+    "name": "table1_heart",
+    "description": "Table 1 heart: idealised LV fixed at its base, poked on the epicardium by a sphere",
+    "mesh": {"shape": "lv_ellipsoid", "options": {"n_circ": 13, "n_long": 9, "n_trans": 2}},
+    "material": {"lam": 0.04, "mu": 1.6e-3, "phi": 1.0e-4, "psi": 1.0e-4, "density": 1.0, "damping": True},
+    "time": {
+        "dt": 7.5e-3,
+        "t_end": 120.0,
+        "save_every": 100,
+        "integrator": "semi_implicit",
+        "dtype": "float64",
+        "check_dt": True,
+    },
+    "effects": [
+        {"kind": "fixed", "nodes": "BASE"},
+        {
+            "kind": "tool",
+            "radius": 3.0,
+            "stiffness": 1.0,
+            "times": [0.0, 40.0, 80.0, 100.0],
+            "centers": [[13.2, 0.0, -4.72], [11.72, 0.0, -4.72], [11.72, 0.0, -4.72], [13.2, 0.0, -4.72]],
+            "nodes": "EPI",
+        },
+    ],
+    "output": {"xdmf": True, "hdf5": True},
+}
+"""The content of ``configs/table1_heart.toml`` (comments there explain the choices)."""
+
+
+def configs_dir() -> Path | None:
+    """The ``configs/`` folder beside the ``heartfem`` package, or None when absent."""
+    d = Path(__file__).resolve().parent.parent / "configs"
+    return d if d.is_dir() else None
+
+
+def default_config():
+    """The default run config: the shipped TOML file if present, else :data:`TABLE1_HEART`."""
+    from .config import RunConfig, load_config
+
+    d = configs_dir()
+    if d is not None and (d / DEFAULT_CONFIG).is_file():
+        return load_config(d / DEFAULT_CONFIG)
+    return RunConfig.from_dict(TABLE1_HEART, source=f"<built-in {DEFAULT_CONFIG}>")

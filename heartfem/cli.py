@@ -1,0 +1,461 @@
+"""The ``heartfem`` command: run a scene from a config, describe a mesh.
+
+    heartfem run [CONFIG.toml] [--out DIR] [--chunk SAVES] [--quiet]
+    heartfem info MESH [--lam L --mu M --density RHO] [--json]
+
+``run`` validates the config (heartfem.config), compiles the scene, checks Δt against the
+scheme's Courant multiple (``time.check_dt``), simulates in chunks of saved frames so a progress
+bar can advance (the state and time carry over between chunks, so the numbers are those of one
+``heartfem.simulate`` call, bit for bit), and writes into DIR (default
+``results/<name>-<config hash>/``)::
+
+    trajectory.h5          heartfem.io.write_hdf5 record (attrs: resolved config, summary, versions)
+    trajectory.xdmf        ParaView time series (u, v per frame) + trajectory.xdmf.h5
+    config.resolved.json   the config with every default filled in (its hash names DIR)
+    summary.json           sizes, Δt and Courant Δt, timings, max displacement, final kinetic
+                           energy, first non-finite frame, config hash, environment
+
+Exit status: 0 on success; 1 when the state stopped being finite (the message names the time of
+the first bad frame; files are still written); 2 for a bad config, mesh, Δt, file or usage, with
+``heartfem: error: <message>`` on stderr and no traceback.
+
+``MESH`` for ``info`` is a mesh file (heartfem.read_mesh) or a built-in shape name with optional
+options, e.g. ``lv_ellipsoid:n_circ=13,n_long=9`` or ``column:n=2,size=(1,1,2)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import contextlib
+import dataclasses
+import json
+import math
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from pydantic import ValidationError
+
+from .config import SHAPES, ConfigError, MeshConfig, RunConfig, _format_errors, load_config
+from .mesh import MeshError
+from .scene import StabilityError, Trajectory
+
+__all__ = ["main", "simulate_chunked", "chunk_plan", "UsageError"]
+
+PROG = "heartfem"
+
+
+class UsageError(ValueError):
+    """Bad command-line arguments that argparse cannot check by itself."""
+
+
+_ERRORS = (ConfigError, MeshError, StabilityError, FileNotFoundError, UsageError)
+
+
+# --------------------------------------------------------------------------------------------
+# chunked simulation
+# --------------------------------------------------------------------------------------------
+
+
+def chunk_plan(n_saves: int, chunk_saves: int | None = None, target: int = 20) -> list[int]:
+    """Saved frames per chunk, summing to ``n_saves``.
+
+    With ``chunk_saves`` given: that many per chunk and the remainder last. Otherwise about
+    ``target`` chunks, preferring a chunk size that divides ``n_saves`` (one compilation)."""
+    if n_saves < 1:
+        raise ValueError(f"n_saves must be ≥ 1, got {n_saves}")
+    if chunk_saves is None:
+        c = max(1, math.ceil(n_saves / target))
+        chunk_saves = next((d for d in range(c, 2 * c + 1) if n_saves % d == 0), c)
+    if chunk_saves < 1:
+        raise UsageError(f"--chunk must be ≥ 1, got {chunk_saves}")
+    q, r = divmod(n_saves, chunk_saves)
+    return [chunk_saves] * q + ([r] if r else [])
+
+
+def simulate_chunked(model, state0, params, dt, n_steps: int, save_every: int, *,
+                     chunk_saves: int | None = None, progress=None, stop_on_bad: bool = True):
+    """``heartfem.simulate`` in chunks of saved frames, with the same numbers as one call.
+
+    Each chunk starts from the previous chunk's last state and time (the time is carried as
+    the same array the single call would carry, so even t is bitwise equal).  Each distinct
+    chunk length is compiled once ahead of time, so compile and run times are reported apart.
+
+    Args:
+        model: a compiled scene (heartfem.Model); state0: its initial State; params: θ;
+        dt: Δt; n_steps: a multiple of ``save_every``.
+        chunk_saves: saved frames per chunk (default: :func:`chunk_plan`).
+        progress: called with the number of steps done after each chunk.
+        stop_on_bad: stop after the first chunk holding a non-finite frame.
+
+    Returns:
+        ``(trajectory, info)``: a Trajectory of numpy arrays (frames up to where it stopped) and
+        ``{"compile_seconds", "simulate_seconds", "steps_run", "chunks"}``.
+    """
+    import jax.numpy as jnp
+
+    from .integrators import State
+    from .scene import simulate
+
+    if n_steps % save_every:
+        raise ValueError(f"n_steps ({n_steps}) must be a multiple of save_every ({save_every})")
+    plan = chunk_plan(n_steps // save_every, chunk_saves)
+    state = state0
+    t0 = jnp.asarray(0.0, model.dtype)
+    ts, xs, vs = [np.asarray(t0)[None]], [np.asarray(state.x)[None]], [np.asarray(state.v)[None]]
+    compiled, compile_s, run_s, steps = {}, 0.0, 0.0, 0
+    for k in plan:
+        n = k * save_every
+        if n not in compiled:
+            tic = time.perf_counter()
+            compiled[n] = simulate.lower(model, state, params, dt, n_steps=n, save_every=save_every,
+                                         t0=t0).compile()
+            compile_s += time.perf_counter() - tic
+        tic = time.perf_counter()
+        tr = compiled[n](state, params, dt, t0=t0)
+        # to host first: slicing device arrays would dispatch (and compile) small ops
+        th, xh, vh = np.asarray(tr.t), np.asarray(tr.x), np.asarray(tr.v)
+        bad = int(tr.first_bad)
+        run_s += time.perf_counter() - tic
+        ts.append(th[1:])
+        xs.append(xh[1:])
+        vs.append(vh[1:])
+        # the next chunk starts from exact copies of the carried state and time
+        state, t0 = State(xh[-1], vh[-1]), np.asarray(th[-1])
+        steps += n
+        if progress is not None:
+            progress(n)
+        if bad >= 0 and stop_on_bad:
+            break
+    t, x, v = np.concatenate(ts), np.concatenate(xs), np.concatenate(vs)
+    finite = np.isfinite(x).all(axis=(1, 2)) & np.isfinite(v).all(axis=(1, 2))
+    first_bad = np.int64(-1 if finite.all() else int(np.argmin(finite)))
+    info = {"compile_seconds": compile_s, "simulate_seconds": run_s, "steps_run": steps,
+            "chunks": len(plan)}
+    return Trajectory(t, x, v, first_bad), info
+
+
+# --------------------------------------------------------------------------------------------
+# heartfem run
+# --------------------------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def _x64(enable: bool):
+    """JAX 64-bit mode on for the block when ``enable`` (the entry point's choice, DESIGN.md 5)."""
+    import jax
+
+    before = bool(jax.config.jax_enable_x64)
+    if enable and not before:
+        jax.config.update("jax_enable_x64", True)
+    try:
+        yield
+    finally:
+        if enable and not before:
+            jax.config.update("jax_enable_x64", False)
+
+
+def _finite_or_none(x) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _git(*args) -> str | None:
+    root = Path(__file__).resolve().parent.parent
+    if not (root / ".git").exists():
+        return None
+    try:
+        out = subprocess.run(["git", "-C", str(root), *args], capture_output=True, text=True, timeout=5)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return out.stdout.strip() if out.returncode == 0 else None
+
+
+def environment() -> dict:
+    """Versions, device and git commit, for the results folder (DESIGN.md decision 7)."""
+    from importlib import metadata
+
+    import jax
+
+    from . import __version__
+
+    def version(pkg):
+        try:
+            return metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            return None
+
+    dev = jax.devices()[0]
+    commit = _git("rev-parse", "HEAD")
+    dirty = _git("status", "--porcelain", "--untracked-files=no")
+    return {
+        "heartfem": __version__,
+        "python": platform.python_version(),
+        **{pkg: version(pkg) for pkg in ("jax", "jaxlib", "numpy", "meshio", "h5py", "pydantic")},
+        "platform": dev.platform,
+        "device": getattr(dev, "device_kind", str(dev)),
+        "git_commit": commit,
+        "git_dirty": None if dirty is None else bool(dirty),
+    }
+
+
+def _run(cfg: RunConfig, args) -> int:
+    import jax
+
+    from .io import write_hdf5, write_xdmf
+
+    tic = time.perf_counter()
+    mesh = cfg.build_mesh()
+    model = cfg.build_scene(mesh).compile(cfg.time.integrator)
+    params = cfg.params()
+    tc = cfg.time
+    if tc.check_dt:
+        model.check_dt(tc.dt, params)
+    courant = model.courant_dt(params)
+    # 2/ω_max (scene.Model.stable_dt) where the Model has it; the check uses the smaller of the two
+    stable = model.stable_dt(params) if hasattr(model, "stable_dt") else None
+    limit = model.integrator.courant_factor * min(courant, stable if stable is not None else math.inf)
+    resolved = cfg.resolved()
+    chash = cfg.hash()
+    out = Path(args.out) if args.out else Path("results") / f"{cfg.name}-{chash}"
+    out.mkdir(parents=True, exist_ok=True)
+    build_s = time.perf_counter() - tic
+
+    from tqdm import tqdm
+
+    with tqdm(total=tc.n_steps, unit="step", desc=cfg.name, disable=True if args.quiet else None,
+              leave=False, file=sys.stderr) as bar:
+        traj, info = simulate_chunked(model, model.initial_state(), params, tc.dt, tc.n_steps,
+                                      tc.save_every, chunk_saves=args.chunk, progress=bar.update)
+
+    t, x, v = traj.t, traj.x, traj.v
+    first_bad = int(traj.first_bad)
+    good = slice(None) if first_bad < 0 else slice(0, first_bad)
+    disp = np.linalg.norm(x[good].astype(np.float64) - mesh.points, axis=2)
+    i_max = np.unravel_index(int(np.argmax(disp)), disp.shape) if disp.size else (0, 0)
+    mass = np.asarray(model.disc.mass, np.float64)
+    kinetic = 0.5 * float(np.sum(mass[:, None] * np.asarray(v[-1], np.float64) ** 2))
+    steps_per_s = info["steps_run"] / info["simulate_seconds"] if info["simulate_seconds"] > 0 else None
+    summary = {
+        "name": cfg.name,
+        "description": cfg.description,
+        "config_hash": chash,
+        "config_source": cfg.source,
+        "mesh": cfg.mesh.shape or str(cfg.mesh_path()),
+        "n_nodes": mesh.n_nodes,
+        "n_tets": mesh.n_tets,
+        "integrator": tc.integrator,
+        "dtype": tc.dtype,
+        "dt": tc.dt,
+        "courant_dt": courant,
+        "stable_dt": stable,
+        "dt_limit": limit,
+        "n_steps": tc.n_steps,
+        "save_every": tc.save_every,
+        "n_frames": tc.n_saves + 1,
+        "t_end": tc.t_end_effective,
+        "steps_run": info["steps_run"],
+        "chunks": info["chunks"],
+        "build_seconds": build_s,
+        "compile_seconds": info["compile_seconds"],
+        "simulate_seconds": info["simulate_seconds"],
+        "steps_per_second": steps_per_s,
+        "max_displacement": float(disp[i_max]) if disp.size else 0.0,
+        "max_displacement_time": float(t[i_max[0]]),
+        "max_displacement_node": int(i_max[1]),
+        "final_kinetic_energy": _finite_or_none(kinetic),
+        "first_bad": first_bad,
+        "first_bad_time": float(t[first_bad]) if first_bad >= 0 else None,
+        "environment": environment(),
+    }
+    (out / "config.resolved.json").write_text(json.dumps(resolved, indent=2) + "\n")
+    files = ["config.resolved.json"]
+    if cfg.output.hdf5:
+        write_hdf5(out / "trajectory.h5", mesh, traj,
+                   attrs={"config": resolved, "config_hash": chash, "summary": summary})
+        files.append("trajectory.h5")
+    if cfg.output.xdmf:
+        write_xdmf(out / "trajectory.xdmf", mesh, traj, data_file="trajectory.xdmf.h5")
+        files += ["trajectory.xdmf", "trajectory.xdmf.h5"]
+    summary["wall_seconds"] = time.perf_counter() - tic
+    summary["files"] = files + ["summary.json"]
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+
+    if not args.quiet:
+        rate = f"{steps_per_s:,.0f} steps/s" if steps_per_s else "—"
+        print(f"{cfg.name}: {mesh.n_nodes} nodes, {mesh.n_tets} tets; {tc.integrator}, {tc.dtype}, "
+              f"Δt = {tc.dt:g} (Courant Δt {courant:.4g}"
+              + (f", 2/ω_max {stable:.4g}" if stable is not None else "")
+              + f", {model.integrator.name} limit {limit:.4g})")
+        print(f"  {info['steps_run']} steps to t = {float(t[-1]):g} in {info['simulate_seconds']:.3g} s "
+              f"({rate}; compile {info['compile_seconds']:.3g} s, {info['chunks']} chunks) on "
+              f"{jax.devices()[0].platform}")
+        print(f"  max |u| = {summary['max_displacement']:.4g} (node {summary['max_displacement_node']}, "
+              f"t = {summary['max_displacement_time']:g}); final kinetic energy "
+              f"{kinetic:.4g}")
+        print(f"  wrote {out}/ ({', '.join(summary['files'])})")
+    if first_bad >= 0:
+        last = f"; the last finite frame is t = {float(t[first_bad - 1]):g}" if first_bad > 0 else ""
+        print(f"{PROG}: error: the state stopped being finite by t = {float(t[first_bad]):g} "
+              f"(saved frame {first_bad}){last}; the run stopped there (files in {out}/). "
+              f"Δt = {tc.dt:g}, {tc.integrator} limit {limit:.4g}: try a smaller Δt or "
+              f"check_dt = true", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _cmd_run(args) -> int:
+    from ._defaults import default_config
+
+    cfg = load_config(args.config) if args.config else default_config()
+    with _x64(cfg.time.dtype == "float64"):
+        return _run(cfg, args)
+
+
+# --------------------------------------------------------------------------------------------
+# heartfem info
+# --------------------------------------------------------------------------------------------
+
+
+def _split_top(text: str) -> list[str]:
+    """Split at commas that are not inside (), [] or {}."""
+    parts, depth, cur = [], 0, ""
+    for ch in text:
+        depth += ch in "([{"
+        depth -= ch in ")]}"
+        if ch == "," and depth == 0:
+            parts.append(cur)
+            cur = ""
+        else:
+            cur += ch
+    parts.append(cur)
+    return [p.strip() for p in parts if p.strip()]
+
+
+def _literal(text: str):
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def mesh_from_spec(spec: str):
+    """``(mesh, description)`` from a file path or ``shape[:key=value,...]``."""
+    name, _, rest = spec.partition(":")
+    if name in SHAPES and not Path(spec).is_file():
+        options = {}
+        for item in _split_top(rest):
+            key, eq, value = item.partition("=")
+            if not eq or not key.strip():
+                raise UsageError(f"mesh {spec!r}: expected key=value options after ':', got {item!r}")
+            options[key.strip()] = _literal(value.strip())
+        data = {"shape": name, "options": options}
+        try:
+            mc = MeshConfig.model_validate(data)
+        except ValidationError as exc:
+            raise MeshError(_format_errors(exc, data, f"mesh {spec!r}")) from None
+        try:
+            mesh = mc.build(source=f"mesh {spec!r}")
+        except ConfigError as exc:
+            raise MeshError(str(exc)) from None
+        return mesh, {"source": "shape", "shape": name, "options": mc.options}
+    if not Path(spec).is_file():
+        raise FileNotFoundError(f"{spec}: no such mesh file, nor a built-in shape ({', '.join(SHAPES)})")
+    from .mesh import read_mesh
+
+    return read_mesh(spec), {"source": "file", "path": spec}
+
+
+def _cmd_info(args) -> int:
+    from .integrators import INTEGRATORS, courant_dt
+    from .material import Params
+
+    if (args.lam is None) != (args.mu is None):
+        raise UsageError("give both --lam and --mu for the Courant Δt (or neither)")
+    mesh, origin = mesh_from_spec(args.mesh)
+    q = mesh.quality()
+    data = {"mesh": args.mesh, **origin, **dataclasses.asdict(q),
+            "n_boundary_faces": int(len(mesh.boundary_faces())),
+            "node_sets": {k: int(len(v)) for k, v in mesh.node_sets.items()},
+            "face_sets": {k: int(len(v)) for k, v in mesh.face_sets.items()}}
+    if args.lam is not None:
+        if not args.density > 0:
+            raise UsageError(f"--density must be > 0, got {args.density:g}")
+        try:
+            dt = courant_dt(mesh, Params(args.lam, args.mu), args.density)
+        except ValueError as exc:
+            raise UsageError(str(exc)) from None
+        data.update(lam=args.lam, mu=args.mu, density=args.density, courant_dt=dt,
+                    dt_limits={k: cls().courant_factor * dt for k, cls in INTEGRATORS.items()})
+    if args.json:
+        print(json.dumps(data, indent=2))
+        return 0
+    what = (f"built-in shape {origin['shape']}({', '.join(f'{k}={v!r}' for k, v in origin['options'].items())})"
+            if origin["source"] == "shape" else f"file {origin['path']}")
+    sets = lambda d: ", ".join(f"{k} ({n})" for k, n in d.items()) or "none"  # noqa: E731
+    print(f"{args.mesh}: {what}")
+    print(f"  {q.n_nodes} nodes, {q.n_tets} tets, {data['n_boundary_faces']} boundary faces, volume {q.volume:.6g}")
+    print(f"  aspect ratio R/3r: min {q.min_aspect_ratio:.3f}, median {q.median_aspect_ratio:.3f}, "
+          f"max {q.max_aspect_ratio:.3f}")
+    print(f"  dihedral angles {q.min_dihedral_angle:.2f}°–{q.max_dihedral_angle:.2f}°; edge lengths "
+          f"{q.min_edge_length:.4g}–{q.max_edge_length:.4g}")
+    print(f"  node sets: {sets(data['node_sets'])}")
+    print(f"  face sets: {sets(data['face_sets'])}")
+    if args.lam is not None:
+        limits = ", ".join(f"{k} {v:.4g}" for k, v in data["dt_limits"].items())
+        print(f"  Courant Δt (eq 10, λ = {args.lam:g}, μ = {args.mu:g}, ρ = {args.density:g}): "
+              f"{data['courant_dt']:.6g}; Δt limits: {limits}")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# entry point
+# --------------------------------------------------------------------------------------------
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=PROG, description="heartfem: JAX soft-tissue simulator (FE + EFG).")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    r = sub.add_parser("run", help="run a scene from a TOML config",
+                       description="Run a scene from a TOML config and write its results folder.")
+    r.add_argument("config", nargs="?", metavar="CONFIG.toml",
+                   help="run config (default: configs/table1_heart.toml)")
+    r.add_argument("--out", metavar="DIR", help="results folder (default: results/<name>-<config hash>/)")
+    r.add_argument("--chunk", type=int, metavar="SAVES",
+                   help="saved frames per simulate call (default: about 20 calls)")
+    r.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary")
+    r.set_defaults(func=_cmd_run)
+
+    i = sub.add_parser("info", help="describe a mesh file or built-in shape",
+                       description="Counts, volume, quality, sets and (with --lam, --mu) the Courant Δt of a mesh.")
+    i.add_argument("mesh", metavar="MESH",
+                   help=f"mesh file, or a shape ({', '.join(SHAPES)}) with options, e.g. lv_ellipsoid:n_circ=13")
+    i.add_argument("--lam", type=float, help="Lamé λ for the Courant Δt")
+    i.add_argument("--mu", type=float, help="Lamé μ for the Courant Δt")
+    i.add_argument("--density", type=float, default=1.0, help="rest density ρ (default 1)")
+    i.add_argument("--json", action="store_true", help="print one JSON object")
+    i.set_defaults(func=_cmd_info)
+    return p
+
+
+def main(argv=None) -> int:
+    """Run the ``heartfem`` command line; returns the exit status (see the module docstring)."""
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help(sys.stderr)
+        return 2
+    try:
+        return args.func(args)
+    except _ERRORS as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

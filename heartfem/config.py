@@ -1,0 +1,697 @@
+"""Run configurations: a TOML file → validated pydantic models → a :class:`heartfem.Scene`.
+
+A run config names a mesh (a built-in shape with options, or a file), the material θ and
+density, the time stepping and the effects (DESIGN.md decision 7: an experiment is a config plus
+a script).  Every model forbids unknown keys, so a misspelt key is an error, and every error
+names the file and the dotted key path, e.g.::
+
+    configs/x.toml: effects[2].radius: Input should be greater than 0 (got -0.5)
+
+Schema (defaults in brackets; units are the mesh's)::
+
+    name         str, required; letters, digits, ``_.-`` (used for output folder names)
+    description  str [""]
+    [mesh]       exactly one of
+                   shape = "column" | "ellipsoid_shell" | "lv_ellipsoid"
+                   path = "heart.msh"   (relative to the config file; heartfem.read_mesh)
+                 options = {..}  keyword arguments of heartfem.shapes.<shape> [{}]; the resolved
+                                 config lists every option, defaults filled in
+    [material]   lam, mu [stress], required; phi [0], psi [0] [stress·time] ≥ 0;
+                 density [1] > 0; damping [true] (false: the viscous stress is not compiled)
+    [time]       dt > 0, t_end > 0, required; save_every [10] ≥ 1;
+                 integrator ["symplectic"] | "forward_euler" | "semi_implicit";
+                 dtype ["float64"] | "float32"; check_dt [true] (Model.check_dt before running)
+    [[effects]]  a list, each with ``kind`` (see the ``*Effect`` classes below):
+                 fixed(nodes) · fixed_region(lo, hi, nodes?) · gravity(g) ·
+                 load(nodes, force, times?, values?) · pressure(faces, times?, values?) ·
+                 tool(radius, stiffness, times, centers, nodes?)
+    [output]     xdmf [true], hdf5 [true]
+
+Number of steps: ``n_steps = round(t_end / dt)`` rounded *up* to a multiple of ``save_every``,
+so the run ends at ``n_steps · dt`` (≥ t_end up to half a step; :attr:`TimeConfig.t_end_effective`).
+
+``nodes`` is a node-set name of the mesh, ``"surface"`` (every boundary node) or a list of node
+indices; ``faces`` a face-set name.  Waveforms ``(times, values)`` are piecewise linear and held
+constant outside the table (heartfem.effects).
+"""
+
+from __future__ import annotations
+
+import difflib
+import hashlib
+import inspect
+import json
+import os
+import re
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, ClassVar, Literal, Union
+
+import numpy as np
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    PlainSerializer,
+    PlainValidator,
+    PrivateAttr,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
+
+__all__ = [
+    "ConfigError",
+    "RunConfig",
+    "MeshConfig",
+    "MaterialConfig",
+    "TimeConfig",
+    "OutputConfig",
+    "FixedEffect",
+    "FixedRegionEffect",
+    "GravityEffect",
+    "LoadEffect",
+    "PressureEffect",
+    "ToolEffect",
+    "EFFECT_KINDS",
+    "SHAPES",
+    "load_config",
+    "config_hash",
+]
+
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-]{0,99}")
+
+SHAPES = ("column", "ellipsoid_shell", "lv_ellipsoid")
+"""Built-in shape names: functions of :mod:`heartfem.shapes`."""
+
+
+class ConfigError(ValueError):
+    """A config that cannot be used; the message names the file and the dotted key path."""
+
+
+# --------------------------------------------------------------------------------------------
+# field types
+# --------------------------------------------------------------------------------------------
+
+
+def _node_spec(value):
+    """A node set name (non-empty str) or a non-empty list of node indices ≥ 0 → str | tuple."""
+    if isinstance(value, str):
+        if not value:
+            raise ValueError("a node set name must not be empty")
+        return value
+    if isinstance(value, (list, tuple)) and value:
+        if all(isinstance(i, (int, np.integer)) and not isinstance(i, bool) for i in value):
+            idx = tuple(int(i) for i in value)
+            if min(idx) < 0:
+                raise ValueError(f"node indices must be ≥ 0, got {min(idx)}")
+            return idx
+    raise ValueError(
+        f"expected a node set name, \"surface\" or a non-empty list of node indices, got {value!r}"
+    )
+
+
+NodeSpec = Annotated[
+    Union[str, tuple[int, ...]],
+    PlainValidator(_node_spec),
+    PlainSerializer(lambda v: v if isinstance(v, str) else list(v), return_type=Any),
+]
+"""``nodes = "top"`` (a node set), ``"surface"`` (all boundary nodes) or ``[0, 4, 7]``."""
+
+def _three(value):
+    if isinstance(value, (list, tuple)) and len(value) != 3:
+        raise ValueError(f"expected three numbers [x, y, z], got {len(value)}: {list(value)}")
+    return value
+
+
+Vec3 = Annotated[tuple[float, float, float], BeforeValidator(_three)]
+Times = Annotated[list[float], Field(min_length=1)]
+
+
+class _Strict(BaseModel):
+    """Base of every config model: unknown keys and non-finite numbers are errors; frozen."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+def _non_decreasing(times: list[float]) -> list[float]:
+    if any(b < a for a, b in zip(times, times[1:])):
+        raise ValueError(f"times must be non-decreasing, got {times}")
+    return times
+
+
+def _same_length(values: list, info: ValidationInfo, what: str) -> list:
+    times = info.data.get("times")
+    if times is not None and len(values) != len(times):
+        raise ValueError(f"{len(values)} {what} for {len(times)} times; give one per time")
+    return values
+
+
+# --------------------------------------------------------------------------------------------
+# sections
+# --------------------------------------------------------------------------------------------
+
+
+def _shape_function(name: str):
+    from . import shapes
+
+    return getattr(shapes, name)
+
+
+def _jsonable(value):
+    if isinstance(value, (tuple, list)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+class MeshConfig(_Strict):
+    """``shape`` (with ``options`` for ``heartfem.shapes.<shape>``) or ``path`` to a mesh file."""
+
+    shape: Literal["column", "ellipsoid_shell", "lv_ellipsoid"] | None = None
+    path: str | None = None
+    options: dict[str, Any] = Field(default_factory=dict)
+
+    @field_validator("options")
+    @classmethod
+    def _shape_options(cls, options, info: ValidationInfo):
+        shape = info.data.get("shape")
+        if shape is None:
+            return options
+        params = inspect.signature(_shape_function(shape)).parameters
+        valid = [k for k, p in params.items() if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+        unknown = [k for k in options if k not in valid]
+        if unknown:
+            hint = difflib.get_close_matches(unknown[0], valid, n=1)
+            raise ValueError(
+                f"unknown option {unknown[0]!r} for shape {shape!r}"
+                + (f"; did you mean {hint[0]!r}?" if hint else "")
+                + f" (valid options: {', '.join(valid)})"
+            )
+        # record every option, defaults filled in, so that the resolved config pins the mesh
+        full = {k: _jsonable(params[k].default) for k in valid if params[k].default is not params[k].empty}
+        full.update({k: _jsonable(v) for k, v in options.items()})
+        return full
+
+    @model_validator(mode="after")
+    def _one_source(self):
+        if (self.shape is None) == (self.path is None):
+            raise ValueError(
+                "give exactly one of mesh.shape (one of " + ", ".join(SHAPES) + ") or mesh.path"
+            )
+        if self.path is not None and self.options:
+            raise ValueError("mesh.options apply to a built-in shape, not to mesh.path")
+        return self
+
+    def resolve_path(self, base_dir=None) -> Path | None:
+        """``path`` made absolute against ``base_dir`` (the config file's folder), or None."""
+        if self.path is None:
+            return None
+        p = Path(self.path).expanduser()
+        if not p.is_absolute() and base_dir is not None:
+            p = Path(base_dir) / p
+        return p
+
+    def build(self, base_dir=None, source: str = "<config>"):
+        """The TetMesh: ``heartfem.shapes.<shape>(**options)`` or ``heartfem.read_mesh(path)``.
+
+        Raises ConfigError naming ``source`` and ``mesh.options`` or ``mesh.path``.
+        """
+        from .mesh import MeshError, read_mesh
+
+        if self.shape is not None:
+            try:
+                return _shape_function(self.shape)(**self.options)
+            except (TypeError, ValueError) as exc:  # MeshError is a ValueError
+                raise ConfigError(f"{source}: mesh.options: {self.shape}(): {exc}") from None
+        path = self.resolve_path(base_dir)
+        if not path.is_file():
+            raise ConfigError(f"{source}: mesh.path: {self.path}: no such mesh file (looked for {path})")
+        try:
+            return read_mesh(path)
+        except MeshError as exc:
+            raise ConfigError(f"{source}: mesh.path: {exc}") from None
+
+
+class MaterialConfig(_Strict):
+    """θ = (λ, μ, φ, ψ) of MODEL.md §2 [stress, stress·time], rest density ρ, viscous switch."""
+
+    lam: float
+    mu: float = Field(gt=0)
+    phi: float = Field(0.0, ge=0)
+    psi: float = Field(0.0, ge=0)
+    density: float = Field(1.0, gt=0)
+    damping: bool = True
+
+    @field_validator("mu")
+    @classmethod
+    def _bulk_positive(cls, mu, info: ValidationInfo):
+        lam = info.data.get("lam")
+        if lam is not None and not lam + 2.0 * mu / 3.0 > 0:
+            raise ValueError(
+                f"the bulk modulus λ + 2μ/3 must be > 0, got λ = {lam:g}, μ = {mu:g}"
+            )
+        return mu
+
+
+class TimeConfig(_Strict):
+    """Δt, end time, saving stride, scheme, precision and the Δt check."""
+
+    dt: float = Field(gt=0)
+    t_end: float = Field(gt=0)
+    save_every: int = Field(10, ge=1)
+    integrator: Literal["forward_euler", "symplectic", "semi_implicit"] = "symplectic"
+    dtype: Literal["float32", "float64"] = "float64"
+    check_dt: bool = True
+
+    @field_validator("t_end")
+    @classmethod
+    def _at_least_one_step(cls, t_end, info: ValidationInfo):
+        dt = info.data.get("dt")
+        if dt is not None and round(t_end / dt) < 1:
+            raise ValueError(f"t_end = {t_end:g} is shorter than half a step (dt = {dt:g})")
+        return t_end
+
+    @property
+    def n_steps(self) -> int:
+        """``round(t_end / dt)`` rounded up to a multiple of ``save_every``."""
+        raw = max(1, round(self.t_end / self.dt))
+        return -(-raw // self.save_every) * self.save_every
+
+    @property
+    def n_saves(self) -> int:
+        """Saved frames after the initial one: ``n_steps // save_every``."""
+        return self.n_steps // self.save_every
+
+    @property
+    def t_end_effective(self) -> float:
+        """The end time actually reached, ``n_steps · dt``."""
+        return self.n_steps * self.dt
+
+
+class OutputConfig(_Strict):
+    """Which trajectory files ``heartfem run`` writes."""
+
+    xdmf: bool = True
+    hdf5: bool = True
+
+
+# --------------------------------------------------------------------------------------------
+# effects
+# --------------------------------------------------------------------------------------------
+
+
+class _Effect(_Strict):
+    #: the key that names the mesh set this effect acts on (blamed when the set is wrong)
+    _set_key: ClassVar[str | None] = "nodes"
+
+    def to_effect(self, mesh):  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+class FixedEffect(_Effect):
+    """``kind = "fixed"``: the nodes stay at rest (heartfem.FixedNodes)."""
+
+    kind: Literal["fixed"]
+    nodes: NodeSpec
+
+    def to_effect(self, mesh):
+        from .effects import FixedNodes
+
+        return FixedNodes(self.nodes)
+
+
+class FixedRegionEffect(_Effect):
+    """``kind = "fixed_region"``: fix the nodes whose rest position lies in the box [lo, hi]
+    (closed), optionally only those of the node set ``nodes``; becomes FixedNodes(indices)."""
+
+    kind: Literal["fixed_region"]
+    lo: Vec3
+    hi: Vec3
+    nodes: NodeSpec | None = None
+
+    @field_validator("hi")
+    @classmethod
+    def _ordered(cls, hi, info: ValidationInfo):
+        lo = info.data.get("lo")
+        if lo is not None and any(h < l for l, h in zip(lo, hi)):
+            raise ValueError(f"need lo ≤ hi in every coordinate, got lo = {list(lo)}, hi = {list(hi)}")
+        return hi
+
+    def select(self, mesh) -> np.ndarray:
+        """Sorted indices of the nodes in the box (and in ``nodes`` when given)."""
+        p = mesh.points
+        inside = np.all((p >= np.asarray(self.lo)) & (p <= np.asarray(self.hi)), axis=1)
+        if self.nodes is not None:
+            allowed = np.zeros(mesh.n_nodes, dtype=bool)
+            allowed[_resolve_nodes(mesh, self.nodes)] = True
+            inside &= allowed
+        return np.flatnonzero(inside)
+
+    def to_effect(self, mesh):
+        from .effects import FixedNodes
+
+        return FixedNodes(tuple(int(i) for i in self.select(mesh)))
+
+
+class GravityEffect(_Effect):
+    """``kind = "gravity"``: body force m g, ``g`` [length/time²] in the mesh's units (required:
+    there is no sensible default when the units are the mesh's)."""
+
+    _set_key: ClassVar[str | None] = None
+    kind: Literal["gravity"]
+    g: Vec3
+
+    def to_effect(self, mesh):
+        from .effects import Gravity
+
+        return Gravity(tuple(self.g))
+
+
+class LoadEffect(_Effect):
+    """``kind = "load"``: total ``force`` [force] × w(t) shared by the nodes; w from
+    ``times``/``values`` (default: constant 1)."""
+
+    kind: Literal["load"]
+    nodes: NodeSpec
+    force: Vec3
+    times: Times = [0.0]
+    values: list[float] = [1.0]
+
+    @field_validator("times")
+    @classmethod
+    def _times(cls, times):
+        return _non_decreasing(times)
+
+    @field_validator("values")
+    @classmethod
+    def _values(cls, values, info: ValidationInfo):
+        return _same_length(values, info, "values")
+
+    def to_effect(self, mesh):
+        from .effects import NodalLoad
+
+        return NodalLoad(self.nodes, tuple(self.force), tuple(self.times), tuple(self.values))
+
+
+class PressureEffect(_Effect):
+    """``kind = "pressure"``: follower pressure p(t) [force/length²] on the face set ``faces``."""
+
+    _set_key: ClassVar[str | None] = "faces"
+    kind: Literal["pressure"]
+    faces: str = Field(min_length=1)
+    times: Times = [0.0]
+    values: list[float] = [1.0]
+
+    @field_validator("times")
+    @classmethod
+    def _times(cls, times):
+        return _non_decreasing(times)
+
+    @field_validator("values")
+    @classmethod
+    def _values(cls, values, info: ValidationInfo):
+        return _same_length(values, info, "values")
+
+    def to_effect(self, mesh):
+        from .effects import Pressure
+
+        return Pressure(self.faces, tuple(self.times), tuple(self.values))
+
+
+class ToolEffect(_Effect):
+    """``kind = "tool"``: a rigid sphere of ``radius`` with penalty ``stiffness`` [force/length]
+    whose centre follows ``centers`` (one per time) piecewise linearly; touches ``nodes``."""
+
+    kind: Literal["tool"]
+    radius: float = Field(gt=0)
+    stiffness: float = Field(gt=0)
+    times: Times
+    centers: list[Vec3]
+    nodes: NodeSpec = "surface"
+
+    @field_validator("times")
+    @classmethod
+    def _times(cls, times):
+        return _non_decreasing(times)
+
+    @field_validator("centers")
+    @classmethod
+    def _centers(cls, centers, info: ValidationInfo):
+        return _same_length(centers, info, "centers")
+
+    def to_effect(self, mesh):
+        from .effects import SphereTool
+
+        return SphereTool(self.radius, self.stiffness, tuple(self.times),
+                          tuple(tuple(c) for c in self.centers), self.nodes)
+
+
+EFFECT_KINDS = {
+    "fixed": FixedEffect,
+    "fixed_region": FixedRegionEffect,
+    "gravity": GravityEffect,
+    "load": LoadEffect,
+    "pressure": PressureEffect,
+    "tool": ToolEffect,
+}
+
+EffectConfig = Annotated[
+    Union[FixedEffect, FixedRegionEffect, GravityEffect, LoadEffect, PressureEffect, ToolEffect],
+    Field(discriminator="kind"),
+]
+
+
+def _resolve_nodes(mesh, spec) -> np.ndarray:
+    """Node indices of a spec, with the rules of heartfem.effects (MeshError if a set is missing)."""
+    from .mesh import MeshError
+
+    if isinstance(spec, str):
+        if spec == "surface":
+            return np.unique(mesh.boundary_faces())
+        return np.asarray(mesh.node_set(spec))
+    idx = np.asarray(spec, dtype=np.int64)
+    if idx.max() >= mesh.n_nodes:
+        bad = int(idx[idx >= mesh.n_nodes][0])
+        raise MeshError(f"node index {bad} out of range: the mesh has {mesh.n_nodes} nodes")
+    return np.unique(idx)
+
+
+# --------------------------------------------------------------------------------------------
+# the run config
+# --------------------------------------------------------------------------------------------
+
+
+class RunConfig(_Strict):
+    """A whole run: mesh, material, time stepping, effects and outputs (module docstring)."""
+
+    name: str
+    description: str = ""
+    mesh: MeshConfig
+    material: MaterialConfig
+    time: TimeConfig
+    effects: list[EffectConfig] = Field(default_factory=list)
+    output: OutputConfig = Field(default_factory=OutputConfig)
+
+    @field_validator("name")
+    @classmethod
+    def _folder_name(cls, name):
+        if not _NAME.fullmatch(name):
+            raise ValueError(
+                f"{name!r} cannot name an output folder: use 1–100 letters, digits, '_', '.' or '-', "
+                "starting with a letter or digit"
+            )
+        return name
+
+    _source: str = PrivateAttr("<config>")
+    _base_dir: Path | None = PrivateAttr(None)
+
+    # ---------------------------------------------------------------- construction
+    @classmethod
+    def from_dict(cls, data: dict, source: str = "<config>", base_dir=None) -> "RunConfig":
+        """Validate a plain dict; :class:`ConfigError` names ``source`` and each key path."""
+        try:
+            cfg = cls.model_validate(data)
+        except ValidationError as exc:
+            raise ConfigError(_format_errors(exc, data, source)) from None
+        cfg._source = str(source)
+        cfg._base_dir = None if base_dir is None else Path(base_dir)
+        return cfg
+
+    @property
+    def source(self) -> str:
+        """The file (or label) this config came from, used in error messages."""
+        return self._source
+
+    def _error(self, key: str, message) -> ConfigError:
+        return ConfigError(f"{self._source}: {key}: {message}")
+
+    # ---------------------------------------------------------------- outputs
+    def resolved(self) -> dict:
+        """The full config with every default filled in, as JSON-serialisable data."""
+        return self.model_dump(mode="json")
+
+    def hash(self) -> str:
+        """:func:`config_hash` of :meth:`resolved`."""
+        return config_hash(self.resolved())
+
+    def params(self):
+        """θ = heartfem.Params(λ, μ, φ, ψ) as Python floats."""
+        from .material import Params
+
+        m = self.material
+        return Params(m.lam, m.mu, m.phi, m.psi)
+
+    def mesh_path(self) -> Path | None:
+        """``mesh.path`` resolved against the config file's folder, or None for a shape."""
+        return self.mesh.resolve_path(self._base_dir)
+
+    def build_mesh(self):
+        """The TetMesh: ``heartfem.shapes.<shape>(**options)`` or ``heartfem.read_mesh(path)``."""
+        return self.mesh.build(self._base_dir, self._source)
+
+    def build_effects(self, mesh) -> list:
+        """heartfem effects, each checked against the mesh; errors name ``effects[i].<key>``."""
+        from .mesh import MeshError
+
+        out = []
+        for i, e in enumerate(self.effects):
+            key = f"effects[{i}]"
+            spec = getattr(e, e._set_key) if e._set_key else None
+            try:
+                if e._set_key == "faces":
+                    if len(mesh.face_set(spec)) == 0:
+                        raise MeshError(f"face set {spec!r} is empty")
+                elif spec is not None and len(_resolve_nodes(mesh, spec)) == 0:
+                    raise MeshError(f"node set {spec!r} is empty")
+            except MeshError as exc:
+                raise self._error(f"{key}.{e._set_key}", exc) from None
+            if isinstance(e, FixedRegionEffect) and len(e.select(mesh)) == 0:
+                lo, hi = mesh.points.min(axis=0), mesh.points.max(axis=0)
+                raise self._error(
+                    key, f"the box lo = {list(e.lo)}, hi = {list(e.hi)} holds no node"
+                    + (f" of {e.nodes!r}" if e.nodes is not None else "")
+                    + f" (the mesh spans {np.round(lo, 4).tolist()} to {np.round(hi, 4).tolist()})"
+                )
+            out.append(e.to_effect(mesh))
+        return out
+
+    def build_scene(self, mesh=None):
+        """The :class:`heartfem.Scene` (mesh built unless given); compile it with
+        ``scene.compile(self.time.integrator)``.
+
+        Raises ConfigError for a bad mesh source, a missing or empty node/face set, or
+        ``dtype = "float64"`` while JAX's 64-bit mode is off (it would silently run in float32).
+        """
+        import jax
+
+        from .scene import Scene
+
+        if self.time.dtype == "float64" and not jax.config.jax_enable_x64:
+            raise self._error(
+                "time.dtype",
+                'float64 needs jax_enable_x64; call jax.config.update("jax_enable_x64", True) '
+                'first (heartfem run does) or use dtype = "float32"',
+            )
+        mesh = self.build_mesh() if mesh is None else mesh
+        return Scene(mesh, tuple(self.build_effects(mesh)), density=self.material.density,
+                     damping=self.material.damping, dtype=self.time.dtype)
+
+
+# --------------------------------------------------------------------------------------------
+# loading and hashing
+# --------------------------------------------------------------------------------------------
+
+
+def load_config(path) -> RunConfig:
+    """Read and validate a TOML run config.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ConfigError: invalid TOML or an invalid field; the message names the file and key path.
+    """
+    path = Path(os.fspath(path))
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such config file")
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: invalid TOML: {exc}") from None
+    return RunConfig.from_dict(data, source=str(path), base_dir=path.parent)
+
+
+def config_hash(resolved: dict) -> str:
+    """First 12 hex digits of the sha256 of the canonical JSON (sorted keys, no spaces)."""
+    text = json.dumps(resolved, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()[:12]
+
+
+# --------------------------------------------------------------------------------------------
+# error messages
+# --------------------------------------------------------------------------------------------
+
+_SECTIONS = {"mesh": MeshConfig, "material": MaterialConfig, "time": TimeConfig, "output": OutputConfig}
+
+
+def _walk(loc: tuple, data):
+    """Dotted key path of a pydantic ``loc`` and the model class at its parent.
+
+    Discriminated-union tags (pydantic inserts the ``kind`` value after a list index) are
+    dropped: ``('effects', 1, 'tool', 'radius')`` → ``effects[1].radius``.
+    """
+    text, node, cls, parent = "", data, RunConfig, None
+    for item in loc:
+        parent = cls
+        if isinstance(item, int):
+            text += f"[{item}]"
+            node = node[item] if isinstance(node, list) and 0 <= item < len(node) else None
+            if cls == "effects":
+                cls = EFFECT_KINDS.get(node.get("kind")) if isinstance(node, dict) else None
+            continue
+        if isinstance(node, dict) and item not in node and node.get("kind") == item:
+            continue  # the union tag
+        text += ("." if text else "") + str(item)
+        node = node.get(item) if isinstance(node, dict) else None
+        if cls is RunConfig:
+            cls = "effects" if item == "effects" else _SECTIONS.get(item)
+        else:
+            cls = None
+    return text, parent
+
+
+def _short(value) -> str | None:
+    if isinstance(value, (dict, list)):
+        return None
+    text = repr(value)
+    return text if len(text) <= 60 else None
+
+
+def _format_errors(exc: ValidationError, data, source: str) -> str:
+    lines = []
+    for err in exc.errors(include_url=False):
+        path, parent = _walk(tuple(err["loc"]), data)
+        kind, msg = err["type"], err["msg"]
+        if kind == "extra_forbidden":
+            key = str(err["loc"][-1])
+            msg = f"unknown key {key!r}"
+            if isinstance(parent, type) and issubclass(parent, BaseModel):
+                valid = list(parent.model_fields)
+                hint = difflib.get_close_matches(key, valid, n=1)
+                msg += (f"; did you mean {hint[0]!r}?" if hint else "") + f" (valid keys: {', '.join(valid)})"
+        elif kind in ("union_tag_invalid", "union_tag_not_found"):
+            path += ".kind"
+            got = err.get("ctx", {}).get("tag")
+            msg = ("missing key 'kind'" if kind == "union_tag_not_found" else f"unknown effect kind {got!r}")
+            msg += f"; choose one of {', '.join(EFFECT_KINDS)}"
+        else:
+            if kind == "value_error" and msg.startswith("Value error, "):
+                msg = msg[len("Value error, "):]
+            got = _short(err.get("input"))
+            if kind not in ("missing", "value_error") and got is not None:
+                msg += f" (got {got})"
+        lines.append(f"{source}: {path or '(top level)'}: {msg}")
+    return "\n".join(lines)

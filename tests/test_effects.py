@@ -1,0 +1,98 @@
+"""Effects: gravity equilibrium, follower pressure, tool contact, fixed/sliding nodes; diffrax bridge."""
+
+import diffrax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import heartfem as hf
+from heartfem.effects import _pressure_face_forces
+from heartfem.ode import implicit_solver, solve_ode
+from heartfem.static import solve_static
+
+
+def test_gravity_static_equilibrium_reaction_equals_weight(x64):
+    mesh = hf.shapes.column(2)
+    rho, g = 2.0, 0.5
+    model = hf.Scene(mesh, (hf.FixedNodes("bottom"), hf.Gravity((0.0, 0.0, -g))), density=rho,
+                     damping=False, dtype="float64").compile()
+    res = solve_static(model, hf.Params(250.0, 100.0), load_steps=2)
+    f_int = np.asarray(hf.internal_force(jnp.asarray(res.x), None, model.params(hf.Params(250.0, 100.0)),
+                                         model.disc, damping=False))
+    bottom = mesh.node_set("bottom")
+    # the clamp carries the weight: Σ internal forces on clamped nodes + their own weight = total weight
+    reaction = -(f_int[bottom].sum(0) + np.asarray(model.disc.mass)[bottom].sum() * np.array([0, 0, -g]))
+    np.testing.assert_allclose(reaction, [0, 0, rho * 4.0 * g], rtol=1e-8, atol=1e-10)
+    assert res.x[:, 2].max() < 4.0  # sags
+
+
+def test_follower_pressure_is_normal_to_the_deformed_face_and_sums_to_p_area(x64, rng):
+    tri = jnp.asarray(rng.normal(size=(3, 3)))
+    f = np.asarray(_pressure_face_forces(tri, jnp.asarray(2.0)))
+    an = 0.5 * np.cross(tri[1] - tri[0], tri[2] - tri[0])
+    np.testing.assert_allclose(f.sum(0), -2.0 * an, rtol=1e-12)
+    # follower: rotating the face rotates the force
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    q *= np.sign(np.linalg.det(q))
+    f_rot = np.asarray(_pressure_face_forces(jnp.asarray(np.asarray(tri) @ q.T), jnp.asarray(2.0)))
+    np.testing.assert_allclose(f_rot, f @ q.T, atol=1e-12)
+
+
+def test_cavity_pressure_inflates_the_lv(x64):
+    mesh = hf.shapes.lv_ellipsoid(8, 5, 2)
+    model = hf.Scene(mesh, (hf.FixedNodes("BASE", components=(2,)), hf.FixedNodes("APEX", components=(0, 1)),
+                            hf.Pressure("ENDO", (0.0,), (1e-3,))), damping=False, dtype="float64").compile()
+    res = solve_static(model, hf.Params(0.04, 1.6e-3 * 10), load_steps=2)
+    v0 = hf.cavity_volume(mesh)
+    v1 = hf.cavity_volume(mesh, points=res.x)
+    assert v1 > 1.01 * v0
+    assert np.abs(res.x[mesh.node_set("BASE"), 2] - mesh.points[mesh.node_set("BASE"), 2]).max() < 1e-12  # sliding base
+
+
+def test_tool_pushes_only_where_it_touches_and_reaction_balances(x64):
+    mesh = hf.shapes.column(2)
+    tool = hf.SphereTool(radius=0.5, stiffness=1e3, times=(0.0,), centers=((0.5, 0.5, 4.3),), nodes="top")
+    model = hf.Scene(mesh, (hf.FixedNodes("bottom"), tool), damping=False, dtype="float64").compile()
+    f = np.asarray(model.external_force(model.X, model.X * 0, 0.0))
+    X = mesh.points
+    d = np.linalg.norm(X - np.array([0.5, 0.5, 4.3]), axis=1)
+    touched = d < 0.5
+    assert touched.any() and np.all(f[~touched] == 0)
+    assert np.all(f[touched, 2] < 0)  # pushes down, along (x − c)/|x − c|
+    np.testing.assert_allclose(np.linalg.norm(f[touched], axis=1), 1e3 * (0.5 - d[touched]), rtol=1e-12)
+    res = solve_static(model, hf.Params(250.0, 100.0), load_steps=2)
+    assert res.x[mesh.node_set("top"), 2].min() < 4.0 - 1e-3
+
+
+def test_bad_effect_input_is_refused_with_the_name(x64):
+    mesh = hf.shapes.column(1)
+    with pytest.raises(hf.MeshError, match="no node set 'TOP'"):
+        hf.Scene(mesh, (hf.FixedNodes("TOP"),)).compile()
+    with pytest.raises(ValueError, match="2 times but 3 values"):
+        hf.Scene(mesh, (hf.NodalLoad("top", (0, 0, 1.0), (0.0, 1.0), (0.0, 1.0, 2.0)),)).compile()
+
+
+def test_diffrax_reference_converges_with_symplectic_first_order(x64):
+    """Tsit5 (tight tolerance) is the reference; symplectic Euler error halves when Δt halves."""
+    mesh = hf.shapes.column(1)
+    scene = hf.Scene(mesh, (hf.FixedNodes("bottom"), hf.NodalLoad("top", (0.0, 0.0, -5.0), (0.0, 0.2), (0.0, 1.0))),
+                     damping=True, dtype="float64")
+    model = scene.compile("symplectic")
+    th = hf.Params(250.0, 100.0, 0.0, 0.1)
+    T = 0.4
+    errs = []
+    for dt in (1e-3, 5e-4, 2.5e-4):
+        n = int(round(T / dt))
+        tr = hf.simulate(model, model.initial_state(), th, dt, n, n // 4)
+        ref = solve_ode(model, model.initial_state(), th, float(tr.t[-1]), ts=tr.t, rtol=1e-10, atol=1e-12)
+        assert int(ref.first_bad) == -1
+        errs.append(float(jnp.abs(tr.x - ref.x).max()))
+    rates = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    assert abs(rates[-1] - 1.0) < 0.15 and np.all(np.abs(rates - 1.0) < 0.4), rates
+    # an implicit diffrax solver with GMRES runs the same scene and agrees with the reference
+    imp = solve_ode(model, model.initial_state(), th, 0.1, ts=jnp.array([0.0, 0.1]),
+                    solver=implicit_solver("kvaerno3", rtol=1e-7, atol=1e-10), rtol=1e-6, atol=1e-9)
+    ref = solve_ode(model, model.initial_state(), th, 0.1, ts=jnp.array([0.0, 0.1]), rtol=1e-10, atol=1e-12)
+    assert int(imp.first_bad) == -1
+    assert float(jnp.abs(imp.x - ref.x).max()) < 1e-4 * float(jnp.abs(ref.x[-1] - ref.x[0]).max()) + 1e-7

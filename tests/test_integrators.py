@@ -1,0 +1,152 @@
+"""Integrators and the simulate driver: energy behaviour, vmap, no recompilation, gradients."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import heartfem as hf
+
+TH = hf.Params(250.0, 100.0, 0.0, 0.1)  # the paper's column (Table 1)
+
+
+def _column_model(integrator, damping, dtype="float64", n=1):
+    mesh = hf.shapes.column(n)
+    scene = hf.Scene(mesh, (hf.FixedNodes("bottom"),), damping=damping, dtype=dtype)
+    return mesh, scene.compile(integrator)
+
+
+def _perturbed(model, mesh, amp=0.02):
+    """Initial state: a bent-and-stretched column at rest."""
+    X = mesh.points
+    z = X[:, 2:3] / X[:, 2].max()
+    x = X + amp * z**2 * np.array([1.0, 0.5, 2.0])
+    return model.initial_state(x=x)
+
+
+def _energies(model, traj, th):
+    e = jax.vmap(lambda x, v: model.energy(hf.State(x, v), model.params(th))["total"])(traj.x, traj.v)
+    return np.asarray(e)
+
+
+@pytest.mark.parametrize("fraction", [0.2, 0.7])
+def test_symplectic_undamped_energy_bounded_for_1e4_steps(x64, fraction):
+    """Below the stability limit (here 2/ω_max < eq 10's Courant Δt) energy oscillates, no drift."""
+    mesh, model = _column_model("symplectic", damping=False)
+    dt = fraction * model.stable_dt(TH)
+    assert dt < model.courant_dt(TH)
+    traj = hf.simulate(model, _perturbed(model, mesh), TH, dt, 10_000, 50)
+    e = _energies(model, traj, TH)
+    assert int(traj.first_bad) == -1
+    fifth = len(e) // 5
+    assert e[-fifth:].max() < 1.1 * e[:fifth].max()  # no secular growth
+    assert e.max() < (1.0 + 2.0 * fraction) * e[0]  # fluctuation O(Δt ω)
+
+
+def test_damped_energy_decreases_monotonically(x64):
+    mesh, model = _column_model("symplectic", damping=True)
+    th = TH._replace(psi=2.0, phi=1.0)
+    dt = 0.25 * model.courant_dt(th)
+    traj = hf.simulate(model, _perturbed(model, mesh), th, dt, 4000, 40)
+    e = _energies(model, traj, th)
+    assert np.all(np.diff(e) < 0), np.diff(e).max()
+    assert e[-1] < 0.5 * e[0]
+
+
+def test_forward_euler_undamped_energy_grows(x64):
+    mesh, model = _column_model("forward_euler", damping=False)
+    dt = 0.05 * model.stable_dt(TH)
+    traj = hf.simulate(model, _perturbed(model, mesh), TH, dt, 500, 50)
+    e = _energies(model, traj, TH)
+    assert int(traj.first_bad) == -1
+    assert e[-1] > 1.5 * e[0]
+    assert np.all(np.diff(e) > 0)
+
+
+def test_semi_implicit_filter_is_stable_beyond_symplectic_limit(x64):
+    """Eq 11's filter damps the stiffest modes: stable where symplectic Euler blows up."""
+    mesh, sym = _column_model("symplectic", damping=False)
+    _, semi = _column_model("semi_implicit", damping=False)
+    dt = 1.3 * sym.stable_dt(TH)
+    s0 = _perturbed(sym, mesh)
+    bad_sym = hf.simulate(sym, s0, TH, dt, 3000, 100)
+    good = hf.simulate(semi, s0, TH, dt, 3000, 100)
+    assert int(bad_sym.first_bad) >= 0 or not np.all(np.abs(np.asarray(bad_sym.x[-1])) < 1e3)
+    assert int(good.first_bad) == -1
+    e = _energies(semi, good, TH)
+    assert e[-1] <= e[0] * 1.001
+
+
+def test_vmap_over_dt_and_params_equals_loop(x64):
+    mesh, model = _column_model("semi_implicit", damping=True)
+    s0 = _perturbed(model, mesh)
+    dts = jnp.array([1e-3, 2e-3, 5e-3])
+    run = lambda dt, th: hf.simulate(model, s0, th, dt, 200, 50).x[-1]  # noqa: E731
+    batched = jax.vmap(lambda dt: run(dt, TH))(dts)
+    for i, dt in enumerate(dts):
+        np.testing.assert_allclose(batched[i], run(dt, TH), rtol=1e-12, atol=1e-12)
+    lams = jnp.array([200.0, 250.0, 300.0])
+    bp = jax.vmap(lambda lam: run(2e-3, TH._replace(lam=lam)))(lams)
+    for i, lam in enumerate(lams):
+        np.testing.assert_allclose(bp[i], run(2e-3, TH._replace(lam=lam)), rtol=1e-12, atol=1e-12)
+
+
+def test_new_params_or_dt_do_not_recompile(x64):
+    mesh, model = _column_model("symplectic", damping=True)
+    s0 = model.initial_state()
+    hf.simulate(model, s0, TH, 1e-3, 20, 10)
+    n = hf.simulate._cache_size()
+    hf.simulate(model, s0, TH._replace(lam=300.0, psi=0.2), 1e-3, 20, 10)
+    hf.simulate(model, s0, TH, 2e-3, 20, 10)
+    assert hf.simulate._cache_size() == n
+    hf.simulate(model, s0, TH, 2e-3, 40, 10)  # n_steps is static: one new trace
+    assert hf.simulate._cache_size() == n + 1
+
+
+def _loss_factory(model, s0, n_steps=300, save_every=30, checkpoint=False):
+    def loss(th):
+        tr = hf.simulate(model, s0, th, 2e-3, n_steps, save_every, checkpoint=checkpoint)
+        return jnp.sum((tr.x - model.X[None]) ** 2)
+
+    return loss
+
+
+@pytest.mark.parametrize("integrator", ["symplectic", "semi_implicit"])
+def test_trajectory_gradient_matches_finite_differences(x64, integrator):
+    mesh, model = _column_model(integrator, damping=True)
+    s0 = _perturbed(model, mesh)
+    th = hf.Params(250.0, 100.0, 0.5, 0.3)
+    loss = _loss_factory(model, s0)
+    g = jax.grad(loss)(th)
+    jf = jax.jacfwd(loss)(th)
+    gc = jax.grad(_loss_factory(model, s0, checkpoint=True))(th)
+    for i, name in enumerate(hf.Params._fields):
+        p = float(th[i])
+        h = 1e-5 * p
+        up = th._replace(**{name: p + h})
+        dn = th._replace(**{name: p - h})
+        fd = (float(loss(up)) - float(loss(dn))) / (2 * h)
+        assert float(getattr(g, name)) == pytest.approx(fd, rel=1e-5, abs=1e-12)
+        assert float(getattr(jf, name)) == pytest.approx(float(getattr(g, name)), rel=1e-10)
+        assert float(getattr(gc, name)) == pytest.approx(float(getattr(g, name)), rel=1e-10)
+
+
+def test_courant_dt_and_stability_check(x64):
+    mesh, model = _column_model("symplectic", damping=True)
+    assert hf.courant_dt(mesh, TH, 1.0) == pytest.approx(1.0 * np.sqrt(1.0 / 450.0))
+    assert hf.courant_dt(mesh, TH, 4.0) == pytest.approx(2.0 * np.sqrt(1.0 / 450.0))
+    # the column's true explicit limit 2/ω_max is below eq 10's bound; the check uses the smaller
+    limit = min(model.courant_dt(TH), model.stable_dt(TH))
+    assert model.stable_dt(TH) < model.courant_dt(TH)
+    model.check_dt(0.99 * limit, TH)
+    with pytest.raises(hf.StabilityError, match="exceeds the symplectic limit"):
+        model.check_dt(1.01 * limit, TH)
+
+
+def test_simulate_reports_blow_up_frame(x64):
+    mesh, model = _column_model("forward_euler", damping=False)
+    traj = hf.simulate(model, _perturbed(model, mesh), TH, 5 * model.courant_dt(TH), 4000, 100)
+    k = int(traj.first_bad)
+    assert k > 0
+    assert np.all(np.isfinite(np.asarray(traj.x[:k])))
+    assert not np.all(np.isfinite(np.asarray(traj.x[k])))
