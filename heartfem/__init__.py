@@ -12,6 +12,8 @@ from .material import Params, lame_from_young, young_poisson
 from .mesh import MeshError, MeshQuality, TetMesh, cavity_volume, read_mesh, write_mesh
 from .scene import Model, Scene, StabilityError, Trajectory, simulate
 from . import shapes
+from .config import ConfigError, RunConfig, load_config
+from .io import read_hdf5, write_hdf5, write_xdmf
 
 __version__ = "0.1.0"
 
@@ -24,4 +26,5 @@ __all__ = [
     "State", "ForwardEuler", "SymplecticEuler", "SemiImplicit", "courant_dt", "get_integrator",
     "Gravity", "FixedNodes", "NodalLoad", "Pressure", "SphereTool",
     "Scene", "Model", "Trajectory", "simulate", "StabilityError",
+    "ConfigError", "RunConfig", "load_config", "write_xdmf", "write_hdf5", "read_hdf5",
 ]

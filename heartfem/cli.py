@@ -215,10 +215,7 @@ def _run(cfg: RunConfig, args) -> int:
     tc = cfg.time
     if tc.check_dt:
         model.check_dt(tc.dt, params)
-    courant = model.courant_dt(params)
-    # 2/ω_max (scene.Model.stable_dt) where the Model has it; the check uses the smaller of the two
-    stable = model.stable_dt(params) if hasattr(model, "stable_dt") else None
-    limit = model.integrator.courant_factor * min(courant, stable if stable is not None else math.inf)
+    limit, courant, stable = model.dt_limit(params)
     resolved = cfg.resolved()
     chash = cfg.hash()
     out = Path(args.out) if args.out else Path("results") / f"{cfg.name}-{chash}"
@@ -390,7 +387,7 @@ def _cmd_info(args) -> int:
         except ValueError as exc:
             raise UsageError(str(exc)) from None
         data.update(lam=args.lam, mu=args.mu, density=args.density, courant_dt=dt,
-                    dt_limits={k: cls().courant_factor * dt for k, cls in INTEGRATORS.items()})
+                    courant_limits={k: cls().courant_factor * dt for k, cls in INTEGRATORS.items()})
     if args.json:
         print(json.dumps(data, indent=2))
         return 0
@@ -406,9 +403,9 @@ def _cmd_info(args) -> int:
     print(f"  node sets: {sets(data['node_sets'])}")
     print(f"  face sets: {sets(data['face_sets'])}")
     if args.lam is not None:
-        limits = ", ".join(f"{k} {v:.4g}" for k, v in data["dt_limits"].items())
+        limits = ", ".join(f"{k} {v:.4g}" for k, v in data["courant_limits"].items())
         print(f"  Courant Δt (eq 10, λ = {args.lam:g}, μ = {args.mu:g}, ρ = {args.density:g}): "
-              f"{data['courant_dt']:.6g}; Δt limits: {limits}")
+              f"{data['courant_dt']:.6g}; × each scheme's factor: {limits}")
     return 0
 
 

@@ -22,7 +22,7 @@ Schema (defaults in brackets; units are the mesh's)::
                  integrator ["symplectic"] | "forward_euler" | "semi_implicit";
                  dtype ["float64"] | "float32"; check_dt [true] (Model.check_dt before running)
     [[effects]]  a list, each with ``kind`` (see the ``*Effect`` classes below):
-                 fixed(nodes) · fixed_region(lo, hi, nodes?) · gravity(g) ·
+                 fixed(nodes, components?) · fixed_region(lo, hi, nodes?, components?) · gravity(g) ·
                  load(nodes, force, times?, values?) · pressure(faces, times?, values?) ·
                  tool(radius, stiffness, times, centers, nodes?)
     [output]     xdmf [true], hdf5 [true]
@@ -120,6 +120,7 @@ NodeSpec = Annotated[
 ]
 """``nodes = "top"`` (a node set), ``"surface"`` (all boundary nodes) or ``[0, 4, 7]``."""
 
+
 def _three(value):
     if isinstance(value, (list, tuple)) and len(value) != 3:
         raise ValueError(f"expected three numbers [x, y, z], got {len(value)}: {list(value)}")
@@ -127,6 +128,32 @@ def _three(value):
 
 
 Vec3 = Annotated[tuple[float, float, float], BeforeValidator(_three)]
+
+_AXES = "xyz"
+
+
+def _components(value):
+    """Held components: a non-empty list of "x", "y", "z" (or 0, 1, 2) → sorted letters."""
+    items = [value] if isinstance(value, (str, int)) else value
+    if not isinstance(items, (list, tuple)) or not items:
+        raise ValueError(f'expected a non-empty list of "x", "y", "z", got {value!r}')
+    out = set()
+    for c in items:
+        if isinstance(c, str) and c in _AXES and len(c) == 1:
+            out.add(_AXES.index(c))
+        elif isinstance(c, int) and not isinstance(c, bool) and 0 <= c <= 2:
+            out.add(c)
+        else:
+            raise ValueError(f'components must be "x", "y", "z" (or 0, 1, 2), got {c!r}')
+    return tuple(_AXES[i] for i in sorted(out))
+
+
+Components = Annotated[
+    tuple[str, ...],
+    PlainValidator(_components),
+    PlainSerializer(list, return_type=list[str]),
+]
+"""``components = ["z"]``: which coordinates a fixed node holds (a subset slides)."""
 Times = Annotated[list[float], Field(min_length=1)]
 
 
@@ -173,7 +200,7 @@ class MeshConfig(_Strict):
 
     shape: Literal["column", "ellipsoid_shell", "lv_ellipsoid"] | None = None
     path: str | None = None
-    options: dict[str, Any] = Field(default_factory=dict)
+    options: dict[str, Any] = Field(default_factory=dict, validate_default=True)
 
     @field_validator("options")
     @classmethod
@@ -194,6 +221,10 @@ class MeshConfig(_Strict):
         # record every option, defaults filled in, so that the resolved config pins the mesh
         full = {k: _jsonable(params[k].default) for k in valid if params[k].default is not params[k].empty}
         full.update({k: _jsonable(v) for k, v in options.items()})
+        try:
+            json.dumps(full, allow_nan=False)
+        except (TypeError, ValueError):
+            raise ValueError(f"options must be finite numbers, strings, booleans or lists of them, got {options}") from None
         return full
 
     @model_validator(mode="after")
@@ -304,6 +335,10 @@ class OutputConfig(_Strict):
 # --------------------------------------------------------------------------------------------
 
 
+def _axes(letters) -> tuple[int, ...]:
+    return tuple(_AXES.index(c) for c in letters)
+
+
 class _Effect(_Strict):
     #: the key that names the mesh set this effect acts on (blamed when the set is wrong)
     _set_key: ClassVar[str | None] = "nodes"
@@ -313,15 +348,17 @@ class _Effect(_Strict):
 
 
 class FixedEffect(_Effect):
-    """``kind = "fixed"``: the nodes stay at rest (heartfem.FixedNodes)."""
+    """``kind = "fixed"``: the nodes stay at rest (heartfem.FixedNodes); ``components``
+    (default all of x, y, z) are the coordinates held, a subset slides (e.g. ``["z"]``)."""
 
     kind: Literal["fixed"]
     nodes: NodeSpec
+    components: Components = ("x", "y", "z")
 
     def to_effect(self, mesh):
         from .effects import FixedNodes
 
-        return FixedNodes(self.nodes)
+        return FixedNodes(self.nodes, _axes(self.components))
 
 
 class FixedRegionEffect(_Effect):
@@ -332,6 +369,7 @@ class FixedRegionEffect(_Effect):
     lo: Vec3
     hi: Vec3
     nodes: NodeSpec | None = None
+    components: Components = ("x", "y", "z")
 
     @field_validator("hi")
     @classmethod
@@ -354,7 +392,7 @@ class FixedRegionEffect(_Effect):
     def to_effect(self, mesh):
         from .effects import FixedNodes
 
-        return FixedNodes(tuple(int(i) for i in self.select(mesh)))
+        return FixedNodes(tuple(int(i) for i in self.select(mesh)), _axes(self.components))
 
 
 class GravityEffect(_Effect):
@@ -693,5 +731,7 @@ def _format_errors(exc: ValidationError, data, source: str) -> str:
             got = _short(err.get("input"))
             if kind not in ("missing", "value_error") and got is not None:
                 msg += f" (got {got})"
+            if path == "effects" and kind == "list_type":
+                msg += "; write each effect as a [[effects]] table"
         lines.append(f"{source}: {path or '(top level)'}: {msg}")
     return "\n".join(lines)

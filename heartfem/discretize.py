@@ -11,7 +11,7 @@ an EFG patch is a group with K = its largest support, padded with zero gradients
 deformation gradient at a point is ``F = Σ_k x_k ⊗ ∇N_k`` whatever the group came from.
 
 :class:`Discretization` stacks the groups for the kernel and precomputes the *gather assembly*:
-every node lists the (point, slot) pairs it appears in, padded to the largest count, so nodal
+every node lists the (point, slot) pairs it appears in (CSR), so nodal
 forces are a gather + sum (used by the native CPU kernel, :mod:`heartfem._native`).
 """
 
@@ -101,35 +101,34 @@ def lumped_masses(points: np.ndarray, tets: np.ndarray, density: float) -> np.nd
     return m
 
 
-def _slot_incidence(support: np.ndarray, n_nodes: int) -> np.ndarray:
-    """Incidence table ``(N, V)`` of a K=4 group, in the native kernel's slot-major numbering.
+def _slot_incidence(support: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """CSR incidence of a K=4 group in the native kernel's slot-major numbering.
 
-    Entry ``inc[a, s] = k*Q + q`` for every point q whose slot k holds node a; padding entries
-    point at ``4Q``, a zero entry the kernel appends.
+    Node a's entries are ``idx[ptr[a]:ptr[a+1]]``, each ``k*Q + q`` for a point q whose slot k
+    holds node a.  CSR, not a padded table: an LV apex node sits in hundreds of tets while the
+    typical node sits in ~20.
     """
     Q, K = support.shape
     rows = (np.arange(K)[:, None] * Q + np.arange(Q)[None, :]).reshape(-1)
     nodes = support.T.reshape(-1)
     order = np.argsort(nodes, kind="stable")
-    rows, nodes = rows[order], nodes[order]
     counts = np.bincount(nodes, minlength=n_nodes)
-    width = max(int(counts.max(initial=0)), 1)
-    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    inc = np.full((n_nodes, width), K * Q, dtype=np.int32)
-    inc[nodes, np.arange(nodes.size) - starts[nodes]] = rows
-    return inc
+    ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+    return ptr, rows[order].astype(np.int32)
 
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class NativeTets:
     """The first tet group in the native kernel's layout: ``tets (4,Q)``, ``grad (12,Q)`` with row
-    ``3k+j`` = ∂N_k/∂u_j, ``weight (Q,)``, slot-major incidence ``inc (N,V)``."""
+    ``3k+j`` = ∂N_k/∂u_j, ``weight (Q,)``, slot-major CSR incidence ``inc_ptr (N+1,)``,
+    ``inc_idx (4Q,)``."""
 
     tets: jax.Array
     grad: jax.Array
     weight: jax.Array
-    inc: jax.Array
+    inc_ptr: jax.Array
+    inc_idx: jax.Array
 
 
 @jax.tree_util.register_dataclass
@@ -179,11 +178,13 @@ def discretize(groups: Sequence[QuadratureGroup], mass: np.ndarray, dtype=jnp.fl
     native = None
     g0 = groups[0]
     if g0.support_size == 4 and np.all(g0.support >= 0):
+        ptr, idx = _slot_incidence(g0.support, n_nodes)
         native = NativeTets(
             tets=jnp.asarray(g0.support.T, jnp.int32),
             grad=jnp.asarray(g0.grad.reshape(g0.n_points, 12).T, dtype),
             weight=jnp.asarray(g0.weight, dtype),
-            inc=jnp.asarray(_slot_incidence(g0.support, n_nodes)),
+            inc_ptr=jnp.asarray(ptr),
+            inc_idx=jnp.asarray(idx),
         )
     return Discretization(
         supports=tuple(jnp.asarray(np.maximum(g.support, 0), jnp.int32) for g in groups),

@@ -71,6 +71,7 @@ class Bound:
     potential: Callable | None = None
     terms: list = dataclasses.field(default_factory=list)
     fixed: np.ndarray | None = None  # (N,3) bool mask of held components (for the static solver)
+    penalty_omega: float = 0.0  # max sqrt(k/m) of a penalty contact (for the Δt limit)
 
     def local_terms(self):
         return self.terms
@@ -220,7 +221,9 @@ class SphereTool(Effect):
             safe = jnp.where(r > 0, r, 1.0)
             return k * jnp.maximum(R - r, 0.0) * d / safe
 
-        return Bound("tool", force=_scatter(idx[:, None], mesh.n_nodes, fn), terms=[(idx[:, None], fn)])
+        w = float(np.sqrt(k / np.asarray(mass)[idx].min())) if idx.size else 0.0
+        return Bound("tool", force=_scatter(idx[:, None], mesh.n_nodes, fn), terms=[(idx[:, None], fn)],
+                     penalty_omega=w)
 
     def center(self, t):
         """Tool centre at time(s) t, (…,3) numpy."""

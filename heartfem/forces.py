@@ -108,7 +108,7 @@ def _group_force_xla(x, v, params, support, grad, weight, n_nodes, damping):
 def _native_primal(x, v, p, nat: NativeTets, damping: bool):
     name = _native.TARGETS[jnp.dtype(x.dtype).name]
     call = jax.ffi.ffi_call(name, jax.ShapeDtypeStruct(x.shape, x.dtype), vmap_method="sequential")
-    return call(x, v, nat.tets, nat.grad, nat.weight, p, nat.inc, damping=damping,
+    return call(x, v, nat.tets, nat.grad, nat.weight, p, nat.inc_ptr, nat.inc_idx, damping=damping,
                 min_parallel=_NATIVE_MIN_PARALLEL)
 
 

@@ -83,6 +83,7 @@ class Model:
         self._forces = [b.force for b in self.bound if b.force is not None]
         self._constraints = [b.constrain for b in self.bound if b.constrain is not None]
         self._inv_mass = (1.0 / self.disc.mass)[:, None]
+        self._omega_cache: dict = {}
 
     # -------------------------------------------------------------- physics pieces
     def initial_state(self, x=None, v=None) -> State:
@@ -141,32 +142,46 @@ class Model:
         return courant_dt(self.mesh, params, self.scene.density)
 
     def omega_max(self, params) -> float:
-        """Largest angular frequency ω_max = sqrt(λ_max(M⁻¹K)) at rest, free dofs (ARPACK on the
-        sparse jacfwd stiffness, float64)."""
+        """Largest angular frequency ω_max = sqrt(λ_max(M⁻¹K)) at rest over free dofs, K = −∂f/∂x
+        of the internal force (ARPACK on the sparse jacfwd stiffness, float64); cached per (λ, μ)."""
         from .integrators import omega_max
 
-        fixed = np.zeros((self.mesh.n_nodes, 3), bool)
-        for b in self.bound:
-            if b.fixed is not None:
-                fixed |= b.fixed
-        return omega_max(self.mesh, params, np.asarray(self.disc.mass, np.float64), fixed)
+        key = (float(params.lam), float(params.mu))
+        if key not in self._omega_cache:
+            fixed = np.zeros((self.mesh.n_nodes, 3), bool)
+            for b in self.bound:
+                if b.fixed is not None:
+                    fixed |= b.fixed
+            self._omega_cache[key] = omega_max(self.mesh, params, np.asarray(self.disc.mass, np.float64), fixed)
+        return self._omega_cache[key]
+
+    def penalty_omega(self) -> float:
+        """``max sqrt(k/m_a)`` over the nodes a penalty tool can touch (0 without a tool)."""
+        return max((b.penalty_omega for b in self.bound if b.penalty_omega), default=0.0)
 
     def stable_dt(self, params) -> float:
-        """``2/ω_max``: the undamped explicit (symplectic Euler) stability limit at rest."""
-        return 2.0 / self.omega_max(params)
+        """``2/ω``, ω² = ω_max² + max k/m: the undamped explicit (symplectic Euler) limit at rest,
+        including a penalty tool's contact stiffness where the scene has one."""
+        w = np.hypot(self.omega_max(params), self.penalty_omega())
+        return 2.0 / w
+
+    def dt_limit(self, params) -> tuple[float, float, float]:
+        """``(limit, courant, stable)``: this scheme's Δt limit ``courant_factor × min(courant,
+        stable)`` with eq 10's Courant Δt and :meth:`stable_dt`."""
+        courant, stable = self.courant_dt(params), self.stable_dt(params)
+        return self.integrator.courant_factor * min(courant, stable), courant, stable
 
     def check_dt(self, dt: float, params) -> None:
-        """Raise :class:`StabilityError` if Δt exceeds this scheme's limit.
+        """Raise :class:`StabilityError` if Δt exceeds :meth:`dt_limit`.
 
-        The limit is ``courant_factor × min(eq 10's Courant Δt, 2/ω_max)``: eq 10 with the
-        shortest edge can overestimate the stable step of tets (by 1.6× on the column).
+        Eq 10 with the shortest edge can overestimate the stable step of tets (by 1.6× on the
+        column), hence the minimum with ``2/ω``.
         """
-        courant, stable = self.courant_dt(params), self.stable_dt(params)
-        limit = self.integrator.courant_factor * min(courant, stable)
+        limit, courant, stable = self.dt_limit(params)
         if float(dt) > limit:
             raise StabilityError(
                 f"Δt = {float(dt):.4g} exceeds the {self.integrator.name} limit {limit:.4g} "
-                f"({self.integrator.courant_factor:g} × min(Courant Δt {courant:.4g} (eq 10), 2/ω_max {stable:.4g}); "
+                f"({self.integrator.courant_factor:g} × min(Courant Δt {courant:.4g} (eq 10), 2/ω {stable:.4g}); "
                 f"λ={float(params.lam):g}, μ={float(params.mu):g}, ρ={self.scene.density:g}); use a smaller Δt"
             )
 

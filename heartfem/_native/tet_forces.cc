@@ -5,8 +5,8 @@
 //   F = sum_k x_k (x) gradN_k,  eps = F^T F - I,  sigma = lam tr(eps) I + 2 mu eps
 //   [+ nu = F^T Fdot + Fdot^T F,  sigma += phi tr(nu) I + 2 psi nu]
 //   f_k = -(w/2) F sigma gradN_k          -> slot forces fe[c][k*Q + e]
-// Pass 2, per node a: f_a = sum over its incidence list of slot forces (a gather, no scatter
-// conflicts, so node ranges split across threads).
+// Pass 2, per node a: f_a = sum over its incidence list (CSR: ptr, idx) of slot forces (a
+// gather, no scatter conflicts, so node ranges split across threads).
 // Both passes split over XLA's intra-op thread pool when the mesh is large enough.
 #include <algorithm>
 #include <atomic>
@@ -77,7 +77,7 @@ void element_pass(int64_t e0, int64_t e1, int64_t Q, const T* __restrict x, cons
 }
 
 template <typename T>
-void node_pass(int64_t n0, int64_t n1, int64_t Q, int64_t V, const int32_t* __restrict inc,
+void node_pass(int64_t n0, int64_t n1, int64_t Q, const int32_t* __restrict ptr, const int32_t* __restrict idx,
                const T* __restrict fe, T* __restrict f) {
   const int64_t plane = 4 * Q + 1;  // slot forces of one component, plus a zero pad entry
   const T* f0 = fe;
@@ -85,9 +85,8 @@ void node_pass(int64_t n0, int64_t n1, int64_t Q, int64_t V, const int32_t* __re
   const T* f2 = fe + 2 * plane;
   for (int64_t n = n0; n < n1; ++n) {
     T s0 = 0, s1 = 0, s2 = 0;
-    const int32_t* row = inc + n * V;
-    for (int64_t s = 0; s < V; ++s) {
-      const int32_t r = row[s];
+    for (int32_t s = ptr[n]; s < ptr[n + 1]; ++s) {
+      const int32_t r = idx[s];
       s0 += f0[r];
       s1 += f1[r];
       s2 += f2[r];
@@ -122,12 +121,13 @@ void parallel_for(ffi::ThreadPool& pool, int64_t n, int64_t parts, Body body) {
 template <typename T, ffi::DataType DT>
 ffi::Error TetForcesImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<ffi::S32> tets,
                          ffi::Buffer<DT> grad, ffi::Buffer<DT> weight, ffi::Buffer<DT> params,
-                         ffi::Buffer<ffi::S32> inc, ffi::ResultBuffer<DT> out, bool damping,
+                         ffi::Buffer<ffi::S32> inc_ptr, ffi::Buffer<ffi::S32> inc_idx, ffi::ResultBuffer<DT> out,
+                         bool damping,
                          int64_t min_parallel) {
   const int64_t N = x.dimensions()[0];
   const int64_t Q = weight.dimensions()[0];
-  const int64_t V = inc.dimensions()[1];
-  if (tets.element_count() != 4 * Q || grad.element_count() != 12 * Q || inc.dimensions()[0] != N)
+  if (tets.element_count() != 4 * Q || grad.element_count() != 12 * Q || inc_ptr.element_count() != N + 1 ||
+      inc_idx.element_count() != 4 * Q)
     return ffi::Error::InvalidArgument("tet_forces: inconsistent shapes");
   const T* p = params.typed_data();
   const T lam = p[0], mu = p[1], phi = p[2], psi = p[3];
@@ -147,7 +147,7 @@ ffi::Error TetForcesImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
                              weight.typed_data(), lam, mu, phi, psi, fe);
   };
   parallel_for(pool, Q, parts, epass);
-  auto npass = [&](int64_t lo, int64_t hi) { node_pass<T>(lo, hi, Q, V, inc.typed_data(), fe, out->typed_data()); };
+  auto npass = [&](int64_t lo, int64_t hi) { node_pass<T>(lo, hi, Q, inc_ptr.typed_data(), inc_idx.typed_data(), fe, out->typed_data()); };
   parallel_for(pool, N, parts, npass);
   return ffi::Error::Success();
 }
@@ -163,6 +163,7 @@ ffi::Error TetForcesImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
       .Arg<ffi::Buffer<DT>>()                  \
       .Arg<ffi::Buffer<DT>>()                  \
       .Arg<ffi::Buffer<DT>>()                  \
+      .Arg<ffi::Buffer<ffi::S32>>()            \
       .Arg<ffi::Buffer<ffi::S32>>()            \
       .Ret<ffi::Buffer<DT>>()                  \
       .Attr<bool>("damping")                   \

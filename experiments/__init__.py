@@ -1,0 +1,1 @@
+"""Studies and benchmarks: thin scripts that read a config, call the libraries, write results."""

@@ -1,0 +1,99 @@
+"""The paper's Table 1, rerun: each model with each integrator at the paper's Δt (issue 2, item 10).
+
+    python -m experiments.table1 [--out results/table1] [--t-end-scale 1.0]
+
+For ``configs/table1_{column,ellipsoids,heart}.toml`` and forward Euler, symplectic Euler and the
+semi-implicit filter, runs the config's interaction at the paper's Δt and reports: element
+count, eq 10's Courant Δt, ``2/ω_max`` (the undamped explicit limit from the sparse jacfwd
+stiffness), the paper's Δt as a fraction of both, whether the run stayed stable (finite, and the
+largest displacement below the model's size) and steps per second after compilation.  Writes
+``table1.csv``, ``table1.json`` and ``table1.md`` into ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+import heartfem as hf
+from heartfem.config import load_config
+
+CONFIGS = ("table1_column", "table1_ellipsoids", "table1_heart")
+INTEGRATORS = ("forward_euler", "symplectic", "semi_implicit")
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def run_case(cfg, integrator: str, t_end_scale: float) -> dict:
+    scene = cfg.build_scene()
+    model = scene.compile(integrator)
+    th = cfg.params()
+    dt = cfg.time.dt
+    save = cfg.time.save_every
+    n = max(save, int(round(cfg.time.n_steps * t_end_scale / save)) * save)
+    s0 = model.initial_state()
+    jax.block_until_ready(hf.simulate(model, s0, th, dt, n, save))  # compile
+    t = time.perf_counter()
+    traj = jax.block_until_ready(hf.simulate(model, s0, th, dt, n, save))
+    wall = time.perf_counter() - t
+    mesh = scene.mesh
+    size = float(np.ptp(mesh.points, axis=0).max())
+    u = np.asarray(traj.x) - mesh.points[None]
+    umax = float(np.nanmax(np.linalg.norm(u, axis=-1))) if np.isfinite(u).any() else float("inf")
+    stable = int(traj.first_bad) == -1 and umax < size
+    courant = model.courant_dt(th)
+    stable_dt = model.stable_dt(th)
+    return {
+        "model": cfg.name, "integrator": integrator, "n_tets": int(mesh.n_tets), "dt_paper": dt,
+        "courant_dt": courant, "stable_dt_2_over_omega": stable_dt, "dt_over_courant": dt / courant,
+        "dt_over_stable": dt / stable_dt, "steps": n, "stable": bool(stable),
+        "first_bad_time": float(traj.t[int(traj.first_bad)]) if int(traj.first_bad) >= 0 else None,
+        "max_displacement": umax, "model_size": size, "steps_per_second": n / wall,
+    }
+
+
+def markdown(rows) -> str:
+    head = ("| model | tets | integrator | paper Δt | Courant Δt (eq 10) | 2/ω_max | Δt/(2/ω_max) | stable | "
+            "max ‖u‖ | steps/s |\n|---|---|---|---|---|---|---|---|---|---|\n")
+    body = "".join(
+        f"| {r['model'].removeprefix('table1_')} | {r['n_tets']} | {r['integrator']} | {r['dt_paper']:.3g} | "
+        f"{r['courant_dt']:.3g} | {r['stable_dt_2_over_omega']:.3g} | {r['dt_over_stable']:.3g} | "
+        f"{'yes' if r['stable'] else 'no (t=' + format(r['first_bad_time'] or float('nan'), '.3g') + ')'} | "
+        f"{r['max_displacement']:.3g} | {r['steps_per_second']:.3g} |\n"
+        for r in rows
+    )
+    return head + body
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="results/table1")
+    ap.add_argument("--t-end-scale", type=float, default=1.0, help="fraction of each config's t_end to run")
+    ap.add_argument("--configs", default=",".join(CONFIGS))
+    args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = []
+    for name in args.configs.split(","):
+        cfg = load_config(ROOT / "configs" / f"{name}.toml")
+        for integ in INTEGRATORS:
+            r = run_case(cfg, integ, args.t_end_scale)
+            rows.append(r)
+            print(f"{name:18s} {integ:13s} stable={r['stable']!s:5s} {r['steps_per_second']:9.0f} steps/s", flush=True)
+    with open(out / "table1.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    (out / "table1.json").write_text(json.dumps(rows, indent=1))
+    (out / "table1.md").write_text(markdown(rows))
+    print(markdown(rows))
+
+
+if __name__ == "__main__":
+    main()
