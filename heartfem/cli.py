@@ -108,6 +108,7 @@ def simulate_chunked(model, state0, params, dt, n_steps: int, save_every: int, *
     t0 = jnp.asarray(0.0, model.dtype)
     ts, xs, vs = [np.asarray(t0)[None]], [np.asarray(state.x)[None]], [np.asarray(state.v)[None]]
     compiled, compile_s, run_s, steps = {}, 0.0, 0.0, 0
+    first_bad, reason, elem = np.int64(-1), np.int32(0), np.int32(-1)
     for k in plan:
         n = k * save_every
         if n not in compiled:
@@ -120,6 +121,9 @@ def simulate_chunked(model, state0, params, dt, n_steps: int, save_every: int, *
         # to host first: slicing device arrays would dispatch (and compile) small ops
         th, xh, vh = np.asarray(tr.t), np.asarray(tr.x), np.asarray(tr.v)
         bad = int(tr.first_bad)
+        if bad >= 0 and first_bad < 0:  # frame index in the concatenated trajectory
+            first_bad = np.int64(sum(len(a) for a in ts) + bad - 1)
+            reason, elem = np.int32(tr.reason), np.int32(tr.bad_element)
         run_s += time.perf_counter() - tic
         ts.append(th[1:])
         xs.append(xh[1:])
@@ -132,11 +136,9 @@ def simulate_chunked(model, state0, params, dt, n_steps: int, save_every: int, *
         if bad >= 0 and stop_on_bad:
             break
     t, x, v = np.concatenate(ts), np.concatenate(xs), np.concatenate(vs)
-    finite = np.isfinite(x).all(axis=(1, 2)) & np.isfinite(v).all(axis=(1, 2))
-    first_bad = np.int64(-1 if finite.all() else int(np.argmin(finite)))
     info = {"compile_seconds": compile_s, "simulate_seconds": run_s, "steps_run": steps,
             "chunks": len(plan)}
-    return Trajectory(t, x, v, first_bad), info
+    return Trajectory(t, x, v, first_bad, reason, elem), info
 
 
 # --------------------------------------------------------------------------------------------
@@ -296,9 +298,14 @@ def _run(cfg: RunConfig, args) -> int:
               f"{kinetic:.4g}")
         print(f"  wrote {out}/ ({', '.join(summary['files'])})")
     if first_bad >= 0:
-        last = f"; the last finite frame is t = {float(t[first_bad - 1]):g}" if first_bad > 0 else ""
-        print(f"{PROG}: error: the state stopped being finite by t = {float(t[first_bad]):g} "
-              f"(saved frame {first_bad}){last}; the run stopped there (files in {out}/). "
+        from .scene import INVERTED, REASONS
+
+        what = REASONS.get(int(traj.reason), "the state failed")
+        if int(traj.reason) == INVERTED:
+            what += f": element {int(traj.bad_element)}"
+        last = f"; the last good frame is t = {float(t[first_bad - 1]):g}" if first_bad > 0 else ""
+        print(f"{PROG}: error: {what} by t = {float(t[first_bad]):g} (step ≈ {int(round(float(t[first_bad]) / tc.dt))}, "
+              f"saved frame {first_bad}){last}; the run stopped there (files in {out}/). "
               f"Δt = {tc.dt:g}, {tc.integrator} limit {limit:.4g}: try a smaller Δt or "
               f"check_dt = true", file=sys.stderr)
         return 1

@@ -35,20 +35,39 @@ class StabilityError(ValueError):
     """Δt beyond a scheme's stability bound, or a state that blew up."""
 
 
+OK, NONFINITE, INVERTED = 0, 1, 2
+REASONS = {OK: "ok", NONFINITE: "the state is not finite", INVERTED: "an element inverted (det F <= 0)"}
+
+
 class Trajectory(NamedTuple):
     """Saved frames: ``t (S,)``, ``x (S,N,3)``, ``v (S,N,3)``; frame 0 is the initial state.
 
-    ``first_bad``: index of the first saved frame that is not finite, or −1 when all are.
+    ``first_bad``: index of the first saved frame that failed the health check, or −1.
+    ``reason``: 0 ok, 1 non-finite state, 2 an inverted element (``bad_element`` names it).
+    After a failure :func:`simulate` stops stepping: later frames repeat the failed one.
     """
 
     t: jax.Array
     x: jax.Array
     v: jax.Array
     first_bad: jax.Array
+    reason: jax.Array = np.int32(0)
+    bad_element: jax.Array = np.int32(-1)
 
     @property
     def final(self) -> State:
         return State(self.x[-1], self.v[-1])
+
+    def raise_if_bad(self, dt=None) -> None:
+        """Raise :class:`StabilityError` naming the frame, time (and step), element and reason."""
+        k = int(self.first_bad)
+        if k < 0:
+            return
+        t = float(np.asarray(self.t)[k])
+        step = f", step ≈ {int(round((t - float(np.asarray(self.t)[0])) / float(dt)))}" if dt else ""
+        elem = f", element {int(self.bad_element)}" if int(self.reason) == INVERTED else ""
+        raise StabilityError(f"simulation failed at saved frame {k} (t = {t:.6g}{step}{elem}): "
+                             f"{REASONS.get(int(self.reason), 'unknown')}")
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -120,6 +139,21 @@ class Model:
     def rest_blocks(self, params, wrt: str = "x"):
         """Each node's 3×3 block of ∂f/∂x (or ∂f/∂v) at rest, by ``jax.jacfwd`` (eq 11's J)."""
         return nodal_blocks(self.X, params, self.disc, damping=self.damping and wrt == "v", wrt=wrt)
+
+    def min_det_f(self, x):
+        """Smallest ``det F`` over the linear tets and the element where it occurs (for inversion)."""
+        sup, grad = self.disc.supports[0], self.disc.grads[0]
+        F = jnp.einsum("qki,qkj->qij", x[sup], grad)
+        J = jnp.linalg.det(F)
+        k = jnp.argmin(J)
+        return J[k], k.astype(jnp.int32)
+
+    def health(self, state: State):
+        """``(reason, element)`` of a state: 0 ok, 1 non-finite, 2 inverted element."""
+        finite = jnp.all(jnp.isfinite(state.x)) & jnp.all(jnp.isfinite(state.v))
+        jmin, k = self.min_det_f(state.x)
+        reason = jnp.where(~finite, NONFINITE, jnp.where(jmin <= 0, INVERTED, OK)).astype(jnp.int32)
+        return reason, jnp.where(reason == INVERTED, k, -1).astype(jnp.int32)
 
     def energy(self, state: State, params) -> dict:
         """Kinetic, elastic (St Venant–Kirchhoff) and gravity energies of a state."""
@@ -195,14 +229,18 @@ class Model:
         return (vv, a)
 
 
-@functools.partial(jax.jit, static_argnames=("model", "n_steps", "save_every", "checkpoint"))
+@functools.partial(jax.jit, static_argnames=("model", "n_steps", "save_every", "checkpoint", "monitor"))
 def simulate(model: Model, state0: State, params, dt, n_steps: int, save_every: int = 1, t0=0.0,
-             checkpoint: bool = False) -> Trajectory:
+             checkpoint: bool = False, monitor: bool = True) -> Trajectory:
     """Run ``n_steps`` steps of Δt under ``lax.scan``, saving every ``save_every`` steps.
 
     Returns a :class:`Trajectory` with ``n_steps // save_every + 1`` frames (frame 0 = state0).
     ``checkpoint=True`` rematerialises each block of ``save_every`` steps in reverse mode, so
     ``jax.grad`` memory grows with the number of saves, not of steps.  θ, Δt and t0 are traced.
+
+    ``monitor``: at every save, check the state (finite, no inverted tet); after the first failure
+    stop stepping and report it (:attr:`Trajectory.first_bad`, ``reason``, ``bad_element``;
+    :meth:`Trajectory.raise_if_bad`), so a blow-up never runs on to NaN silently.
     """
     if n_steps % save_every:
         raise ValueError(f"n_steps ({n_steps}) must be a multiple of save_every ({save_every})")
@@ -215,17 +253,34 @@ def simulate(model: Model, state0: State, params, dt, n_steps: int, save_every: 
         state, t = carry
         return (model(state, params, dt, t, aux), t + dt), None
 
-    def block(carry, _):
-        (state, t), _ = jax.lax.scan(one, carry, None, length=save_every)
-        return (state, t), (t, state.x, state.v)
+    def advance(carry):
+        return jax.lax.scan(one, carry, None, length=save_every)[0]
 
     if checkpoint:
-        block = jax.checkpoint(block)
+        advance = jax.checkpoint(advance)
+
+    def block(carry, _):
+        st, t, reason, elem = carry
+        if monitor:
+            st, t = jax.lax.cond(reason == OK, advance, lambda c: c, (st, t))
+            r, e = model.health(st)
+            elem = jnp.where(reason == OK, e, elem)
+            reason = jnp.where(reason == OK, r, reason)
+        else:
+            st, t = advance((st, t))
+        return (st, t, reason, elem), (t, st.x, st.v, reason)
+
     state0 = State(jnp.asarray(state0.x, model.dtype), jnp.asarray(state0.v, model.dtype))
-    _, (ts, xs, vs) = jax.lax.scan(block, (state0, t0), None, length=n_steps // save_every)
+    r0, e0 = model.health(state0) if monitor else (jnp.int32(OK), jnp.int32(-1))
+    init = (state0, t0, r0, e0)
+    (_, _, reason, elem), (ts, xs, vs, rs) = jax.lax.scan(block, init, None, length=n_steps // save_every)
     ts = jnp.concatenate([t0[None], ts])
     xs = jnp.concatenate([state0.x[None], xs])
     vs = jnp.concatenate([state0.v[None], vs])
-    finite = jnp.all(jnp.isfinite(xs), axis=(1, 2)) & jnp.all(jnp.isfinite(vs), axis=(1, 2))
-    first_bad = jnp.where(jnp.all(finite), -1, jnp.argmin(finite))
-    return Trajectory(ts, xs, vs, first_bad)
+    if monitor:
+        bad = jnp.concatenate([r0[None], rs]) != OK
+    else:
+        bad = ~(jnp.all(jnp.isfinite(xs), axis=(1, 2)) & jnp.all(jnp.isfinite(vs), axis=(1, 2)))
+        reason = jnp.where(jnp.any(bad), NONFINITE, OK).astype(jnp.int32)
+    first_bad = jnp.where(jnp.any(bad), jnp.argmax(bad), -1)
+    return Trajectory(ts, xs, vs, first_bad, reason, elem)

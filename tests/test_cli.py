@@ -150,7 +150,7 @@ def test_errors_exit_2_with_key_and_no_traceback(tiny, tmp_path, capsys):
     assert rc == 2 and err.startswith("heartfem: error: Δt = 0.05 exceeds the symplectic limit")
 
 
-def test_non_finite_run_exits_1_naming_the_time(tiny, tmp_path, capsys):
+def test_blow_up_exits_1_naming_the_time_step_element_and_reason(tiny, tmp_path, capsys):
     bad = tmp_path / "blowup.toml"
     text = tiny.read_text().replace("dt = 0.002", "dt = 0.2").replace("t_end = 0.08", "t_end = 40.0")
     text = text.replace("times = [0.0, 0.02, 0.021]\nvalues = [0.0, 1.0, 0.0]\n", "")  # a constant load
@@ -158,7 +158,8 @@ def test_non_finite_run_exits_1_naming_the_time(tiny, tmp_path, capsys):
     rc, out, err = run(capsys, "run", bad, "--out", tmp_path / "o", "-q", "--chunk", "5")
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert rc == 1 and s["first_bad"] > 0 and s["steps_run"] < 200  # stopped at the bad chunk
-    assert f"stopped being finite by t = {s['first_bad_time']:g} (saved frame {s['first_bad']})" in err
+    assert f"by t = {s['first_bad_time']:g} (step ≈ " in err and f"saved frame {s['first_bad']})" in err
+    assert "an element inverted (det F <= 0): element " in err or "the state is not finite" in err
 
 
 # ------------------------------------------------------------------ heartfem info

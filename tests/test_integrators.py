@@ -150,3 +150,20 @@ def test_simulate_reports_blow_up_frame(x64):
     assert k > 0
     assert np.all(np.isfinite(np.asarray(traj.x[:k])))
     assert not np.all(np.isfinite(np.asarray(traj.x[k])))
+
+
+def test_simulate_stops_at_an_inverted_element_and_names_it(x64):
+    """Crushing the column past St Venant–Kirchhoff's limit load inverts tets: the run stops there."""
+    mesh = hf.shapes.column(1)
+    crush = hf.NodalLoad("top", (0.0, 0.0, -400.0))
+    model = hf.Scene(mesh, (hf.FixedNodes("bottom"), crush), damping=True, dtype="float64").compile()
+    dt = 0.2 * model.stable_dt(TH)
+    traj = hf.simulate(model, model.initial_state(), TH._replace(psi=1.0), dt, 4000, 20)
+    k = int(traj.first_bad)
+    assert k > 0 and int(traj.reason) == 2 and 0 <= int(traj.bad_element) < mesh.n_tets
+    jmin, e = model.min_det_f(traj.x[k])
+    assert float(jmin) <= 0 and int(e) == int(traj.bad_element)
+    assert float(model.min_det_f(traj.x[k - 1])[0]) > 0
+    np.testing.assert_array_equal(np.asarray(traj.x[-1]), np.asarray(traj.x[k]))  # stopped stepping
+    with pytest.raises(hf.StabilityError, match=rf"element {int(traj.bad_element)}\): an element inverted"):
+        traj.raise_if_bad(dt)
