@@ -117,7 +117,7 @@ def simulate_chunked(model, state0, params, dt, n_steps: int, save_every: int, *
                                          t0=t0).compile()
             compile_s += time.perf_counter() - tic
         tic = time.perf_counter()
-        tr = compiled[n](state, params, dt, t0=t0)
+        tr = compiled[n](state, params, dt, t0=t0, disc=model.disc)
         # to host first: slicing device arrays would dispatch (and compile) small ops
         th, xh, vh = np.asarray(tr.t), np.asarray(tr.x), np.asarray(tr.v)
         bad = int(tr.first_bad)

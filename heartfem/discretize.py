@@ -139,6 +139,10 @@ class Discretization:
     ``supports[g] (Q_g, K_g)`` int32, ``grads[g] (Q_g, K_g, 3)``, ``weights[g] (Q_g,)``;
     ``mass (N,)`` lumped nodal masses; ``native``: group 0 again in the native CPU kernel's layout
     when it is a linear-tet group (else None).  ``n_nodes`` is static.
+
+    Scenes with an EFG patch (:mod:`heartfem.efg`) also carry ``active (N,1)`` — 1 for nodes that
+    move, 0 for FE nodes under the patch and unused particle slots, which are frozen — and
+    ``rest (N,3)``, the rest positions of all nodes including particles.  Both are None otherwise.
     """
 
     supports: tuple
@@ -147,6 +151,8 @@ class Discretization:
     mass: jax.Array
     native: NativeTets | None
     n_nodes: int = dataclasses.field(metadata=dict(static=True))
+    active: jax.Array | None = None
+    rest: jax.Array | None = None
 
     @property
     def dtype(self):
@@ -156,22 +162,30 @@ class Discretization:
         nat = self.native
         if nat is not None:
             nat = dataclasses.replace(nat, grad=nat.grad.astype(dtype), weight=nat.weight.astype(dtype))
+        cast = lambda a: None if a is None else a.astype(dtype)  # noqa: E731
         return dataclasses.replace(
             self,
             grads=tuple(g.astype(dtype) for g in self.grads),
             weights=tuple(w.astype(dtype) for w in self.weights),
             mass=self.mass.astype(dtype),
             native=nat,
+            active=cast(self.active),
+            rest=cast(self.rest),
         )
 
 
-def discretize(groups: Sequence[QuadratureGroup], mass: np.ndarray, dtype=jnp.float32) -> Discretization:
-    """Stack host groups and masses into a :class:`Discretization` of ``dtype``."""
+def discretize(groups: Sequence[QuadratureGroup], mass: np.ndarray, dtype=jnp.float32, *, active=None,
+               rest=None) -> Discretization:
+    """Stack host groups and masses into a :class:`Discretization` of ``dtype``.
+
+    ``active (N,)`` and ``rest (N,3)``: optional, for scenes with an EFG patch (see the class)."""
     mass = np.asarray(mass, dtype=np.float64)
     n_nodes = int(len(mass))
     for g in groups:
         if g.support.max(initial=-1) >= n_nodes:
             raise ValueError(f"group {g.name!r} references node {g.support.max()} but there are {n_nodes} nodes")
+    if active is not None:
+        mass = np.where(np.asarray(active) > 0, mass, np.where(mass > 0, mass, 1.0))
     if np.any(mass <= 0):
         bad = int(np.flatnonzero(mass <= 0)[0])
         raise ValueError(f"node {bad} has non-positive mass {mass[bad]}: is it used by any element?")
@@ -193,6 +207,8 @@ def discretize(groups: Sequence[QuadratureGroup], mass: np.ndarray, dtype=jnp.fl
         mass=jnp.asarray(mass, dtype),
         native=native,
         n_nodes=n_nodes,
+        active=None if active is None else jnp.asarray(np.asarray(active, np.float64)[:, None], dtype),
+        rest=None if rest is None else jnp.asarray(rest, dtype),
     )
 
 

@@ -94,6 +94,9 @@ def point_forces(
     h = -0.5 * weight
     P = [[h * sum(F[i][m] * sig[m][j] for m in range(3)) for j in range(3)] for i in range(3)]
     K = grad.shape[-2]
+    if K > 8:  # large (EFG) supports: one broadcast contraction instead of 3K unrolled outputs
+        Pm = jnp.stack([jnp.stack(row, axis=-1) for row in P], axis=-2)  # (..., 3, 3)
+        return jnp.einsum("...ij,...kj->...ki", Pm, grad)
     flat = [sum(P[i][j] * grad[..., k, j] for j in range(3)) for k in range(K) for i in range(3)]
     flat = [jnp.broadcast_to(c, jnp.shape(weight)) for c in flat]
     flat = _fused(flat)

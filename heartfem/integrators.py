@@ -46,15 +46,17 @@ class State(NamedTuple):
     v: jnp.ndarray
 
 
-def omega_max(mesh, params: Params, mass: np.ndarray, fixed: np.ndarray | None = None) -> float:
-    """``sqrt(λ_max(M⁻¹K))`` at rest over free dofs: K = −∂f/∂x from :func:`force_jacobian`,
-    M the lumped masses (N,), ``fixed`` an optional (N,3) mask of held components."""
+def omega_max(mesh, params: Params, mass: np.ndarray, fixed: np.ndarray | None = None, K=None) -> float:
+    """``sqrt(λ_max(M⁻¹K))`` at rest over free dofs: K = −∂f/∂x from :func:`force_jacobian`
+    (or the given sparse K), M the lumped masses (N,), ``fixed`` an optional (N,3) mask of held
+    components."""
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
 
     from .jacobian import force_jacobian
 
-    K = -force_jacobian(mesh, Params(params.lam, params.mu, 0.0, 0.0))
+    if K is None:
+        K = -force_jacobian(mesh, Params(params.lam, params.mu, 0.0, 0.0))
     m = np.repeat(np.asarray(mass, np.float64), 3)
     free = np.ones(m.size, bool) if fixed is None else ~np.asarray(fixed).reshape(-1)
     s = sp.diags(1.0 / np.sqrt(m[free]))

@@ -24,7 +24,8 @@ from .discretize import Discretization, from_mesh
 from .forces import point_forces
 from .material import Params
 
-__all__ = ["element_jacobians", "nodal_blocks", "assemble_sparse", "force_jacobian", "local_jacobians"]
+__all__ = ["element_jacobians", "nodal_blocks", "assemble_sparse", "force_jacobian", "local_jacobians",
+           "disc_force_jacobian"]
 
 
 def local_jacobians(fn, xl: Float[Array, "M K 3"], *args) -> Float[Array, "M 3K 3K"]:
@@ -77,6 +78,29 @@ def _diag_blocks(blocks, support, n_nodes):
     return jnp.zeros((n_nodes, 3, 3), blocks.dtype).at[support].add(diag)
 
 
+def _piola(F, Fd, params: Params, damping: bool):
+    """``P = ½ F σ`` (so ``f_k = −w P ∇N_k``, eq 8), σ from :mod:`heartfem.material`."""
+    from .material import elastic_stress, strain, strain_rate, viscous_stress
+
+    sig = elastic_stress(strain(F), params)
+    if damping:
+        sig = sig + viscous_stress(strain_rate(F, Fd), params)
+    return 0.5 * F @ sig
+
+
+def _diag_blocks_by_tangent(x, v, params, sup, grad, w, n_nodes, damping, wrt):
+    """Own-slot blocks ``∂f_k/∂x_k = −w Σ_ab ∂P_ia/∂F_jb g_ka g_kb`` from ``jax.jacfwd`` of P(F)
+    (or of P(Ḟ) for ``wrt="v"``): O(K) per point instead of the O(K²) full element Jacobian."""
+    F = jnp.einsum("qki,qkj->qij", x[sup], grad)
+    Fd = jnp.einsum("qki,qkj->qij", v[sup], grad)
+    if wrt == "x":
+        C = jax.vmap(jax.jacfwd(lambda f, fd: _piola(f, fd, params, damping)))(F, Fd)  # (Q,3,3,3,3)
+    else:
+        C = jax.vmap(jax.jacfwd(lambda fd, f: _piola(f, fd, params, damping)))(Fd, F)
+    blocks = -w[:, None, None, None] * jnp.einsum("qiajb,qka,qkb->qkij", C, grad, grad)
+    return jnp.zeros((n_nodes, 3, 3), blocks.dtype).at[sup].add(blocks)
+
+
 def nodal_blocks(
     x: Float[Array, "N 3"],
     params: Params,
@@ -86,11 +110,22 @@ def nodal_blocks(
     damping: bool = False,
     wrt: str = "x",
 ) -> Float[Array, "N 3 3"]:
-    """Each node's own block ``∂f_a/∂x_a`` (or ``∂f_a/∂v_a``), neighbours fixed, summed over groups."""
+    """Each node's own block ``∂f_a/∂x_a`` (or ``∂f_a/∂v_a``), neighbours fixed, summed over groups.
+
+    Linear tets use the element ``jax.jacfwd`` (12×12); groups with larger supports (EFG) use
+    ``jax.jacfwd`` of the stress with respect to F, contracted with each slot's gradient.
+    """
     out = jnp.zeros((disc.n_nodes, 3, 3), x.dtype)
+    vv = jnp.zeros_like(x) if v is None else v
     for g in range(len(disc.supports)):
-        blocks = element_jacobians(x, v, params, disc, g, damping=damping, wrt=wrt)
-        out = out + _diag_blocks(blocks, disc.supports[g], disc.n_nodes)
+        if disc.supports[g].shape[1] <= 4:
+            blocks = element_jacobians(x, v, params, disc, g, damping=damping, wrt=wrt)
+            out = out + _diag_blocks(blocks, disc.supports[g], disc.n_nodes)
+        elif wrt == "v" and not damping:
+            continue
+        else:
+            out = out + _diag_blocks_by_tangent(x, vv, params, disc.supports[g], disc.grads[g], disc.weights[g],
+                                                disc.n_nodes, damping, wrt)
     return out
 
 
@@ -123,3 +158,37 @@ def force_jacobian(mesh, params: Params, density: float = 1.0, x=None, *, v=None
     blocks = jax.jit(element_jacobians, static_argnames=("group", "damping", "wrt"))(
         X, V, p, disc, 0, damping=damping, wrt=wrt)
     return assemble_sparse(blocks, mesh.tets, mesh.n_nodes)
+
+
+def disc_force_jacobian(disc: Discretization, x, params: Params, *, chunk: int = 256) -> sp.csr_matrix:
+    """Global sparse ``∂f/∂x`` of every quadrature group of ``disc`` (FE and EFG), float64.
+
+    Element blocks come from :func:`element_jacobians` (``jax.jacfwd``), ``chunk`` points at a
+    time so an EFG group's large supports never sit in memory at once.  Zero-weight points
+    (switched-off cells, padding) contribute nothing.
+    """
+    X = jnp.asarray(x, jnp.float64)
+    p = Params(*(jnp.asarray(q, jnp.float64) for q in params))
+    d64 = disc.astype(jnp.float64)
+    parts = []
+    fn = jax.jit(lambda xg, g, w: local_jacobians(
+        lambda xe, ge, we: point_forces(xe, None, ge, we, p, False), xg, g, w))
+    for sup, grad, w in zip(d64.supports, d64.grads, d64.weights):
+        on = np.flatnonzero(np.asarray(w) > 0)
+        sup_h = np.asarray(sup)
+        for s in range(0, on.size, chunk):
+            idx = on[s:s + chunk]
+            n_real = idx.size
+            idx = np.concatenate([idx, np.full(chunk - n_real, idx[0])])  # one compiled shape
+            blocks = np.asarray(fn(X[sup[idx]], grad[idx], w[idx]))[:n_real]
+            parts.append((blocks, sup_h[idx[:n_real]]))
+    rows, cols, vals = [], [], []
+    for blocks, support in parts:
+        M, K = support.shape
+        dof = (3 * support[:, :, None] + np.arange(3)).reshape(M, 3 * K)
+        rows.append(np.broadcast_to(dof[:, :, None], blocks.shape).reshape(-1))
+        cols.append(np.broadcast_to(dof[:, None, :], blocks.shape).reshape(-1))
+        vals.append(blocks.reshape(-1))
+    n = 3 * disc.n_nodes
+    A = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+    return A.tocsr()

@@ -80,6 +80,8 @@ class Scene:
     density: float = 1.0
     damping: bool = True
     dtype: str = "float32"
+    refinement: object = None  # heartfem.efg.Refinement: an EFG patch (None: plain FE, no EFG code)
+    refinement_centre: tuple | None = None
 
     def compile(self, integrator="symplectic") -> "Model":
         return Model(self, get_integrator(integrator))
@@ -95,14 +97,56 @@ class Model:
         self.damping = bool(scene.damping)
         mesh = scene.mesh
         self.mesh = mesh
-        self.disc: Discretization = from_mesh(mesh, scene.density, self.dtype)
-        self.X = jnp.asarray(mesh.points, self.dtype)
-        mass = np.asarray(self.disc.mass, np.float64)
+        self.n_fe = mesh.n_nodes
+        fe_disc = from_mesh(mesh, scene.density, self.dtype)
+        mass = np.asarray(fe_disc.mass, np.float64)
         self.bound: list[Bound] = [e.bind(mesh, mass, self.dtype) for e in scene.effects]
         self._forces = [b.force for b in self.bound if b.force is not None]
         self._constraints = [b.constrain for b in self.bound if b.constrain is not None]
-        self._inv_mass = (1.0 / self.disc.mass)[:, None]
+        self.patch = None
+        self._particle_forces = []
+        if scene.refinement is not None:
+            from .efg import build_patch
+
+            if scene.refinement_centre is None:
+                raise ValueError("a Scene with a refinement needs refinement_centre")
+            keep = np.zeros(mesh.n_nodes, bool)
+            for b in self.bound:
+                if b.fixed is not None:
+                    keep |= b.fixed.any(axis=1)
+            self._keep = keep
+            self.patch = build_patch(mesh, scene.refinement, scene.refinement_centre, density=scene.density,
+                                     dtype=self.dtype, keep=keep)
+            # penalty contact acts on particles too (their positions replace the FE surface)
+            self._particle_forces = [fn for b in self.bound if b.name == "tool" for _, fn in b.terms]
+            self._use(self.patch.disc)
+        else:
+            self._use(fe_disc)
         self._omega_cache: dict = {}
+
+    def _use(self, disc: Discretization) -> None:
+        self.disc = disc
+        self.X = disc.rest if disc.rest is not None else jnp.asarray(self.mesh.points, self.dtype)
+        inv = (1.0 / disc.mass)[:, None]
+        self._inv_mass = inv if disc.active is None else inv * disc.active
+
+    def with_disc(self, disc: Discretization) -> "Model":
+        """A view of this model running on another (traced) discretization of the same shapes —
+        how a moved EFG patch reuses the compiled step."""
+        import copy
+
+        view = copy.copy(self)
+        view._use(disc)
+        return view
+
+    def place_patch(self, centre):
+        """A new :class:`~heartfem.efg.Patch` of this scene's refinement at ``centre`` (same shapes)."""
+        from .efg import build_patch
+
+        if self.patch is None:
+            raise ValueError("this scene has no refinement")
+        return build_patch(self.mesh, self.patch.refinement, centre, density=self.scene.density, dtype=self.dtype,
+                           keep=self._keep)
 
     # -------------------------------------------------------------- physics pieces
     def initial_state(self, x=None, v=None) -> State:
@@ -115,11 +159,18 @@ class Model:
         return Params(*(jnp.asarray(p, self.dtype) for p in params))
 
     def external_force(self, x, v, t):
+        N = self.n_fe
+        xf, vf = (x, v) if self.patch is None else (x[:N], v[:N])
         f = None
         for fn in self._forces:
-            g = fn(x, v, t)
+            g = fn(xf, vf, t)
             f = g if f is None else f + g
-        return f
+        if self.patch is None or f is None:
+            return f
+        fp = jnp.zeros_like(x[N:])
+        for fn in self._particle_forces:
+            fp = fp + fn(x[N:, None, :], t)[:, 0, :]
+        return jnp.concatenate([f, fp])
 
     def force(self, x, v, params, t):
         """Total nodal force (N,3): internal (eq 8) plus every effect's."""
@@ -132,19 +183,28 @@ class Model:
 
     def constrain(self, state: State, t) -> State:
         x, v = state
+        if self.patch is None:
+            for c in self._constraints:
+                x, v = c(x, v, t)
+            return State(x, v)
+        N = self.n_fe
+        xf, vf = x[:N], v[:N]
         for c in self._constraints:
-            x, v = c(x, v, t)
-        return State(x, v)
+            xf, vf = c(xf, vf, t)
+        return State(jnp.concatenate([xf, x[N:]]), jnp.concatenate([vf, v[N:]]) * self.disc.active)
 
     def rest_blocks(self, params, wrt: str = "x"):
         """Each node's 3×3 block of ∂f/∂x (or ∂f/∂v) at rest, by ``jax.jacfwd`` (eq 11's J)."""
         return nodal_blocks(self.X, params, self.disc, damping=self.damping and wrt == "v", wrt=wrt)
 
     def min_det_f(self, x):
-        """Smallest ``det F`` over the linear tets and the element where it occurs (for inversion)."""
-        sup, grad = self.disc.supports[0], self.disc.grads[0]
-        F = jnp.einsum("qki,qkj->qij", x[sup], grad)
-        J = jnp.linalg.det(F)
+        """Smallest ``det F`` over the active quadrature points and where it occurs: the tet index,
+        or ``n_tets + point`` for an EFG point (for inversion)."""
+        Js = []
+        for sup, grad, w in zip(self.disc.supports, self.disc.grads, self.disc.weights):
+            J = jnp.linalg.det(jnp.einsum("qki,qkj->qij", x[sup], grad))
+            Js.append(J if self.patch is None else jnp.where(w > 0, J, jnp.inf))
+        J = jnp.concatenate(Js) if len(Js) > 1 else Js[0]
         k = jnp.argmin(J)
         return J[k], k.astype(jnp.int32)
 
@@ -173,20 +233,37 @@ class Model:
         return self.integrator.step(self, state, params, dt, t, aux)
 
     def courant_dt(self, params) -> float:
-        return courant_dt(self.mesh, params, self.scene.density)
+        """Eq 10 with l the shortest edge — or, with an EFG patch, the shortest distance between
+        active particles and nodes if that is smaller."""
+        dt = courant_dt(self.mesh, params, self.scene.density)
+        if self.patch is None:
+            return dt
+        from scipy.spatial import cKDTree
+
+        act = np.asarray(self.disc.active)[:, 0] > 0
+        pts = np.asarray(self.X)[act]
+        d = cKDTree(pts).query(pts, k=2)[0][:, 1].min()
+        return min(dt, float(d) * float(np.sqrt(self.scene.density / (float(params.lam) + 2 * float(params.mu)))))
 
     def omega_max(self, params) -> float:
         """Largest angular frequency ω_max = sqrt(λ_max(M⁻¹K)) at rest over free dofs, K = −∂f/∂x
         of the internal force (ARPACK on the sparse jacfwd stiffness, float64); cached per (λ, μ)."""
         from .integrators import omega_max
 
-        key = (float(params.lam), float(params.mu))
+        key = (float(params.lam), float(params.mu), id(self.disc))
         if key not in self._omega_cache:
             fixed = np.zeros((self.mesh.n_nodes, 3), bool)
             for b in self.bound:
                 if b.fixed is not None:
                     fixed |= b.fixed
-            self._omega_cache[key] = omega_max(self.mesh, params, np.asarray(self.disc.mass, np.float64), fixed)
+            K = None
+            if self.patch is not None:
+                from .jacobian import disc_force_jacobian
+
+                K = -disc_force_jacobian(self.disc, self.X, Params(params.lam, params.mu, 0.0, 0.0))
+                frozen = np.asarray(self.disc.active)[:, 0] == 0
+                fixed = np.concatenate([fixed, np.zeros((self.disc.n_nodes - self.n_fe, 3), bool)]) | frozen[:, None]
+            self._omega_cache[key] = omega_max(self.mesh, params, np.asarray(self.disc.mass, np.float64), fixed, K=K)
         return self._omega_cache[key]
 
     def penalty_omega(self) -> float:
@@ -229,9 +306,8 @@ class Model:
         return (vv, a)
 
 
-@functools.partial(jax.jit, static_argnames=("model", "n_steps", "save_every", "checkpoint", "monitor"))
 def simulate(model: Model, state0: State, params, dt, n_steps: int, save_every: int = 1, t0=0.0,
-             checkpoint: bool = False, monitor: bool = True) -> Trajectory:
+             checkpoint: bool = False, monitor: bool = True, disc: Discretization | None = None) -> Trajectory:
     """Run ``n_steps`` steps of Δt under ``lax.scan``, saving every ``save_every`` steps.
 
     Returns a :class:`Trajectory` with ``n_steps // save_every + 1`` frames (frame 0 = state0).
@@ -241,7 +317,19 @@ def simulate(model: Model, state0: State, params, dt, n_steps: int, save_every: 
     ``monitor``: at every save, check the state (finite, no inverted tet); after the first failure
     stop stepping and report it (:attr:`Trajectory.first_bad`, ``reason``, ``bad_element``;
     :meth:`Trajectory.raise_if_bad`), so a blow-up never runs on to NaN silently.
+
+    ``disc``: run on this discretization instead of the model's own (traced; same shapes), e.g. a
+    moved EFG patch (:meth:`Model.place_patch`) — no recompilation.
     """
+    return _simulate(model, state0, params, dt, n_steps, save_every, t0, checkpoint, monitor,
+                     model.disc if disc is None else disc)
+
+
+@functools.partial(jax.jit, static_argnames=("model", "n_steps", "save_every", "checkpoint", "monitor"))
+def _simulate(model, state0, params, dt, n_steps, save_every=1, t0=0.0, checkpoint=False, monitor=True, disc=None):
+    # the discretization is an argument, not a constant folded into the program: XLA compiles
+    # much faster, and a moved EFG patch (same shapes) hits the cache
+    model = model.with_disc(disc)
     if n_steps % save_every:
         raise ValueError(f"n_steps ({n_steps}) must be a multiple of save_every ({save_every})")
     dt = jnp.asarray(dt, model.dtype)
@@ -284,3 +372,14 @@ def simulate(model: Model, state0: State, params, dt, n_steps: int, save_every: 
         reason = jnp.where(jnp.any(bad), NONFINITE, OK).astype(jnp.int32)
     first_bad = jnp.where(jnp.any(bad), jnp.argmax(bad), -1)
     return Trajectory(ts, xs, vs, first_bad, reason, elem)
+
+
+def _lower(model, state0, params, dt, n_steps, save_every=1, t0=0.0, checkpoint=False, monitor=True, disc=None):
+    """``simulate.lower(...)``: ahead-of-time lowering; the compiled callable takes
+    ``(state0, params, dt, t0=..., disc=...)``."""
+    return _simulate.lower(model, state0, params, dt, n_steps=n_steps, save_every=save_every, t0=t0,
+                           checkpoint=checkpoint, monitor=monitor, disc=model.disc if disc is None else disc)
+
+
+simulate.lower = _lower
+simulate._cache_size = _simulate._cache_size

@@ -383,3 +383,4 @@ def ellipsoid_shell(
         "ellipsoid_shell",
     )
     return TetMesh(points, tets, {}, face_sets)
+from .surface_mesh import from_surfaces  # noqa: E402,F401  (advancing-front mesh of the LV wall)

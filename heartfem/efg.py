@@ -1,0 +1,468 @@
+"""Element-Free Galerkin: MLS shape functions and refinement patches coupled to the FE mesh.
+
+MLS (MODEL.md §6), linear basis shifted and scaled about the evaluation point x̄ with length s:
+``p(y) = [1, (y − x̄)/s]``, ``A(x) = Σ_I w_I(x) p_I p_Iᵀ``, ``A γ = b``, ``φ_I = w_I p_Iᵀ γ`` and
+``∇γ = A⁻¹(∇b − ∇A γ)``, ``∇φ_I = ∇w_I p_Iᵀγ + w_I p_Iᵀ∇γ``.  Plain MLS has ``b = p(x)``.  The
+shift makes A well conditioned; MLS functions do not depend on it, so x̄ is held fixed when
+differentiating (the derivative formula is exact, checked against ``jax.jacfwd``).
+
+Coupling — Huerta & Fernández-Méndez (2000), chosen over Belytschko's ramp because it keeps
+*linear consistency everywhere* (the coupled patch test passes exactly, with no blending
+function to tune), and because the particle functions vanish by themselves in complete FE
+elements, so the patch is confined to the elements it replaces.  The FE nodes inside the zone
+are *removed*; in every element touching a removed node (an "EFG cell") the displacement is
+``Σ_kept N_j x_j + Σ_I φ_I x_I`` with the corrected MLS right-hand side
+``b(x) = Σ_removed N_j(x) p(x_j)`` (so ``Σ_kept N_j p_j + Σ_I φ_I p_I = p`` exactly).
+
+A :class:`Refinement` is static (capacities, spacing, weights); :func:`build_patch` places it at
+a centre and returns fixed-shape arrays — a :class:`~heartfem.discretize.Discretization` with
+one more quadrature group — so moving the patch reuses the compiled step.  Masses are row sums
+of the consistent mass (``m_a = ρ Σ_q w_q N_a(x_q)``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from functools import lru_cache
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.spatial import cKDTree
+
+__all__ = [
+    "weight_function",
+    "mls_shape",
+    "mls_shapes",
+    "neighbours",
+    "EFGError",
+]
+
+
+class EFGError(ValueError):
+    """A support with too few (or coplanar) particles, an overflowing capacity, a bad patch."""
+
+
+def weight_function(r, kind: str = "cubic"):
+    """MLS weight ``w(r)`` and ``dw/dr`` for ``r = |x − x_I| / d_I`` (zero for r ≥ 1).
+
+    cubic spline: ``2/3 − 4r² + 4r³`` (r ≤ ½), ``4/3 − 4r + 4r² − (4/3)r³`` (½ < r ≤ 1);
+    quartic: ``1 − 6r² + 8r³ − 3r⁴``.
+    """
+    r = jnp.asarray(r)
+    inside = r < 1.0
+    if kind == "cubic":
+        near = r <= 0.5
+        w = jnp.where(near, 2 / 3 - 4 * r**2 + 4 * r**3, 4 / 3 - 4 * r + 4 * r**2 - (4 / 3) * r**3)
+        dw = jnp.where(near, -8 * r + 12 * r**2, -4 + 8 * r - 4 * r**2)
+    elif kind == "quartic":
+        w = 1 - 6 * r**2 + 8 * r**3 - 3 * r**4
+        dw = -12 * r + 24 * r**2 - 12 * r**3
+    else:
+        raise ValueError(f"unknown MLS weight {kind!r}; choose 'cubic' or 'quartic'")
+    return jnp.where(inside, w, 0.0), jnp.where(inside, dw, 0.0)
+
+
+def _basis(y, center, scale):
+    """``p(y) = [1, (y − x̄)/s]`` for y (..., 3) → (..., 4)."""
+    one = jnp.ones(y.shape[:-1] + (1,), y.dtype)
+    c = jnp.reshape(center, (1,) * (y.ndim - 1) + (3,))
+    return jnp.concatenate([one, (y - c) / scale], axis=-1)
+
+
+def mls_shape(x, xi, di, valid, *, scale, center=None, b=None, db=None, kind: str = "cubic"):
+    """MLS shape functions and gradients at one point.
+
+    ``x (3,)`` evaluation point; ``xi (K,3)`` particle positions, ``di (K,)`` support radii,
+    ``valid (K,)`` bool (padding slots False); ``scale`` the basis length; ``center`` the basis
+    shift (default: x itself, held constant); ``b (4,)``, ``db (4,3)`` the right-hand side and
+    its gradient in that basis (default: plain MLS, ``b = p(x)``).
+    Returns ``phi (K,)``, ``dphi (K,3)``, and the smallest eigenvalue of the moment matrix A.
+    """
+    center = jax.lax.stop_gradient(x) if center is None else center
+    d = x[None, :] - xi  # (K,3)
+    dist = jnp.sqrt(jnp.sum(d * d, axis=-1))
+    r = dist / di
+    w, dwdr = weight_function(r, kind)
+    w = jnp.where(valid, w, 0.0)
+    safe = jnp.where(dist > 0, dist, 1.0)
+    dw = jnp.where((valid & (dist > 0))[:, None], (dwdr / (di * safe))[:, None] * d, 0.0)  # (K,3)
+    P = _basis(xi, center, scale)  # (K,4)
+    A = jnp.einsum("k,ka,kb->ab", w, P, P)
+    dA = jnp.einsum("kc,ka,kb->abc", dw, P, P)  # (4,4,3)
+    if b is None:
+        b = _basis(x[None], center, scale)[0]
+        db = jnp.concatenate([jnp.zeros((1, 3), x.dtype), jnp.eye(3, dtype=x.dtype) / scale], axis=0)
+    gamma = jnp.linalg.solve(A, b)
+    dgamma = jnp.linalg.solve(A, db - jnp.einsum("abc,b->ac", dA, gamma))  # (4,3)
+    pg = P @ gamma  # (K,)
+    phi = w * pg
+    dphi = dw * pg[:, None] + w[:, None] * (P @ dgamma)
+    return phi, dphi, jnp.linalg.eigvalsh(A)[0]
+
+
+@functools.partial(jax.jit, static_argnames=("kind",))
+def mls_shapes(points, particles, radii, nbr, *, scale, kind="cubic", b=None, db=None):
+    """:func:`mls_shape` vmapped over M points with neighbour lists ``nbr (M,K)`` (−1 = padding).
+
+    Returns ``phi (M,K)``, ``dphi (M,K,3)``, ``min_eig (M,)``.
+    """
+    valid = nbr >= 0
+    idx = jnp.maximum(nbr, 0)
+    xi, di = particles[idx], radii[idx]
+    if b is None:
+        f = lambda x, xi_, di_, v: mls_shape(x, xi_, di_, v, scale=scale, kind=kind)  # noqa: E731
+        return jax.vmap(f)(points, xi, di, valid)
+    f = lambda x, xi_, di_, v, b_, db_: mls_shape(x, xi_, di_, v, scale=scale, kind=kind, b=b_, db=db_)  # noqa
+    return jax.vmap(f)(points, xi, di, valid, b, db)
+
+
+def neighbours(points: np.ndarray, particles: np.ndarray, radii: np.ndarray, capacity: int) -> np.ndarray:
+    """Fixed-capacity neighbour lists ``(M, capacity)`` (−1 padded): particles I with
+    ``|x − x_I| < d_I``.  Raises :class:`EFGError` naming the point when a support overflows the
+    capacity or holds fewer than 4 particles."""
+    tree = cKDTree(particles)
+    rmax = float(np.max(radii))
+    out = np.full((len(points), capacity), -1, dtype=np.int32)
+    for m, lst in enumerate(tree.query_ball_point(points, rmax)):
+        lst = np.asarray(lst, dtype=np.int64)
+        if lst.size:
+            lst = lst[np.linalg.norm(points[m] - particles[lst], axis=1) < radii[lst]]
+        if lst.size < 4:
+            raise EFGError(f"MLS support of point {m} at {np.round(points[m], 6).tolist()} holds {lst.size} "
+                           "particles; at least 4 non-coplanar are needed (increase d_max or the particle density)")
+        if lst.size > capacity:
+            raise EFGError(f"MLS support of point {m} holds {lst.size} particles, more than the capacity "
+                           f"{capacity}; raise Refinement.support_capacity")
+        out[m, : lst.size] = np.sort(lst)
+    return out
+
+
+# --------------------------------------------------------------------------- quadrature
+_GAUSS4 = (np.array([[0.5854101966249685] + [0.1381966011250105] * 3]), 0.25)
+
+
+@lru_cache(maxsize=None)
+def _reference_rule(subdivisions: int, gauss: int) -> tuple[np.ndarray, np.ndarray]:
+    """Barycentric points ``(M,4)`` and weights ``(M,)`` (sum 1) of a tet split ``subdivisions``
+    times into 8 by edge midpoints, with a 1- or 4-point Gauss rule (degree 1 / 2) per sub-tet."""
+    tets = [np.eye(4)]  # each sub-tet: 4 barycentric vertices (rows)
+    for _ in range(subdivisions):
+        new = []
+        for T in tets:
+            m = {(i, j): 0.5 * (T[i] + T[j]) for i in range(4) for j in range(i + 1, 4)}
+            v = lambda i, j: T[i] if i == j else m[(min(i, j), max(i, j))]  # noqa: E731
+            new += [np.stack([v(0, 0), v(0, 1), v(0, 2), v(0, 3)]), np.stack([v(0, 1), v(1, 1), v(1, 2), v(1, 3)]),
+                    np.stack([v(0, 2), v(1, 2), v(2, 2), v(2, 3)]), np.stack([v(0, 3), v(1, 3), v(2, 3), v(3, 3)]),
+                    np.stack([v(0, 1), v(0, 2), v(0, 3), v(1, 3)]), np.stack([v(0, 1), v(0, 2), v(1, 2), v(1, 3)]),
+                    np.stack([v(0, 2), v(0, 3), v(1, 3), v(2, 3)]), np.stack([v(0, 2), v(1, 2), v(1, 3), v(2, 3)])]
+        tets = new
+    if gauss == 1:
+        lam = np.full((1, 4), 0.25)
+    elif gauss == 4:
+        a, b = 0.5854101966249685, 0.1381966011250105
+        lam = np.full((4, 4), b) + np.eye(4) * (a - b)
+    else:
+        raise ValueError(f"gauss must be 1 or 4 points per sub-tet, got {gauss}")
+    pts = np.concatenate([lam @ T for T in tets])
+    return pts, np.full(len(pts), 1.0 / len(pts))
+
+
+# --------------------------------------------------------------------------- patches
+@dataclasses.dataclass(frozen=True)
+class Refinement:
+    """A refinement zone's static description (hashable): what :func:`build_patch` places.
+
+    ``radius``: FE nodes within it of the centre are replaced by particles [length];
+    ``spacing``: particle lattice spacing h [length]; ``d_max``: support radius ``d_max · h``;
+    ``weight``: "cubic" | "quartic"; ``subdivisions``/``gauss``: background quadrature of each
+    EFG cell (8^s sub-tets × 1 or 4 Gauss points); ``*_capacity``: fixed sizes, so a patch placed
+    anywhere has the same array shapes (None: sized from the first placement with 50 % slack);
+    ``min_removed_share``: lattice particles are seeded only where the removed FE nodes carry at
+    least this share of the FE interpolation (deeper in the transition the corrected MLS gives
+    particles negative row-sum masses); ``min_neighbours``: supports are widened so that every
+    quadrature point sees at least this many particles; ``lumping``: "row_sum" (MODEL.md §6;
+    corrected MLS functions can make a row sum non-positive, which is refused) or "hrz" (the
+    consistent mass's diagonal scaled to the zone's mass: positive by construction).
+    """
+
+    radius: float
+    spacing: float
+    d_max: float = 2.2
+    weight: str = "cubic"
+    subdivisions: int = 1
+    gauss: int = 4
+    particle_capacity: int | None = None
+    cell_capacity: int | None = None
+    support_capacity: int | None = None
+    min_removed_share: float = 0.5
+    min_neighbours: int = 8
+    lumping: str = "row_sum"
+
+    def with_capacities(self, n_particles: int, n_cells: int, support: int, slack: float = 1.5) -> "Refinement":
+        return dataclasses.replace(
+            self,
+            particle_capacity=self.particle_capacity or int(np.ceil(slack * n_particles)),
+            cell_capacity=self.cell_capacity or int(np.ceil(slack * n_cells)),
+            support_capacity=self.support_capacity or int(np.ceil(1.25 * support)),
+        )
+
+
+@dataclasses.dataclass(frozen=True)
+class Patch:
+    """A placed refinement: the coupled :class:`~heartfem.discretize.Discretization` and the maps
+    between FE and particle fields (device arrays; shapes fixed by the refinement's capacities).
+
+    ``disc``: groups [FE tets with the EFG cells' weights zeroed, EFG points]; ``n_fe`` FE nodes
+    followed by ``particle_capacity`` particle slots.  ``interp_nodes (P,4)``/``interp_bary (P,4)``:
+    each particle's host tet and barycentric coordinates (FE → particles); ``removed (R,)`` FE
+    nodes under the patch (−1 padded) and ``release_nbr (R,K)``/``release_phi (R,K)`` their MLS
+    weights (particles → FE).
+    """
+
+    disc: object
+    n_fe: int
+    centre: np.ndarray
+    n_particles: int
+    n_cells: int
+    interp_nodes: jax.Array
+    interp_bary: jax.Array
+    removed: jax.Array
+    release_nbr: jax.Array
+    release_phi: jax.Array
+    refinement: Refinement
+
+
+def _lattice_in_cells(X, tets, cells, h):
+    """Points of the lattice of spacing h inside the union of the given tets, with their host tet
+    and barycentric coordinates."""
+    P = X[tets[cells]]  # (C,4,3)
+    lo, hi = P.min(axis=(0, 1)), P.max(axis=(0, 1))
+    axes = [np.arange(lo[d] + 0.5 * h * 0.999, hi[d], h) for d in range(3)]
+    if any(a.size == 0 for a in axes):
+        return np.zeros((0, 3)), np.zeros(0, int), np.zeros((0, 4))
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    Dm = np.swapaxes(P[:, 1:] - P[:, :1], 1, 2)
+    inv = np.linalg.inv(Dm)
+    pts, host, bary = [], [], []
+    tree = cKDTree(P.mean(axis=1))
+    reach = float(np.max(np.linalg.norm(P - P.mean(axis=1, keepdims=True), axis=2)))
+    for gi, cand in enumerate(tree.query_ball_point(grid, reach)):
+        for c in cand:
+            lam = inv[c] @ (grid[gi] - P[c, 0])
+            l4 = np.concatenate([[1 - lam.sum()], lam])
+            if l4.min() >= -1e-12:
+                pts.append(grid[gi]), host.append(cells[c]), bary.append(l4)
+                break
+    return np.asarray(pts).reshape(-1, 3), np.asarray(host, int), np.asarray(bary).reshape(-1, 4)
+
+
+def _padded_mls(points, parts, radii, nbr, h, kind, P_cap, M_cap, b=None, db=None):
+    """:func:`mls_shapes` on inputs padded to capacities (one compilation per refinement)."""
+    M, P = len(points), len(parts)
+    pad = lambda a, n, fill: np.concatenate([a, np.broadcast_to(fill, (n - len(a),) + a.shape[1:])])  # noqa: E731
+    pts = pad(points, M_cap, points[0])
+    prt = pad(parts, P_cap, parts[0] + 1e3 * h)
+    rad = pad(radii, P_cap, h)
+    nb = pad(nbr, M_cap, nbr[0])
+    args = dict(scale=h, kind=kind)
+    if b is not None:
+        args.update(b=jnp.asarray(pad(b, M_cap, b[0])), db=jnp.asarray(pad(db, M_cap, db[0])))
+    out = mls_shapes(jnp.asarray(pts), jnp.asarray(prt), jnp.asarray(rad), jnp.asarray(nb), **args)
+    return tuple(np.asarray(o)[:M] for o in out)
+
+
+def build_patch(mesh, refinement: Refinement, centre, *, density: float = 1.0, dtype=jnp.float32,
+                keep: np.ndarray | None = None) -> Patch:
+    """Place ``refinement`` at ``centre`` on ``mesh`` (see the module docstring).
+
+    ``keep (N,)``: FE nodes that may not be removed (e.g. held by a FixedNodes effect).
+    Raises :class:`EFGError` naming what does not fit: no node in the zone, a capacity overflow,
+    a support with too few particles, a particle with non-positive lumped mass.
+    """
+    from .discretize import QuadratureGroup, discretize, tet_gradients
+
+    ref = refinement
+    X, tets = np.asarray(mesh.points, np.float64), np.asarray(mesh.tets)
+    N = len(X)
+    c = np.asarray(centre, np.float64).reshape(3)
+    h = float(ref.spacing)
+    removed_mask = np.linalg.norm(X - c, axis=1) < ref.radius
+    if keep is not None:
+        removed_mask &= ~np.asarray(keep, bool)
+    removed = np.flatnonzero(removed_mask)
+    if removed.size == 0:
+        raise EFGError(f"refinement zone at {c.tolist()} with radius {ref.radius} contains no (free) FE node")
+    cells = np.flatnonzero(removed_mask[tets].any(axis=1))
+    # particles: the removed nodes' positions plus the lattice inside the EFG cells
+    lat, lat_host, lat_bary = _lattice_in_cells(X, tets, cells, h)
+    far = cKDTree(X[removed]).query(lat)[0] > 0.4 * h if len(lat) else np.zeros(0, bool)
+    # only where the removed nodes dominate the FE interpolation: particles deep in the transition
+    # (Σ_removed N_j small) get negative row-sum masses from the corrected MLS
+    inner = (lat_bary * removed_mask[tets[lat_host]]).sum(axis=1) >= ref.min_removed_share if len(lat) else far
+    lat, lat_host, lat_bary = lat[far & inner], lat_host[far & inner], lat_bary[far & inner]
+    node_host = np.array([np.flatnonzero((tets[cells] == j).any(axis=1))[0] for j in removed])
+    node_host = cells[node_host]
+    node_bary = (tets[node_host] == removed[:, None]).astype(np.float64)
+    parts = np.concatenate([X[removed], lat])
+    host = np.concatenate([node_host, lat_host])
+    bary = np.concatenate([node_bary, lat_bary])
+    n_p = len(parts)
+    # supports: lattice particles d_max·h; particles at removed FE nodes d_max·H, H their longest
+    # FE edge, so that every point of the transition cells sees ≥ 4 non-coplanar particles
+    edges = mesh.edges()
+    elen = np.linalg.norm(X[edges[:, 0]] - X[edges[:, 1]], axis=1)
+    H = np.zeros(N)
+    np.maximum.at(H, edges[:, 0], elen)
+    np.maximum.at(H, edges[:, 1], elen)
+    radii = np.concatenate([ref.d_max * np.maximum(H[removed], h), np.full(len(lat), ref.d_max * h)])
+    lam_ref, w_ref = _reference_rule(ref.subdivisions, ref.gauss)
+    M = len(w_ref)
+    grad_fe, vol = tet_gradients(X, tets)
+    qx = np.einsum("mk,ckd->cmd", lam_ref, X[tets[cells]]).reshape(-1, 3)  # (C*M,3)
+    qw = (w_ref[None, :] * vol[cells, None]).reshape(-1)
+    qlam = np.broadcast_to(lam_ref, (len(cells), M, 4)).reshape(-1, 4)
+    qcell = np.repeat(cells, M)
+    # every quadrature point must see its k nearest particles: widen their supports where needed
+    tree = cKDTree(parts)
+    k = min(ref.min_neighbours, n_p)
+    dist, near = tree.query(qx, k=k)
+    dist, near = dist.reshape(len(qx), k), near.reshape(len(qx), k)
+    np.maximum.at(radii, near.reshape(-1), 1.05 * dist.reshape(-1))
+    counts = (np.linalg.norm(qx[:, None, :] - parts[None, :, :], axis=2) < radii[None, :]).sum(axis=1)
+    ref = ref.with_capacities(n_p, len(cells), int(counts.max(initial=4)))
+    P_cap, C_cap, Kp = ref.particle_capacity, ref.cell_capacity, ref.support_capacity
+    if n_p > P_cap or len(cells) > C_cap:
+        raise EFGError(f"patch at {c.tolist()} needs {n_p} particles and {len(cells)} cells; capacities are "
+                       f"{P_cap} and {C_cap} (raise Refinement.particle_capacity / cell_capacity)")
+    nbr = neighbours(qx, parts, radii, Kp)
+    # corrected MLS right-hand side b = Σ_removed N_j p(x_j) about x̄ = x_q
+    qnodes = tets[qcell]  # (Q,4)
+    rem_slot = removed_mask[qnodes]  # (Q,4)
+    pj = np.concatenate([np.ones(qnodes.shape + (1,)), (X[qnodes] - qx[:, None, :]) / h], axis=-1)  # (Q,4,4)
+    lam_rem = np.where(rem_slot, qlam, 0.0)
+    b = np.einsum("qj,qja->qa", lam_rem, pj)
+    db = np.einsum("qja,qjc->qac", pj, np.where(rem_slot[..., None], grad_fe[qcell], 0.0))
+    Q, Q_cap = len(qx), C_cap * M
+    phi, dphi, mineig = _padded_mls(qx, parts, radii, nbr, h, ref.weight, P_cap, Q_cap, b, db)
+    if np.any(mineig < 1e-10):
+        m = int(np.argmin(mineig))
+        raise EFGError(f"MLS moment matrix at quadrature point {m} ({np.round(qx[m], 6).tolist()}) is singular "
+                       f"(smallest eigenvalue {mineig[m]:.2e}): its particles are (nearly) coplanar")
+    # the EFG group, padded to capacity: 4 FE slots (kept nodes) + Kp particle slots
+    sup = np.zeros((Q_cap, 4 + Kp), np.int64)
+    grad = np.zeros((Q_cap, 4 + Kp, 3))
+    val = np.zeros((Q_cap, 4 + Kp))
+    wq = np.zeros(Q_cap)
+    sup[:Q, :4] = np.where(rem_slot, 0, qnodes)
+    grad[:Q, :4] = np.where(rem_slot[..., None], 0.0, grad_fe[qcell])
+    val[:Q, :4] = np.where(rem_slot, 0.0, qlam)
+    valid = nbr >= 0
+    sup[:Q, 4:] = np.where(valid, N + np.maximum(nbr, 0), 0)
+    grad[:Q, 4:] = np.where(valid[..., None], dphi, 0.0)
+    val[:Q, 4:] = np.where(valid, phi, 0.0)
+    wq[:Q] = qw
+    # FE group with the EFG cells switched off
+    w_fe = vol.copy()
+    w_fe[cells] = 0.0
+    groups = [QuadratureGroup(tets, grad_fe, w_fe, name="tets"), QuadratureGroup(sup, grad, wq, name="efg")]
+    # row-sum lumped masses over both groups
+    n_all = N + P_cap
+    mass = np.zeros(n_all)
+    np.add.at(mass, tets, density * (w_fe / 4.0)[:, None] * np.ones((1, 4)))
+    if ref.lumping == "row_sum":
+        np.add.at(mass, sup, density * wq[:, None] * val)
+    elif ref.lumping == "hrz":  # diagonal of the consistent mass, scaled to the zone's mass
+        diag = np.zeros(n_all)
+        np.add.at(diag, sup, wq[:, None] * val**2)
+        mass += density * wq.sum() * diag / diag.sum()
+    else:
+        raise ValueError(f"unknown lumping {ref.lumping!r}; choose 'row_sum' or 'hrz'")
+    bad = np.flatnonzero(mass[N:N + n_p] <= 1e-3 * density * h**3)
+    if bad.size:
+        raise EFGError(f"particle {int(bad[0])} at {np.round(parts[bad[0]], 6).tolist()} gets lumped mass "
+                       f"{mass[N + bad[0]]:.3e} ({ref.lumping} of the corrected MLS functions); "
+                       "use Refinement(lumping='hrz') or move/enlarge the patch")
+    fe_mass_full = np.zeros(N)
+    np.add.at(fe_mass_full, tets, density * (vol / 4.0)[:, None] * np.ones((1, 4)))
+    mass[:N][removed] = fe_mass_full[removed]  # frozen, kept positive
+    active = np.ones(n_all)
+    active[removed] = 0.0
+    active[N + n_p:] = 0.0
+    rest = np.concatenate([X, parts, np.broadcast_to(c, (P_cap - n_p, 3))])
+    disc = discretize(groups, mass, dtype, active=active, rest=rest)
+    # maps: FE → particles (barycentric in the host tet), particles → removed FE nodes (plain MLS)
+    interp_nodes = np.zeros((P_cap, 4), np.int64)
+    interp_bary = np.zeros((P_cap, 4))
+    interp_nodes[:n_p], interp_bary[:n_p] = tets[host], bary
+    R_cap = P_cap  # removed nodes ≤ particles (each removed node is a particle)
+    rnbr = neighbours(X[removed], parts, radii, Kp)
+    rphi = _padded_mls(X[removed], parts, radii, rnbr, h, ref.weight, P_cap, R_cap)[0]
+    rem_pad = np.full(R_cap, -1, np.int64)
+    rem_pad[: removed.size] = removed
+    rn = np.zeros((R_cap, Kp), np.int64)
+    rp = np.zeros((R_cap, Kp))
+    rn[: removed.size] = np.maximum(rnbr, 0)
+    rp[: removed.size] = np.where(rnbr >= 0, rphi, 0.0)
+    return Patch(disc=disc, n_fe=N, centre=c, n_particles=n_p, n_cells=len(cells),
+                 interp_nodes=jnp.asarray(interp_nodes, jnp.int32), interp_bary=jnp.asarray(interp_bary, dtype),
+                 removed=jnp.asarray(rem_pad, jnp.int32), release_nbr=jnp.asarray(rn, jnp.int32),
+                 release_phi=jnp.asarray(rp, dtype), refinement=ref)
+
+
+def inactive_patch(mesh, refinement: Refinement, *, density: float = 1.0, dtype=jnp.float32):
+    """The same array shapes as a placed patch with no zone: plain FE, all particles frozen.
+
+    ``refinement`` must have its capacities set (e.g. from a placed patch's ``refinement``).
+    """
+    from .discretize import QuadratureGroup, discretize, tet_gradients
+
+    ref = refinement
+    if None in (ref.particle_capacity, ref.cell_capacity, ref.support_capacity):
+        raise EFGError("inactive_patch needs a refinement with capacities (use patch.refinement)")
+    X, tets = np.asarray(mesh.points, np.float64), np.asarray(mesh.tets)
+    N, P_cap, Kp = len(X), ref.particle_capacity, ref.support_capacity
+    Q_cap = ref.cell_capacity * len(_reference_rule(ref.subdivisions, ref.gauss)[1])
+    grad_fe, vol = tet_gradients(X, tets)
+    groups = [QuadratureGroup(tets, grad_fe, vol, name="tets"),
+              QuadratureGroup(np.zeros((Q_cap, 4 + Kp), np.int64), np.zeros((Q_cap, 4 + Kp, 3)), np.zeros(Q_cap),
+                              name="efg")]
+    mass = np.ones(N + P_cap)
+    mass[:N] = 0.0
+    np.add.at(mass, tets, density * (vol / 4.0)[:, None] * np.ones((1, 4)))
+    active = np.concatenate([np.ones(N), np.zeros(P_cap)])
+    rest = np.concatenate([X, np.broadcast_to(X.mean(0), (P_cap, 3))])
+    return discretize(groups, mass, dtype, active=active, rest=rest)
+
+
+def activate(state, patch: Patch):
+    """Start a patch: particles take the FE field interpolated at their rest positions; the FE
+    nodes under the patch stop (zero velocity).  ``state`` has N + particle_capacity rows."""
+    from .integrators import State
+
+    N = patch.n_fe
+    x, v = state
+    xp = jnp.einsum("pk,pkd->pd", patch.interp_bary, x[patch.interp_nodes])
+    vp = jnp.einsum("pk,pkd->pd", patch.interp_bary, v[patch.interp_nodes])
+    act = patch.disc.active
+    x = jnp.concatenate([x[:N], jnp.where(act[N:] > 0, xp, patch.disc.rest[N:])])
+    v = jnp.concatenate([v[:N], vp]) * act
+    return State(x, v)
+
+
+def release(state, patch: Patch):
+    """End a patch: the FE nodes under it take the particles' field back (MLS at their rest
+    positions); particle slots are reset to rest with zero velocity."""
+    from .integrators import State
+
+    N = patch.n_fe
+    x, v = state
+    ok = patch.removed >= 0
+    idx = jnp.where(ok, patch.removed, N + patch.refinement.particle_capacity)  # out of range → dropped
+    xr = jnp.einsum("rk,rkd->rd", patch.release_phi, x[N + patch.release_nbr])
+    vr = jnp.einsum("rk,rkd->rd", patch.release_phi, v[N + patch.release_nbr])
+    x = x.at[idx].set(xr, mode="drop")
+    v = v.at[idx].set(vr, mode="drop")
+    rest = patch.disc.rest
+    return State(jnp.concatenate([x[:N], rest[N:]]), jnp.concatenate([v[:N], jnp.zeros_like(v[N:])]))

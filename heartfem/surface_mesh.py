@@ -1,0 +1,411 @@
+"""Tetrahedralise the LV wall between an endocardial and an epicardial surface (MODEL.md §7).
+
+:func:`from_surfaces` is the last step of the paper's SPECT pipeline: two triangulated surfaces
+(open cups whose rims lie on the valve plane, e.g. from :mod:`identify.surfaces`) → a closed
+boundary (ENDO, EPI and a base annulus zipped between the two rims) → gmsh's 3D **frontal**
+(advancing-front) mesher ``Mesh.Algorithm3D = 4`` (gmsh options: 1 Delaunay, 3 initial mesh
+only, 4 Frontal, 7 MMG3D, 10 HXT) → a :class:`~heartfem.mesh.TetMesh` with face sets ENDO, EPI,
+BASE, ready for a pressure scene.
+
+How
+---
+1. The closed boundary is checked to be watertight (every edge shared by exactly two triangles,
+   consistently oriented, positive enclosed volume) before gmsh sees it.
+2. gmsh (Python API, own session; initialised and finalised in ``try/finally``, terminal output
+   off) gets it as one discrete surface, splits it into patches along sharp edges
+   (``classifySurfaces``: the rims, where wall meets base at ~90°, are the only sharp edges of a
+   smooth heart) and reparametrises the patches (``createGeometry``), so that the surfaces can be
+   remeshed at any size.
+3. A uniform size ``h`` (``Mesh.MeshSizeMin = Mesh.MeshSizeMax = h``) controls the element
+   count: the first guess is the regular-tet edge for the enclosed volume and the target count,
+   then ``h ← h (N_target / N)^{1/b}`` (b = −3 at first, then the slope of log N against log h
+   from the last two tries) until the count is within 5 % of ``n_elements``; the closest mesh is
+   accepted if it is within ``tolerance`` (15 % by default).
+4. Optimisation: gmsh's tet optimiser and the Netgen optimiser (``Mesh.Optimize``,
+   ``Mesh.OptimizeNetgen``); the mesh quality (:meth:`TetMesh.quality`) is reported. A mesh whose
+   smallest dihedral angle is below ``min_dihedral`` gets extra Netgen/Relocate3D passes; if it
+   is still below, :class:`~heartfem.mesh.MeshError` is raised naming the worst element.
+5. Face sets: each remeshed boundary patch is labelled ENDO, EPI or BASE by the input surface its
+   nodes lie on (majority of nearest input labels); TetMesh.from_arrays orients the faces outward.
+
+If gmsh is already initialised by the caller, the mesher works in its own model of that session
+and restores the options it changed instead of finalising.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import time
+
+import numpy as np
+
+from .mesh import MeshError, MeshQuality, TetMesh
+
+__all__ = ["from_surfaces", "SurfaceMeshInfo", "closed_wall_surface"]
+
+
+@dataclasses.dataclass(frozen=True)
+class SurfaceMeshInfo:
+    """What :func:`from_surfaces` did: ``n_target``, ``n_tets``, ``size`` (final h [length]),
+    ``tries`` [(h, n_tets)], ``quality`` (:class:`MeshQuality`), ``seconds``, ``wall_volume``
+    (enclosed by the input surfaces) and ``improved`` (extra optimisation passes were needed)."""
+
+    n_target: int
+    n_tets: int
+    size: float
+    tries: list
+    quality: MeshQuality
+    seconds: float
+    wall_volume: float
+    improved: bool
+
+
+def _as_surface(surf, name: str):
+    if hasattr(surf, "vertices") and hasattr(surf, "triangles"):
+        v, t = surf.vertices, surf.triangles
+    else:
+        try:
+            v, t = surf
+        except (TypeError, ValueError):
+            raise MeshError(f"{name}: expected (vertices, triangles) or an object with .vertices and "
+                            ".triangles") from None
+    v = np.asarray(v, dtype=np.float64)
+    t = np.asarray(t, dtype=np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or t.ndim != 2 or t.shape[1] != 3:
+        raise MeshError(f"{name}: vertices must be (V, 3) and triangles (T, 3), got {v.shape} and {t.shape}")
+    if len(t) == 0 or t.min() < 0 or t.max() >= len(v):
+        raise MeshError(f"{name}: triangle indices must lie in [0, {len(v)})")
+    if not np.all(np.isfinite(v)):
+        raise MeshError(f"{name}: non-finite vertex coordinates")
+    used, inv = np.unique(t, return_inverse=True)
+    return v[used], inv.reshape(t.shape)
+
+
+def _open_loop(tri: np.ndarray, name: str) -> np.ndarray:
+    """The single open boundary loop of an oriented surface, in the orientation of its triangles."""
+    e = tri[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2)
+    key = np.sort(e, axis=1)
+    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    cnt = cnt[inv.reshape(-1)]
+    if (cnt > 2).any():
+        raise MeshError(f"{name}: an edge is shared by more than two triangles (non-manifold surface)")
+    open_e = e[cnt == 1]
+    if len(open_e) == 0:
+        raise MeshError(f"{name}: the surface is closed; expected an open cup with a rim at the base")
+    nxt = {}
+    for a, b in open_e:
+        if int(a) in nxt:
+            raise MeshError(f"{name}: the rim is not a simple loop (vertex {int(a)} starts two rim edges)")
+        nxt[int(a)] = int(b)
+    start = int(open_e[0, 0])
+    loop = [start]
+    while True:
+        n = nxt[loop[-1]]
+        if n == start:
+            break
+        loop.append(n)
+        if len(loop) > len(open_e):
+            raise MeshError(f"{name}: the rim is not a simple loop")
+    if len(loop) != len(open_e):
+        raise MeshError(f"{name}: the surface has {len(open_e)} rim edges in more than one loop; expected one "
+                        "rim (the base)")
+    return np.asarray(loop)
+
+
+def _signed_volume(v, t) -> float:
+    a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
+    return float(np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0)
+
+
+def _orient(v, t, sign: float) -> np.ndarray:
+    """Flip ``t`` so that its fan-capped volume has the given sign (+1: normals out of it)."""
+    loop = _open_loop(t, "surface")
+    c = v[loop].mean(axis=0)
+    vol = _signed_volume(v - c, t)
+    return t if vol * sign > 0 else t[:, ::-1]
+
+
+def _zip(va, la, vb, lb, normal):
+    """Triangles joining loop ``la`` (indices into va) and loop ``lb`` (into vb, offset later).
+
+    Both loops are first put in the same rotational sense about ``normal``; the strip advances
+    along whichever loop gives the shorter new diagonal. Returns (T, 3) with B indices tagged by
+    adding len(va).
+    """
+    def sense(v, loop):
+        p = v[loop] - v[loop].mean(0)
+        return np.sign(np.sum(np.cross(p, np.roll(p, -1, axis=0)) @ normal))
+
+    if sense(va, la) != sense(vb, lb):
+        lb = lb[::-1]
+    # start B at the vertex nearest to A's first vertex
+    j0 = int(np.argmin(np.linalg.norm(vb[lb] - va[la[0]], axis=1)))
+    lb = np.roll(lb, -j0)
+    na, nb = len(la), len(lb)
+    off = len(va)
+    i = j = 0
+    tri = []
+    while i < na or j < nb:
+        a0, a1 = la[i % na], la[(i + 1) % na]
+        b0, b1 = lb[j % nb], lb[(j + 1) % nb]
+        adv_a = j >= nb or (i < na and np.linalg.norm(va[a1] - vb[b0]) <= np.linalg.norm(va[a0] - vb[b1]))
+        if adv_a:
+            tri.append((a0, a1, b0 + off))
+            i += 1
+        else:
+            tri.append((a0, b1 + off, b0 + off))
+            j += 1
+    return np.asarray(tri, dtype=np.int64)
+
+
+def closed_wall_surface(endo, epi):
+    """The watertight boundary of the wall: ENDO + EPI + a zipped base annulus.
+
+    Returns ``(vertices (V, 3), triangles (T, 3), labels (T,))`` with labels 0 ENDO, 1 EPI, 2 BASE,
+    triangles oriented out of the wall, and the enclosed (wall) volume as a fourth item.
+
+    Raises:
+        MeshError: a surface without exactly one rim, rims that cannot be zipped, or a result that
+            is not watertight.
+    """
+    ve, te = _as_surface(endo, "endo")
+    vp, tp = _as_surface(epi, "epi")
+    te = _orient(ve, te, -1.0)  # ENDO normals into the cavity = out of the wall
+    tp = _orient(vp, tp, +1.0)
+    le, lp = _open_loop(te, "endo"), _open_loop(tp, "epi")
+    # the base normal: from the epi rim plane, pointing away from the apex (away from the cup)
+    q = vp[lp] - vp[lp].mean(0)
+    normal = np.linalg.svd(q, full_matrices=False)[2][2]
+    if normal @ (vp.mean(0) - vp[lp].mean(0)) > 0:
+        normal = -normal
+    zipped = _zip(ve, le, vp, lp, normal)
+    V = np.concatenate([ve, vp])
+    T = np.concatenate([te, tp + len(ve), zipped])
+    lab = np.concatenate([np.zeros(len(te), int), np.ones(len(tp), int), np.full(len(zipped), 2)])
+    # orient the annulus consistently with its neighbours: every directed edge exactly once
+    base = lab == 2
+    e = T[~base][:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2)
+    directed = {(int(a), int(b)) for a, b in e}
+    zb = T[base]
+    votes = 0
+    for a, b, c in zb:
+        for x, y in ((a, b), (b, c), (c, a)):
+            if (int(x), int(y)) in directed:
+                votes -= 1
+            elif (int(y), int(x)) in directed:
+                votes += 1
+    if votes < 0:
+        T[base] = zb[:, ::-1]
+    e = T[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2)
+    key = np.sort(e, axis=1)
+    _, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    if not (cnt == 2).all():
+        raise MeshError(f"the wall boundary is not watertight: {int((cnt != 2).sum())} edges are not shared by "
+                        "exactly two triangles")
+    _, dcnt = np.unique(e, axis=0, return_counts=True)
+    if (dcnt != 1).any():
+        raise MeshError("the wall boundary is not consistently oriented (the endo and epi surfaces overlap or "
+                        "the base annulus folds)")
+    vol = _signed_volume(V - V.mean(0), T)
+    if not vol > 0:
+        raise MeshError(f"the wall boundary encloses a non-positive volume ({vol:.6g}); is the endocardium inside "
+                        "the epicardium?")
+    return V, T, lab, vol
+
+
+@contextlib.contextmanager
+def _gmsh_session():
+    import gmsh
+
+    own = not gmsh.isInitialized()
+    changed = {}
+    if own:
+        gmsh.initialize(readConfigFiles=False, interruptible=False)
+    name = f"heartfem_from_surfaces_{id(changed)}"
+    try:
+        def set_number(key, value):
+            if key not in changed:
+                changed[key] = gmsh.option.getNumber(key)
+            gmsh.option.setNumber(key, value)
+
+        set_number("General.Terminal", 0)
+        gmsh.model.add(name)
+        yield gmsh, set_number
+    finally:
+        if own:
+            gmsh.finalize()
+        else:
+            with contextlib.suppress(Exception):
+                gmsh.model.setCurrent(name)
+                gmsh.model.remove()
+            for key, value in changed.items():
+                with contextlib.suppress(Exception):
+                    gmsh.option.setNumber(key, value)
+
+
+def _mesh_once(gmsh, set_number, V, T, lab, h, angle_deg, optimize_passes):
+    """Build the model from the closed boundary and mesh it at size h (a fresh gmsh model each
+    time: regenerating a cleared mesh of reparametrised discrete surfaces can hang gmsh).
+    Returns the TetMesh and the raw tet count."""
+    name = f"heartfem_wall_{h:.6g}_{optimize_passes}"
+    gmsh.model.add(name)
+    try:
+        s = gmsh.model.addDiscreteEntity(2)
+        gmsh.model.mesh.addNodes(2, s, np.arange(1, len(V) + 1), V.reshape(-1))
+        gmsh.model.mesh.addElementsByType(s, 2, [], (T + 1).reshape(-1))
+        gmsh.model.mesh.classifySurfaces(np.radians(angle_deg), True, True, np.pi)
+        gmsh.model.mesh.createGeometry()
+        surfaces = [tag for _, tag in gmsh.model.getEntities(2)]
+        loop = gmsh.model.geo.addSurfaceLoop(surfaces)
+        gmsh.model.geo.addVolume([loop])
+        gmsh.model.geo.synchronize()
+        set_number("Mesh.MeshSizeMin", h)
+        set_number("Mesh.MeshSizeMax", h)
+        gmsh.model.mesh.generate(3)
+        for _ in range(optimize_passes):
+            gmsh.model.mesh.optimize("Netgen")
+            gmsh.model.mesh.optimize("Relocate3D")
+        types, _, nodes = gmsh.model.mesh.getElements(3)
+        tet_nodes = None
+        for ty, nd in zip(types, nodes):
+            if ty == 4:  # 4-node tetrahedron
+                tet_nodes = np.asarray(nd, dtype=np.int64).reshape(-1, 4)
+        if tet_nodes is None or len(tet_nodes) == 0:
+            raise MeshError("gmsh produced no tetrahedra (the 3D frontal mesher failed on this boundary)")
+        return _collect(gmsh, tet_nodes, V, T, lab)
+    finally:
+        gmsh.model.setCurrent(name)
+        gmsh.model.remove()
+
+
+def _collect(gmsh, tet_nodes, V, T, lab):
+    """TetMesh from the current gmsh mesh, faces labelled by the input surface they lie on."""
+    from scipy.spatial import cKDTree
+
+    ntags, coords, _ = gmsh.model.mesh.getNodes()
+    coords = np.asarray(coords).reshape(-1, 3)
+    index = np.full(int(np.max(ntags)) + 1, -1, dtype=np.int64)
+    index[np.asarray(ntags, dtype=np.int64)] = np.arange(len(ntags))
+    tets = index[tet_nodes]
+    # label each input triangle's centroid; a remeshed face takes the label of the nearest input
+    # triangles of its patch (majority over the patch)
+    cen = V[T].mean(axis=1)
+    tree = cKDTree(cen)
+    faces = {"ENDO": [], "EPI": [], "BASE": []}
+    names = ("ENDO", "EPI", "BASE")
+    for dim, tag in gmsh.model.getEntities(2):
+        types, _, nodes = gmsh.model.mesh.getElements(dim, tag)
+        for ty, nd in zip(types, nodes):
+            if ty != 2:
+                continue
+            tri = index[np.asarray(nd, dtype=np.int64).reshape(-1, 3)]
+            fc = coords[tri].mean(axis=1)
+            _, near = tree.query(fc, k=3)
+            votes = np.bincount(lab[near].ravel(), minlength=3)
+            faces[names[int(np.argmax(votes))]].append(tri)
+    face_sets = {k: (np.concatenate(v) if v else np.zeros((0, 3), np.int64)) for k, v in faces.items()}
+    for k, v in face_sets.items():
+        if len(v) == 0:
+            raise MeshError(f"from_surfaces: no boundary patch was recognised as {k}")
+    mesh = TetMesh.from_arrays(coords, tets, {}, face_sets)
+    return mesh.compact()
+
+
+def from_surfaces(
+    endo,
+    epi,
+    *,
+    n_elements: int = 1352,
+    tolerance: float = 0.15,
+    max_tries: int = 8,
+    angle: float = 40.0,
+    optimize: bool = True,
+    min_dihedral: float = 5.0,
+    return_info: bool = False,
+):
+    """Advancing-front tet mesh of the wall between ``endo`` and ``epi`` (module docstring).
+
+    Args:
+        endo, epi: the surfaces, each ``(vertices (V, 3), triangles (T, 3))`` or an object with
+            ``.vertices`` and ``.triangles`` (e.g. :class:`identify.surfaces.TriSurface`): open
+            cups with one rim each, the rims on (about) the same base plane; any orientation.
+        n_elements: target number of tets (the paper's heart: 1352).
+        tolerance: accepted relative deviation of the count from the target.
+        max_tries: size iterations (each aims within 5 % of the target); the closest mesh is
+            returned when it is within ``tolerance``, otherwise MeshError.
+        angle: feature angle [deg] for splitting the boundary into patches (rims are ~90°).
+        optimize: gmsh's default and Netgen optimisers (``Mesh.Optimize``, ``Mesh.OptimizeNetgen``).
+        min_dihedral: refuse a mesh whose smallest dihedral angle [deg] stays below this after
+            extra optimisation passes.
+        return_info: also return a :class:`SurfaceMeshInfo`.
+
+    Returns:
+        :class:`TetMesh` with face sets (and node sets) ENDO, EPI, BASE; with ``return_info``, the
+        pair ``(mesh, info)``.
+
+    Raises:
+        MeshError: bad or non-watertight input, gmsh failure, a count that cannot be reached, or
+            elements worse than ``min_dihedral``.
+    """
+    t0 = time.perf_counter()
+    if int(n_elements) < 10:
+        raise MeshError(f"from_surfaces: n_elements must be ≥ 10, got {n_elements}")
+    V, T, lab, wall_volume = closed_wall_surface(endo, epi)
+    # regular tet of edge h has volume h³/(6√2); a frontal mesh has ~1.3× that count per volume
+    h = (6.0 * np.sqrt(2.0) * wall_volume * 1.3 / n_elements) ** (1.0 / 3.0)
+    tries = []
+    best = None
+    improved = False
+    with _gmsh_session() as (gmsh, set_number):
+        set_number("Mesh.Algorithm", 6)  # 2D Frontal-Delaunay on the reparametrised patches
+        set_number("Mesh.Algorithm3D", 4)  # 3D Frontal (advancing front)
+        set_number("Mesh.MeshSizeFromCurvature", 0)
+        set_number("Mesh.MeshSizeFromPoints", 0)
+        set_number("Mesh.MeshSizeExtendFromBoundary", 0)
+        set_number("Mesh.Optimize", 1 if optimize else 0)
+        set_number("Mesh.OptimizeNetgen", 1 if optimize else 0)
+        set_number("Mesh.ElementOrder", 1)
+
+        def attempt(h, passes=0):
+            try:
+                return _mesh_once(gmsh, set_number, V, T, lab, h, angle, passes)
+            except MeshError:
+                raise
+            except Exception as exc:  # gmsh raises plain Exception with its last error
+                raise MeshError(f"from_surfaces: gmsh failed at size h = {h:.4g}: {exc}") from None
+
+        # aim at 5 %, accept `tolerance`; the count scales like h^b with b ≈ −3 (fitted from
+        # the last two tries once there are two: surface effects flatten it on coarse meshes)
+        for _ in range(max_tries):
+            mesh = attempt(h)
+            n = mesh.n_tets
+            tries.append((float(h), int(n)))
+            err = abs(n - n_elements) / n_elements
+            if best is None or err < best[0]:
+                best = (err, h, mesh)
+            if err <= min(0.05, tolerance):
+                break
+            b = -3.0
+            if len(tries) >= 2 and tries[-1][0] != tries[-2][0] and tries[-1][1] != tries[-2][1]:
+                b = float(np.clip(np.log(tries[-1][1] / tries[-2][1]) / np.log(tries[-1][0] / tries[-2][0]),
+                                  -4.0, -1.5))
+            h *= (n_elements / n) ** (1.0 / b)
+        err, h, mesh = best
+        if err > tolerance:
+            raise MeshError(f"from_surfaces: could not reach {n_elements} tets within {tolerance:.0%} "
+                            f"(tries h → count: {tries})")
+        q = mesh.quality()
+        passes = 0
+        while q.min_dihedral_angle < min_dihedral and passes < 3:
+            passes += 1
+            improved = True
+            mesh = attempt(h, passes)
+            q = mesh.quality()
+    if q.min_dihedral_angle < min_dihedral:
+        worst = int(np.argmin(mesh.min_dihedral_angle()))
+        raise MeshError(f"from_surfaces: tet {worst} has a dihedral angle of {q.min_dihedral_angle:.2f}° "
+                        f"(< min_dihedral = {min_dihedral}°) after {passes} extra optimisation passes")
+    info = SurfaceMeshInfo(int(n_elements), mesh.n_tets, float(h), tries, q, time.perf_counter() - t0,
+                           float(wall_volume), improved)
+    return (mesh, info) if return_info else mesh

@@ -1,0 +1,185 @@
+"""EFG: MLS shape functions, the coupled FE–EFG patch, and a patch that moves without recompiling."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import heartfem as hf
+from heartfem import efg
+from heartfem.efg import Refinement, build_patch
+
+
+@pytest.fixture
+def cloud(rng):
+    h = 0.2
+    g = np.stack(np.meshgrid(*[np.arange(6) * h] * 3, indexing="ij"), -1).reshape(-1, 3)
+    g = g + 0.02 * rng.normal(size=g.shape)
+    pts = rng.uniform(0.2, 0.8, size=(40, 3))
+    return h, g, pts, np.full(len(g), 2.5 * h)
+
+
+@pytest.mark.parametrize("kind", ["cubic", "quartic"])
+def test_mls_partition_of_unity_and_linear_reproduction(x64, cloud, rng, kind):
+    h, g, pts, d = cloud
+    nbr = efg.neighbours(pts, g, d, 100)
+    phi, dphi, mineig = efg.mls_shapes(jnp.asarray(pts), jnp.asarray(g), jnp.asarray(d), jnp.asarray(nbr),
+                                      scale=h, kind=kind)
+    phi, dphi = np.asarray(phi), np.asarray(dphi)
+    assert np.all(np.asarray(mineig) > 0)
+    assert np.abs(phi.sum(1) - 1).max() < 1e-10 and np.abs(dphi.sum(1)).max() < 1e-10
+    A, c = rng.normal(size=(3, 3)), rng.normal(size=3)
+    u = (g @ A.T + c)[np.maximum(nbr, 0)] * (nbr >= 0)[..., None]
+    assert np.abs(np.einsum("mk,mkc->mc", phi, u) - (pts @ A.T + c)).max() < 1e-10
+    assert np.abs(np.einsum("mkj,mkc->mcj", dphi, u) - A).max() < 1e-10
+
+
+def test_mls_gradients_agree_with_jacfwd(x64, cloud):
+    h, g, pts, d = cloud
+    nbr = efg.neighbours(pts, g, d, 100)
+    for m in (0, 7, 21):
+        sel = nbr[m]
+        xi, di, valid = jnp.asarray(g[np.maximum(sel, 0)]), jnp.asarray(d[np.maximum(sel, 0)]), jnp.asarray(sel >= 0)
+        x0 = jnp.asarray(pts[m])
+        phi, dphi, _ = efg.mls_shape(x0, xi, di, valid, scale=h)
+        J = jax.jacfwd(lambda y: efg.mls_shape(y, xi, di, valid, scale=h, center=x0)[0])(x0)
+        np.testing.assert_allclose(np.asarray(J), np.asarray(dphi), atol=1e-12)
+
+
+def test_too_few_particles_is_an_error_naming_the_point(x64):
+    parts = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    with pytest.raises(efg.EFGError, match=r"support of point 0 at \[0.2, 0.2, 0.2\] holds 3 particles"):
+        efg.neighbours(np.array([[0.2, 0.2, 0.2]]), parts, np.full(3, 5.0), 10)
+
+
+def _cube_patch(subdivisions=1, **kw):
+    mesh = hf.shapes.column(4, size=(2.0, 2.0, 2.0))
+    ref = Refinement(radius=0.45, spacing=0.2, lumping="hrz", subdivisions=subdivisions, **kw)
+    return mesh, build_patch(mesh, ref, (1.0, 1.0, 1.0), dtype=jnp.float64)
+
+
+def test_coupled_patch_test(x64, rng):
+    """x = A X + c on every FE node and particle: constant F = A at every active quadrature
+    point (HFM keeps linear consistency exactly); zero force on interior FE nodes; interior
+    particles' forces vanish as the background quadrature is refined."""
+    A, c = np.eye(3) + 0.05 * rng.normal(size=(3, 3)), rng.normal(size=3)
+    th = hf.Params(2.0, 1.0, 0.0, 0.0)
+    interior_particle_force = []
+    for s in (0, 1, 2):
+        mesh, p = _cube_patch(s)
+        d, N = p.disc, mesh.n_nodes
+        X = np.asarray(d.rest)
+        x = X @ A.T + c
+        for sup, grad, w in zip(d.supports, d.grads, d.weights):
+            F = np.einsum("qki,qkj->qij", x[np.asarray(sup)], np.asarray(grad))[np.asarray(w) > 0]
+            assert np.abs(F - A).max() < 1e-10
+        f = np.asarray(hf.internal_force(jnp.asarray(x), None, th, d, damping=False))
+        boundary = np.unique(mesh.boundary_faces())
+        interior = np.setdiff1d(np.arange(N), boundary)
+        assert np.abs(f[interior]).max() < 1e-12 * np.abs(f).max() + 1e-14
+        np.testing.assert_allclose(f.sum(0), 0.0, atol=1e-12)
+        Xp = X[N:N + p.n_particles]
+        inside = np.minimum(Xp, 2.0 - Xp).min(axis=1) > 0.5  # supports away from the boundary
+        assert inside.sum() > 5
+        interior_particle_force.append(np.abs(f[N:N + p.n_particles][inside]).max() / np.abs(f).max())
+    r = interior_particle_force
+    assert r[1] < 1e-2 and r[2] < 1e-4 and r[2] < r[1] < r[0], r
+
+
+def _coupled_model(damping=False, effects=(), integrator="symplectic", **kw):
+    mesh = hf.shapes.column(2)
+    ref = Refinement(radius=0.6, spacing=0.25, lumping="hrz", particle_capacity=60, cell_capacity=80,
+                     support_capacity=56, **kw)
+    scene = hf.Scene(mesh, effects, damping=damping, dtype="float64", refinement=ref,
+                     refinement_centre=(0.5, 0.5, 4.0))
+    return mesh, scene.compile(integrator)
+
+
+def test_coupled_scene_at_rest_stays_at_rest_and_conserves_momentum(x64, rng):
+    mesh, model = _coupled_model(damping=True)
+    th = hf.Params(250.0, 100.0, 0.1, 0.2)
+    dt = 0.5 * model.courant_dt(th)
+    rest = hf.simulate(model, model.initial_state(), th, dt, 200, 50)
+    assert np.abs(np.asarray(rest.x) - np.asarray(model.X)[None]).max() < 1e-12
+    act = np.asarray(model.disc.active)
+    v0 = rng.normal(size=model.X.shape) * act
+    tr = hf.simulate(model, model.initial_state(v=v0), th, dt, 200, 50)
+    m = np.asarray(model.disc.mass)[:, None]
+    mom = (m[None] * np.asarray(tr.v)).sum(axis=1)
+    assert int(tr.first_bad) == -1
+    np.testing.assert_allclose(mom, np.broadcast_to(mom[0], mom.shape), atol=1e-10 * np.abs(m * v0).sum())
+
+
+def test_coupled_scene_energy_bounded_below_stability_limit(x64):
+    mesh, model = _coupled_model(effects=(hf.FixedNodes("bottom"),))
+    th = hf.Params(250.0, 100.0, 0.0, 0.0)
+    dt = 0.7 * min(model.stable_dt(th), model.courant_dt(th))
+    X = np.asarray(model.X)
+    x0 = X + 0.01 * (X[:, 2:3] / 4.0) ** 2 * np.array([1.0, 0.5, 2.0]) * np.asarray(model.disc.active)
+    x0[: mesh.n_nodes][mesh.node_set("bottom")] = X[mesh.node_set("bottom")]
+    tr = hf.simulate(model, model.initial_state(x=x0), th, dt, 1500, 30)
+    e = np.asarray(jax.vmap(lambda x, v: model.energy(hf.State(x, v), model.params(th))["total"])(tr.x, tr.v))
+    assert int(tr.first_bad) == -1
+    fifth = len(e) // 5
+    assert e[-fifth:].max() < 1.1 * e[:fifth].max() and e.max() < 3 * e[0]
+
+
+def test_moving_the_patch_reuses_the_compiled_step_and_round_trips_fields(x64, rng):
+    tool = hf.SphereTool(radius=0.3, stiffness=50.0, times=(0.0, 1.0), centers=((0.5, 0.5, 4.3), (0.5, 0.5, 3.9)))
+    mesh, model = _coupled_model(damping=True, effects=(hf.FixedNodes("bottom"), tool))
+    th = hf.Params(250.0, 100.0, 0.0, 0.5)
+    s0 = model.initial_state()
+    tr = hf.simulate(model, s0, th, 2e-3, 100, 50, disc=model.patch.disc)
+    n = hf.simulate._cache_size()
+    moved = model.place_patch((0.5, 0.5, 3.0))
+    assert moved.n_particles != model.patch.n_particles  # a different placement, same shapes
+    state = efg.activate(efg.release(tr.final, model.patch), moved)
+    tr2 = hf.simulate(model, state, th, 2e-3, 100, 50, disc=moved.disc)
+    assert hf.simulate._cache_size() == n and int(tr2.first_bad) == -1
+    # FE → particles → FE round trip of a linear field is exact (P1 and MLS reproduce it)
+    A, c = np.eye(3) + 0.05 * rng.normal(size=(3, 3)), rng.normal(size=3)
+    lin = np.asarray(moved.disc.rest) @ A.T + c
+    fe = hf.State(jnp.asarray(lin * 0 + np.asarray(moved.disc.rest)).at[: mesh.n_nodes].set(lin[: mesh.n_nodes]),
+                  jnp.zeros_like(jnp.asarray(lin)))
+    on = efg.activate(fe, moved)
+    k = moved.n_particles
+    np.testing.assert_allclose(np.asarray(on.x[mesh.n_nodes:mesh.n_nodes + k]), lin[mesh.n_nodes:mesh.n_nodes + k],
+                               atol=1e-12)
+    scrambled = hf.State(on.x.at[np.asarray(moved.removed)[np.asarray(moved.removed) >= 0]].set(0.0), on.v)
+    back = efg.release(scrambled, moved)
+    np.testing.assert_allclose(np.asarray(back.x[: mesh.n_nodes]), lin[: mesh.n_nodes], atol=1e-12)
+
+
+def test_coupled_jacobian_semi_implicit_and_param_gradients(x64):
+    from heartfem.jacobian import disc_force_jacobian
+
+    mesh, model = _coupled_model(damping=True, effects=(hf.FixedNodes("bottom"),), integrator="semi_implicit",
+                                 gauss=1)
+    th = hf.Params(250.0, 100.0, 0.3, 0.5)
+    X = model.X
+    x = X + 0.01 * jnp.sin(3 * X[:, ::-1]) * model.disc.active
+    J = disc_force_jacobian(model.disc, x, th)
+    f = lambda y: hf.internal_force(y, None, model.params(th), model.disc, damping=False).reshape(-1)  # noqa: E731
+    rng = np.random.default_rng(0)
+    active_dofs = np.flatnonzero(np.repeat(np.asarray(model.disc.active)[:, 0] > 0, 3))
+    for col in rng.choice(active_dofs, size=6, replace=False):  # columns of the dense jacfwd, by JVP
+        e = jnp.zeros(x.size, x.dtype).at[col].set(1.0).reshape(x.shape)
+        _, jcol = jax.jvp(f, (x,), (e,))
+        np.testing.assert_allclose(J[:, col].toarray()[:, 0], np.asarray(jcol), atol=1e-10)
+    s0 = model.initial_state(x=x)
+
+    def loss(p):
+        tr = hf.simulate(model, s0, p, 2e-3, 20, 10)
+        return jnp.sum((tr.x - X[None]) ** 2)
+
+    g = jax.grad(loss)(th)
+    for name in ("lam", "psi"):
+        p0 = float(getattr(th, name))
+        hstep = 1e-5 * p0
+        fd = (float(loss(th._replace(**{name: p0 + hstep}))) - float(loss(th._replace(**{name: p0 - hstep})))) / (2 * hstep)
+        assert float(getattr(g, name)) == pytest.approx(fd, rel=1e-5)
+
+
+def test_scene_without_refinement_has_no_efg_group():
+    model = hf.Scene(hf.shapes.column(1), (hf.FixedNodes("bottom"),)).compile()
+    assert model.patch is None and len(model.disc.supports) == 1 and model.disc.active is None
