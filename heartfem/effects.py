@@ -72,6 +72,7 @@ class Bound:
     terms: list = dataclasses.field(default_factory=list)
     fixed: np.ndarray | None = None  # (N,3) bool mask of held components (for the static solver)
     penalty_omega: float = 0.0  # max sqrt(k/m) of a penalty contact (for the Δt limit)
+    penalty_k: float = 0.0  # the penalty stiffness k itself
 
     def local_terms(self):
         return self.terms
@@ -223,7 +224,7 @@ class SphereTool(Effect):
 
         w = float(np.sqrt(k / np.asarray(mass)[idx].min())) if idx.size else 0.0
         return Bound("tool", force=_scatter(idx[:, None], mesh.n_nodes, fn), terms=[(idx[:, None], fn)],
-                     penalty_omega=w)
+                     penalty_omega=w, penalty_k=float(k))
 
     def center(self, t):
         """Tool centre at time(s) t, (…,3) numpy."""

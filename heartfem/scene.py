@@ -268,7 +268,14 @@ class Model:
 
     def penalty_omega(self) -> float:
         """``max sqrt(k/m_a)`` over the nodes a penalty tool can touch (0 without a tool)."""
-        return max((b.penalty_omega for b in self.bound if b.penalty_omega), default=0.0)
+        w = max((b.penalty_omega for b in self.bound if b.penalty_omega), default=0.0)
+        if self.patch is not None and self._particle_forces:  # the tool also touches particles
+            N = self.n_fe
+            m = np.asarray(self.disc.mass)[N:][np.asarray(self.disc.active)[N:, 0] > 0]
+            k = max(b.penalty_k for b in self.bound)
+            if m.size:
+                w = max(w, float(np.sqrt(k / m.min())))
+        return w
 
     def stable_dt(self, params) -> float:
         """``2/ω``, ω² = ω_max² + max k/m: the undamped explicit (symplectic Euler) limit at rest,

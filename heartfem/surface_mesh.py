@@ -222,6 +222,9 @@ def _gmsh_session():
     changed = {}
     if own:
         gmsh.initialize(readConfigFiles=False, interruptible=False)
+        callers_model = None
+    else:
+        callers_model = gmsh.model.getCurrent()
     name = f"heartfem_from_surfaces_{id(changed)}"
     try:
         def set_number(key, value):
@@ -242,6 +245,9 @@ def _gmsh_session():
             for key, value in changed.items():
                 with contextlib.suppress(Exception):
                     gmsh.option.setNumber(key, value)
+            if callers_model:
+                with contextlib.suppress(Exception):
+                    gmsh.model.setCurrent(callers_model)
 
 
 def _mesh_once(gmsh, set_number, V, T, lab, h, angle_deg, optimize_passes):

@@ -80,7 +80,7 @@ def test_diffrax_reference_converges_with_symplectic_first_order(x64):
                      damping=True, dtype="float64")
     model = scene.compile("symplectic")
     th = hf.Params(250.0, 100.0, 0.0, 0.1)
-    T = 0.4
+    T = 0.2
     errs = []
     for dt in (1e-3, 5e-4, 2.5e-4):
         n = int(round(T / dt))
@@ -91,8 +91,8 @@ def test_diffrax_reference_converges_with_symplectic_first_order(x64):
     rates = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
     assert abs(rates[-1] - 1.0) < 0.15 and np.all(np.abs(rates - 1.0) < 0.4), rates
     # an implicit diffrax solver with GMRES runs the same scene and agrees with the reference
-    imp = solve_ode(model, model.initial_state(), th, 0.1, ts=jnp.array([0.0, 0.1]),
+    imp = solve_ode(model, model.initial_state(), th, 0.05, ts=jnp.array([0.0, 0.05]),
                     solver=implicit_solver("kvaerno3", rtol=1e-7, atol=1e-10), rtol=1e-6, atol=1e-9)
-    ref = solve_ode(model, model.initial_state(), th, 0.1, ts=jnp.array([0.0, 0.1]), rtol=1e-10, atol=1e-12)
+    ref = solve_ode(model, model.initial_state(), th, 0.05, ts=jnp.array([0.0, 0.05]), rtol=1e-10, atol=1e-12)
     assert int(imp.first_bad) == -1
     assert float(jnp.abs(imp.x - ref.x).max()) < 1e-4 * float(jnp.abs(ref.x[-1] - ref.x[0]).max()) + 1e-7

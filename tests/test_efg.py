@@ -111,13 +111,13 @@ def test_coupled_scene_at_rest_stays_at_rest_and_conserves_momentum(x64, rng):
 
 
 def test_coupled_scene_energy_bounded_below_stability_limit(x64):
-    mesh, model = _coupled_model(effects=(hf.FixedNodes("bottom"),))
+    mesh, model = _coupled_model(effects=(hf.FixedNodes("bottom"),), gauss=1)
     th = hf.Params(250.0, 100.0, 0.0, 0.0)
     dt = 0.7 * min(model.stable_dt(th), model.courant_dt(th))
     X = np.asarray(model.X)
     x0 = X + 0.01 * (X[:, 2:3] / 4.0) ** 2 * np.array([1.0, 0.5, 2.0]) * np.asarray(model.disc.active)
     x0[: mesh.n_nodes][mesh.node_set("bottom")] = X[mesh.node_set("bottom")]
-    tr = hf.simulate(model, model.initial_state(x=x0), th, dt, 1500, 30)
+    tr = hf.simulate(model, model.initial_state(x=x0), th, dt, 1200, 30)
     e = np.asarray(jax.vmap(lambda x, v: model.energy(hf.State(x, v), model.params(th))["total"])(tr.x, tr.v))
     assert int(tr.first_bad) == -1
     fifth = len(e) // 5

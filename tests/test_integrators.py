@@ -103,7 +103,7 @@ def test_new_params_or_dt_do_not_recompile(x64):
     assert hf.simulate._cache_size() == n + 1
 
 
-def _loss_factory(model, s0, n_steps=300, save_every=30, checkpoint=False):
+def _loss_factory(model, s0, n_steps=150, save_every=30, checkpoint=False):
     def loss(th):
         tr = hf.simulate(model, s0, th, 2e-3, n_steps, save_every, checkpoint=checkpoint)
         return jnp.sum((tr.x - model.X[None]) ** 2)

@@ -1,0 +1,603 @@
+"""The default gated-SPECT phantom: a human-sized idealised LV and its cardiac cycle from heartfem.
+
+Geometry
+--------
+:func:`lv_mesh` is :func:`heartfem.shapes.lv_ellipsoid`'s structured topology (same node and tet
+numbering, sets ENDO, EPI, BASE, APEX) with the points recomputed for any truncated-ellipsoid
+pair ``x = r_s sin t cos s, y = r_s sin t sin s, z = r_l cos t`` (MODEL.md §8). The default,
+:data:`HUMAN_LV`, is the Land et al. benchmark LV made human-sized: endocardium (r_s, r_l) =
+(25, 60) mm, epicardium (35, 70) mm, base plane z = +15 mm: 85 mm from the epicardial apex to the
+base, a 10 mm wall at the equator and at the apex, cavity 107.4 mL, wall 142.2 mL. This is the
+**end-diastolic** (frame 0) shape and the unloaded rest state of the simulation.
+
+Cycle
+-----
+The paper's law is passive (St Venant–Kirchhoff plus a Kelvin–Voigt damper), so it cannot
+contract. The phantom's systole is driven by an *effective* transmural load standing in for the
+active fibre stress: a negative (suction) follower pressure on ENDO, ``p(t) = −p_sys · w(t)``,
+whose normalised waveform ``w(t)`` ∈ [0, 1] has the shape of a clinical LV volume curve (0 at
+end-diastole, 1 at end-systole at ~35 % of R–R, rapid filling, diastasis, atrial kick back to 0).
+Each gate is a quasi-static equilibrium (:func:`heartfem.static.solve_static` at the gate time):
+a gated study averages hundreds of beats and the wall's own inertia plays no role in it. The base
+is held in z only (it slides in its plane, FixedNodes("BASE", components=(2,))); the apex nodes
+are held in x and y and one base node in y, which removes the in-plane rigid modes (translation
+and rotation about the axis) without constraining the axisymmetric deformation. With θ of the
+paper's heart (Table 1: λ = 0.04, μ = 1.6e-3, ν = 0.48) and ``p_sys`` = 5e-4 the cavity loses
+≈ 45 % of its volume at end-systole (105.6 → 58.3 mL on the default mesh; the equilibrium path
+has a limit point near p = −7e-4, where the compressed wall gives way). Known differences from a
+real beat: the wall thickens by only ~6 % at mid-ventricle (real hearts: 30–50 %) because the
+nearly incompressible (ν = 0.48) wall loses ~7 % of its volume instead, and the apex moves ~4 mm
+away from the base (real ventricles shorten, the base descending towards the apex).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import functools
+import json
+import os
+import tomllib
+from pathlib import Path
+from typing import Annotated, Optional
+
+import numpy as np
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
+
+from heartfem.mesh import TetMesh
+from heartfem.shapes import lv_ellipsoid, truncated_ellipsoid_volume
+
+__all__ = [
+    "HUMAN_LV",
+    "lv_mesh",
+    "lv_volumes",
+    "volume_waveform",
+    "GatedCycle",
+    "gated_cycle",
+    "rotation_to",
+    "PhantomConfig",
+    "PhantomConfigError",
+    "load_phantom_config",
+    "make_phantom",
+    "phantom_motion",
+    "defect_uptake",
+]
+
+HUMAN_LV = {"endo": (25.0, 60.0), "epi": (35.0, 70.0), "base_z": 15.0}
+"""Default human-sized LV [mm]: endo and epi (r_s, r_l), base plane z."""
+
+# Normalised systolic load over one R–R interval (phase, w): a clinical LV volume curve turned
+# upside down (w = 1 − (V − V_es)/(V_ed − V_es)): ejection to end-systole at 0.35, rapid filling
+# to 70 % by 0.55, diastasis, atrial kick from 0.85.
+_WAVE_PHASE = (0.0, 0.05, 0.12, 0.20, 0.28, 0.35, 0.40, 0.47, 0.55, 0.65, 0.75, 0.85, 0.92, 1.0)
+_WAVE_VALUE = (0.0, 0.05, 0.30, 0.62, 0.88, 1.00, 0.92, 0.60, 0.30, 0.20, 0.16, 0.14, 0.05, 0.0)
+
+
+def volume_waveform(phase) -> np.ndarray:
+    """Normalised systolic load w ∈ [0, 1] at cycle phase(s) ∈ [0, 1] (piecewise linear, periodic)."""
+    return np.interp(np.mod(np.asarray(phase, dtype=np.float64), 1.0), _WAVE_PHASE, _WAVE_VALUE)
+
+
+def _arc_spacing(r_s: float, r_l: float, t0: float, t1: float, u: np.ndarray) -> np.ndarray:
+    """Angles t(u) on the meridian (r_s sin t, r_l cos t), equally spaced in arc length."""
+    tau = np.linspace(0.0, 1.0, 4097)
+    t = t0 + (t1 - t0) * tau
+    speed = np.hypot(r_s * np.cos(t), r_l * np.sin(t))
+    arc = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.abs(np.diff(t)))])
+    out = np.interp(u * arc[-1], arc, t)
+    out[0], out[-1] = t0, t1
+    return out
+
+
+def lv_mesh(
+    endo=HUMAN_LV["endo"],
+    epi=HUMAN_LV["epi"],
+    base_z: float = HUMAN_LV["base_z"],
+    n_circ: int = 24,
+    n_long: int = 12,
+    n_trans: int = 2,
+) -> TetMesh:
+    """Truncated-ellipsoid LV wall [mm] with lv_ellipsoid's topology and sets (module docstring).
+
+    Args:
+        endo, epi: (r_s, r_l) of the endo- and epicardial ellipsoids; the radii of the
+            transmural levels are interpolated linearly between them.
+        base_z: base plane; must satisfy |base_z| < endo r_l. The apex points to −z.
+        n_circ, n_long, n_trans: cells around, apex to base, and through the wall
+            (n_trans · n_circ · (6 n_long − 3) tets).
+
+    Returns:
+        TetMesh with face sets ENDO, EPI, BASE (outward) and node set APEX, like
+        :func:`heartfem.shapes.lv_ellipsoid`; its cavity volume converges to
+        ``truncated_ellipsoid_volume(*endo, base_z)``.
+    """
+    (rs0, rl0), (rs1, rl1) = (tuple(map(float, endo)), tuple(map(float, epi)))
+    if not (0 < rs0 < rs1 and 0 < rl0 < rl1 and abs(base_z) < rl0):
+        raise ValueError(
+            f"lv_mesh: need 0 < endo < epi radii and |base_z| < endo r_l; got endo={endo}, "
+            f"epi={epi}, base_z={base_z}"
+        )
+    topo = lv_ellipsoid(n_circ, n_long, n_trans)
+    alpha = np.linspace(0.0, 1.0, n_trans + 1)
+    per_level = 1 + n_long * n_circ
+    s = 2.0 * np.pi * np.arange(n_circ) / n_circ
+    u = np.linspace(0.0, 1.0, n_long + 1)
+    pts = np.empty_like(topo.points)
+    for a, al in enumerate(alpha):
+        r_s, r_l = rs0 + (rs1 - rs0) * al, rl0 + (rl1 - rl0) * al
+        t = _arc_spacing(r_s, r_l, np.pi, np.arccos(base_z / r_l), u)[1:, None]
+        b = a * per_level
+        pts[b] = (0.0, 0.0, -r_l)
+        ring = np.stack(np.broadcast_arrays(r_s * np.sin(t) * np.cos(s), r_s * np.sin(t) * np.sin(s),
+                                            r_l * np.cos(t)), axis=-1).reshape(-1, 3)
+        ring[-n_circ:, 2] = base_z
+        pts[b + 1 : b + per_level] = ring
+    return TetMesh(pts, topo.tets, dict(topo.node_sets), dict(topo.face_sets))
+
+
+def lv_volumes(endo=HUMAN_LV["endo"], epi=HUMAN_LV["epi"], base_z=HUMAN_LV["base_z"]) -> tuple[float, float]:
+    """Exact (cavity, wall) volumes [mm³] of the truncated-ellipsoid LV."""
+    cav = truncated_ellipsoid_volume(*endo, base_z)
+    return cav, truncated_ellipsoid_volume(*epi, base_z) - cav
+
+
+def rotation_to(axis, roll_deg: float = 0.0) -> np.ndarray:
+    """(3, 3) rotation taking +z onto the unit vector ``axis``, then rolling by ``roll_deg`` about it.
+
+    Used to place the heart frame (long axis +z from apex to base) in scanner coordinates.
+    """
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    z = np.array([0.0, 0.0, 1.0])
+    v = np.cross(z, a)
+    c = float(z @ a)
+    if np.linalg.norm(v) < 1e-12:
+        R = np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    else:
+        vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+        R = np.eye(3) + vx + vx @ vx * (1.0 / (1.0 + c))
+    g = np.radians(roll_deg)
+    Rz = np.array([[np.cos(g), -np.sin(g), 0.0], [np.sin(g), np.cos(g), 0.0], [0.0, 0.0, 1.0]])
+    return R @ Rz
+
+
+@dataclasses.dataclass(frozen=True)
+class GatedCycle:
+    """Quasi-static frames of one R–R interval in the heart frame.
+
+    ``times (F,)`` [s], ``x (F, N, 3)`` [mm], ``pressure (F,)`` (the ENDO follower pressure at each
+    gate), ``iterations`` Newton iterations per frame.
+    """
+
+    times: np.ndarray
+    x: np.ndarray
+    pressure: np.ndarray
+    iterations: list
+
+
+def gated_cycle(mesh: TetMesh, params, *, n_frames: int = 16, rr: float = 1.0, p_sys: float = 5.0e-4,
+                step_load: float = 5.0e-5, progress=None) -> GatedCycle:
+    """Equilibrium frames at the gate times ``t_g = g · rr / n_frames`` (module docstring).
+
+    Runs in float64 when JAX's x64 mode is on, else float32 (the caller chooses; library code
+    never flips the flag).
+
+    Args:
+        mesh: the rest (end-diastolic) LV with sets ENDO, BASE and APEX.
+        params: θ = heartfem.Params (only λ, μ matter at equilibrium).
+        n_frames: gates per cycle (8 or 16 clinically).
+        rr: R–R interval [s].
+        p_sys: end-systolic suction on ENDO [stress units of θ] (p = −p_sys · w(t)).
+        step_load: largest load increment between Newton solves along the load path.
+        progress: optional callable(frame) called after each frame (progress bars).
+
+    Returns:
+        :class:`GatedCycle`; frames with w = 0 are the rest positions exactly.
+    """
+    import jax
+
+    from heartfem.effects import FixedNodes, Pressure
+    from heartfem.scene import Scene
+
+    dtype = "float64" if jax.config.jax_enable_x64 else "float32"
+    times = rr * np.arange(n_frames) / n_frames
+    w = volume_waveform(times / rr)
+    base = mesh.node_set("BASE")
+    # one base node at the largest x (on the +x meridian) holds y: no rotation about the axis
+    anchor = int(base[np.argmax(mesh.points[base, 0])])
+    effects = (
+        Pressure("ENDO", times=(0.0,), values=(-float(p_sys),)),
+        FixedNodes("BASE", components=(2,)),
+        FixedNodes("APEX", components=(0, 1)),
+        FixedNodes((anchor,), components=(1,)),
+    )
+    model = Scene(mesh, effects, damping=False, dtype=dtype).compile("symplectic")
+    solve = _LoadPath(model, params, tol=1e-8 if dtype == "float64" else 1e-5)
+    xs = np.empty((n_frames,) + mesh.points.shape)
+    its = [0] * n_frames
+    # continuation in increasing load: each frame starts from the previous (in load) equilibrium
+    x, s_prev = np.asarray(mesh.points, np.float64), 0.0
+    for g in np.argsort(w, kind="stable"):
+        if w[g] > s_prev:
+            n = max(1, int(np.ceil((w[g] - s_prev) * abs(p_sys) / step_load)))
+            for s in np.linspace(s_prev, w[g], n + 1)[1:]:
+                x, k = solve(x, float(s))
+                its[g] += k
+            s_prev = float(w[g])
+        xs[g] = x if w[g] > 0 else mesh.points
+        if progress is not None:
+            progress(int(g))
+    return GatedCycle(times, xs, -p_sys * w, its)
+
+
+class _LoadPath:
+    """Newton solves of ``f_int(x) + s f_ext(x) = 0`` for a traced load factor s, compiled once.
+
+    The same equations as :func:`heartfem.static.solve_static` (whose jitted closures are rebuilt
+    on every call, ~1.5 s of compilation per frame); here the residual and the jacfwd element and
+    pressure blocks take s as an argument so a whole load path compiles once.
+    """
+
+    def __init__(self, model, params, tol: float, max_iter: int = 30):
+        import jax
+        import jax.numpy as jnp
+
+        from heartfem.forces import internal_force
+        from heartfem.jacobian import assemble_sparse, element_jacobians, local_jacobians
+
+        p = model.params(params)
+        n = model.disc.n_nodes
+        fixed = np.zeros((n, 3), bool)
+        for b in model.bound:
+            if b.fixed is not None:
+                fixed |= b.fixed
+        self.free = np.flatnonzero(~fixed.reshape(-1))
+        zeros = jnp.zeros((n, 3), model.dtype)
+        t0 = jnp.asarray(0.0, model.dtype)
+        terms = [(np.asarray(sup), fn) for b in model.bound for sup, fn in b.local_terms() if fn is not None]
+
+        @jax.jit
+        def residual(x, s):
+            return internal_force(x, zeros, p, model.disc, False) + s * model.external_force(x, zeros, t0)
+
+        @jax.jit
+        def blocks(x, s):
+            out = [element_jacobians(x, None, p, model.disc, 0, damping=False)]
+            for sup, fn in terms:
+                out.append(s * local_jacobians(lambda xl: fn(xl, t0), x[jnp.asarray(sup)]))
+            return out
+
+        def tangent(x, s):
+            bl = blocks(x, s)
+            K = assemble_sparse(bl[0], model.mesh.tets, n)
+            for (sup, _), b in zip(terms, bl[1:]):
+                K = K + assemble_sparse(b, sup, n)
+            return K.tocsr()[self.free][:, self.free]
+
+        self.residual, self.tangent, self.dtype = residual, tangent, model.dtype
+        f_ext = np.asarray(model.external_force(model.X, zeros, t0)).reshape(-1)[self.free]
+        self.scale = float(np.linalg.norm(f_ext)) or 1.0
+        self.tol, self.max_iter, self.n = tol, max_iter, n
+
+    def __call__(self, x, s: float):
+        import jax.numpy as jnp
+        import scipy.sparse as sp
+        import scipy.sparse.linalg as spla
+
+        x = jnp.asarray(x, self.dtype)
+        sj = jnp.asarray(s, self.dtype)
+        for it in range(self.max_iter + 1):
+            r = np.asarray(self.residual(x, sj), np.float64).reshape(-1)[self.free]
+            rn = float(np.linalg.norm(r))
+            if rn <= self.tol * self.scale:
+                return np.asarray(x, np.float64), it
+            if it == self.max_iter or not np.isfinite(rn):
+                raise RuntimeError(
+                    f"phantom cycle: Newton did not converge at load factor {s:.4g}: |r| = {rn:.3e} "
+                    f"after {it} iterations (target {self.tol * self.scale:.3e}); lower cycle.p_sys "
+                    "or cycle.step_load"
+                )
+            dx = spla.spsolve(sp.csc_matrix(self.tangent(x, sj)), -r)
+            full = np.zeros(3 * self.n)
+            full[self.free] = dx
+            x = x + jnp.asarray(full.reshape(self.n, 3), self.dtype)
+
+
+# --------------------------------------------------------------------------------------------
+# configuration (configs/phantom_default.toml documents every key)
+# --------------------------------------------------------------------------------------------
+
+
+class PhantomConfigError(ValueError):
+    """A phantom config that cannot be used; the message names the file and the dotted key."""
+
+
+def _pair(v):
+    if isinstance(v, (list, tuple)) and len(v) != 2:
+        raise ValueError(f"expected two numbers, got {len(v)}: {list(v)}")
+    return v
+
+
+def _three(v):
+    if isinstance(v, (list, tuple)) and len(v) != 3:
+        raise ValueError(f"expected three numbers [x, y, z], got {len(v)}: {list(v)}")
+    return v
+
+
+Pair = Annotated[tuple[float, float], BeforeValidator(_pair)]
+Vec3 = Annotated[tuple[float, float, float], BeforeValidator(_three)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+class GeometryConfig(_Strict):
+    """Heart-frame LV [mm] (z from apex to base) and the truth mesh's resolution."""
+
+    endo: Pair = HUMAN_LV["endo"]
+    epi: Pair = HUMAN_LV["epi"]
+    base_z: float = HUMAN_LV["base_z"]
+    n_circ: int = Field(24, ge=3)
+    n_long: int = Field(12, ge=2)
+    n_trans: int = Field(2, ge=1)
+
+    @model_validator(mode="after")
+    def _nested(self):
+        (a, b), (c, d) = self.endo, self.epi
+        if not (0 < a < c and 0 < b < d):
+            raise ValueError(f"need 0 < endo < epi for both radii (r_s, r_l), got endo={list(self.endo)}, "
+                             f"epi={list(self.epi)}")
+        if not abs(self.base_z) < b:
+            raise ValueError(f"base_z = {self.base_z} must lie inside the endocardium (|base_z| < {b})")
+        return self
+
+
+class MaterialConfig(_Strict):
+    """θ of the ground truth (MODEL.md §5's heart by default)."""
+
+    lam: float = Field(0.04, gt=0)
+    mu: float = Field(1.6e-3, gt=0)
+    phi: float = Field(1.0e-4, ge=0)
+    psi: float = Field(1.0e-4, ge=0)
+
+
+class CycleConfig(_Strict):
+    """Gating and the systolic load (module docstring)."""
+
+    frames: int = Field(16, ge=2, le=64)
+    rr: float = Field(1.0, gt=0)
+    p_sys: float = Field(5.0e-4, ge=0)
+    step_load: float = Field(5.0e-5, gt=0)
+
+
+class PlacementConfig(_Strict):
+    """Where the heart lies in the scanner frame: the apex→base axis direction, a roll about it
+    [deg], and the world position [mm] of the LV centre (midway between epicardial apex and base)."""
+
+    long_axis: Vec3 = (-0.45, 0.55, 0.70)
+    roll: float = 30.0
+    center: Vec3 = (2.3, -1.7, 3.1)
+
+    @model_validator(mode="after")
+    def _axis(self):
+        if np.linalg.norm(self.long_axis) == 0:
+            raise ValueError("long_axis must not be the zero vector")
+        return self
+
+
+class DefectConfig(_Strict):
+    """Reduced uptake (``factor``) in the tets whose rest centroid lies within ``width`` degrees
+    around ``angle`` (about the long axis, from the heart frame's +x) and between ``z`` [mm]."""
+
+    factor: float = Field(0.4, ge=0, le=1)
+    angle: float = 90.0
+    width: float = Field(70.0, gt=0, le=360)
+    z: Pair = (-55.0, -5.0)
+
+
+class UptakeConfig(_Strict):
+    """Activities relative to healthy myocardium (1)."""
+
+    blood: float = Field(0.15, ge=0)
+    background: float = Field(0.1, ge=0)
+    defect: Optional[DefectConfig] = None
+
+
+class ScannerConfig(_Strict):
+    """Grid, PSF and count level (identify.spect module docstring)."""
+
+    voxel: float = Field(6.4, gt=0)
+    matrix: Annotated[tuple[int, int, int], BeforeValidator(lambda v: (v, v, v) if isinstance(v, int) else _three(v))] = (32, 32, 32)
+    center: Vec3 = (0.0, 0.0, 0.0)
+    fwhm: float = Field(10.0, ge=0)
+    counts_per_ml: float = Field(500.0, gt=0)
+    noise: bool = True
+    oversample: int = Field(0, ge=0)
+    supersample: int = Field(3, ge=1)
+
+
+class PhantomConfig(_Strict):
+    """A whole synthetic study; every section and key has a default (configs/phantom_default.toml)."""
+
+    name: str = "phantom"
+    description: str = ""
+    seed: int = 20260318
+    geometry: GeometryConfig = Field(default_factory=GeometryConfig)
+    material: MaterialConfig = Field(default_factory=MaterialConfig)
+    cycle: CycleConfig = Field(default_factory=CycleConfig)
+    placement: PlacementConfig = Field(default_factory=PlacementConfig)
+    uptake: UptakeConfig = Field(default_factory=UptakeConfig)
+    scanner: ScannerConfig = Field(default_factory=ScannerConfig)
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str = "<config>") -> "PhantomConfig":
+        try:
+            return cls.model_validate(data)
+        except ValidationError as exc:
+            raise PhantomConfigError(_format_errors(exc, source)) from None
+
+    def replace(self, **sections) -> "PhantomConfig":
+        """A copy with some keys changed: ``cfg.replace(scanner={"voxel": 2.0}, seed=3)``."""
+        data = self.model_dump()
+        for key, value in sections.items():
+            if isinstance(value, dict) and isinstance(data.get(key), dict):
+                data[key].update(value)
+            else:
+                data[key] = value
+        return PhantomConfig.from_dict(data)
+
+
+def _format_errors(exc: ValidationError, source: str) -> str:
+    lines = []
+    for err in exc.errors(include_url=False):
+        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            key = str(err["loc"][-1])
+            model = PhantomConfig
+            for part in err["loc"][:-1]:
+                field = model.model_fields.get(str(part)) if isinstance(model, type) else None
+                ann = getattr(field, "annotation", None)
+                model = ann if isinstance(ann, type) and issubclass(ann, BaseModel) else DefectConfig \
+                    if part == "defect" else None
+            valid = list(model.model_fields) if model is not None else []
+            hint = difflib.get_close_matches(key, valid, n=1)
+            msg = f"unknown key {key!r}" + (f"; did you mean {hint[0]!r}?" if hint else "") + \
+                (f" (valid keys: {', '.join(valid)})" if valid else "")
+        elif msg.startswith("Value error, "):
+            msg = msg[len("Value error, "):]
+        lines.append(f"{source}: {loc}: {msg}")
+    return "\n".join(lines)
+
+
+def load_phantom_config(path=None) -> PhantomConfig:
+    """Read and validate a phantom TOML config (None: every default).
+
+    Raises FileNotFoundError for a missing file and :class:`PhantomConfigError` for invalid TOML or a
+    bad key (the message names the file and the dotted key).
+    """
+    if path is None:
+        return PhantomConfig()
+    path = Path(os.fspath(path))
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such config file")
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except tomllib.TOMLDecodeError as exc:
+        raise PhantomConfigError(f"{path}: invalid TOML: {exc}") from None
+    return PhantomConfig.from_dict(data, source=str(path))
+
+
+# --------------------------------------------------------------------------------------------
+# the study
+# --------------------------------------------------------------------------------------------
+
+
+def defect_uptake(mesh: TetMesh, defect: DefectConfig | None) -> np.ndarray:
+    """(E,) relative uptake: ``defect.factor`` in the defect sector (heart-frame rest centroids), else 1."""
+    u = np.ones(mesh.n_tets)
+    if defect is None:
+        return u
+    c = mesh.points[mesh.tets].mean(axis=1)
+    ang = np.degrees(np.arctan2(c[:, 1], c[:, 0]))
+    d = (ang - defect.angle + 180.0) % 360.0 - 180.0
+    inside = (np.abs(d) <= defect.width / 2) & (c[:, 2] >= min(defect.z)) & (c[:, 2] <= max(defect.z))
+    u[inside] = defect.factor
+    return u
+
+
+def phantom_motion(config: PhantomConfig):
+    """The rest mesh and the quasi-static cycle of ``config`` (heart frame), cached.
+
+    The motion depends only on the geometry, material and cycle sections (and on JAX's x64 mode),
+    so studies that differ in placement, uptake or scanner share it; the cache keeps the last 8.
+    """
+    import jax
+
+    key = json.dumps([config.geometry.model_dump(mode="json"), config.material.model_dump(mode="json"),
+                      config.cycle.model_dump(mode="json"), bool(jax.config.jax_enable_x64)], sort_keys=True)
+    return _motion(key)
+
+
+@functools.lru_cache(maxsize=8)
+def _motion(key: str):
+    from heartfem.material import Params
+
+    geometry, material, cycle, _ = json.loads(key)
+    g = GeometryConfig(**geometry)
+    m = MaterialConfig(**material)
+    c = CycleConfig(**cycle)
+    mesh = lv_mesh(g.endo, g.epi, g.base_z, g.n_circ, g.n_long, g.n_trans)
+    cyc = gated_cycle(mesh, Params(m.lam, m.mu, m.phi, m.psi), n_frames=c.frames, rr=c.rr, p_sys=c.p_sys,
+                      step_load=c.step_load)
+    cyc.x.setflags(write=False)
+    return mesh, cyc
+
+
+def make_phantom(config: PhantomConfig | None = None, *, progress=None, keep_expected: bool = True):
+    """Build the synthetic gated study of ``config`` (module docstrings of this module and
+    :mod:`identify.spect`): mesh, quasi-static cycle, placement, rendering, counts and noise.
+
+    Args:
+        config: the phantom (default :class:`PhantomConfig()`).
+        progress: optional callable(stage: str, done: int, total: int) for progress bars.
+        keep_expected: store the noise-free expected counts in the ground truth.
+
+    Returns:
+        :class:`identify.spect.Study` with its :class:`~identify.spect.GroundTruth`.
+    """
+    import heartfem
+    from heartfem.material import Params
+
+    from .spect import GroundTruth, Grid, Study, closed_surfaces, expected_counts, poisson_counts, render_frame
+
+    cfg = PhantomConfig() if config is None else config
+    g = cfg.geometry
+    theta = Params(cfg.material.lam, cfg.material.mu, cfg.material.phi, cfg.material.psi)
+    F = cfg.cycle.frames
+    report = (lambda stage, i: progress(stage, i + 1, F)) if progress is not None else None
+    mesh, cycle = phantom_motion(cfg)
+    if progress is not None:
+        progress("mechanics", F, F)
+    R = rotation_to(cfg.placement.long_axis, cfg.placement.roll)
+    mid = np.array([0.0, 0.0, 0.5 * (g.base_z - g.epi[1])])
+    t = np.asarray(cfg.placement.center) - R @ mid
+    H = np.eye(4)
+    H[:3, :3], H[:3, 3] = R, t
+    to_world = lambda p: p @ R.T + t  # noqa: E731
+    uptake = defect_uptake(mesh, cfg.uptake.defect)
+    sc = cfg.scanner
+    grid = Grid.centered(sc.matrix, sc.voxel, sc.center)
+    surfaces = closed_surfaces(mesh.tets, mesh.face_set("ENDO"), uptake)
+    xw = to_world(cycle.x)
+    lo, hi = grid.to_index(xw.reshape(-1, 3)).min(axis=0), grid.to_index(xw.reshape(-1, 3)).max(axis=0)
+    if (lo < -0.5).any() or (hi > np.asarray(grid.shape) - 0.5).any():
+        raise PhantomConfigError(
+            f"scanner: the heart (world {np.round(xw.reshape(-1, 3).min(0), 1).tolist()} to "
+            f"{np.round(xw.reshape(-1, 3).max(0), 1).tolist()} mm) does not fit in the field of view "
+            f"({sc.matrix} voxels of {sc.voxel} mm about {list(sc.center)}); enlarge scanner.matrix"
+        )
+    expected = np.empty((F,) + grid.shape)
+    for f in range(F):
+        act = render_frame(mesh.tets, xw[f], mesh.face_set("ENDO"), grid, uptake=uptake,
+                           blood=cfg.uptake.blood, background=cfg.uptake.background, fwhm=sc.fwhm,
+                           oversample=sc.oversample or None, supersample=sc.supersample, surfaces=surfaces)
+        expected[f] = expected_counts(act, grid, sc.counts_per_ml)
+        if report is not None:
+            report("render", f)
+    images = poisson_counts(expected, cfg.seed) if sc.noise else expected.astype(np.float32)
+    truth = GroundTruth(
+        points=to_world(mesh.points), tets=np.asarray(mesh.tets),
+        faces={k: np.asarray(v) for k, v in mesh.face_sets.items()}, x=xw,
+        params=np.asarray(theta, dtype=np.float64), uptake=uptake,
+        expected=expected.astype(np.float32) if keep_expected else None, heart_to_world=H,
+        pressure=cycle.pressure,
+        info={"config": cfg.model_dump(mode="json"), "seed": cfg.seed, "heartfem": heartfem.__version__,
+              "newton_iterations": cycle.iterations,
+              "x64": bool(__import__("jax").config.jax_enable_x64)},
+    )
+    meta = {"name": cfg.name, "description": cfg.description, "fwhm_mm": sc.fwhm, "counts_per_ml": sc.counts_per_ml,
+            "noise": sc.noise, "seed": cfg.seed, "rr_s": cfg.cycle.rr, "synthetic": True, "units": "counts"}
+    return Study(images, grid, cycle.times, truth, meta, source=f"phantom:{cfg.name}")

@@ -1,0 +1,991 @@
+"""Gated SPECT: voxel grids, a synthetic generator from a heart mesh, and study files.
+
+Coordinates and axis order
+--------------------------
+A :class:`Grid` maps a voxel index ``(i, j, k)`` to the world point
+``origin + direction @ ((i, j, k) * spacing)`` [mm]: ``origin`` is the *centre* of voxel (0, 0, 0)
+and voxel (i, j, k) covers ``±spacing/2`` about its centre. Images are indexed
+**(frame, i, j, k)** — shape (F, X, Y, Z), the index axes in the order of the world axes they
+step along (the order nibabel uses, with time first). World coordinates are the file's own
+patient frame (NIfTI: RAS+ mm; DICOM: LPS mm; synthetic studies: the scanner frame of the
+phantom); nothing is converted.
+
+Synthetic generator (MODEL.md §7)
+---------------------------------
+:func:`render_frame` turns a (deformed) tet mesh into an expected-activity image:
+
+1. *Occupancy with sub-voxel accuracy.* Each closed, outward-oriented surface (the boundary of
+   the tets at one uptake level; the cavity: ENDO reversed and capped by a fan at the base rim)
+   is voxelised by signed ray crossings: columns parallel to the k axis, ``supersample²`` per
+   voxel, cross each triangle at most once (a top-left tie rule on exactly antisymmetric edge
+   functions makes shared edges and vertices count once); each crossing enters (+1) or leaves
+   (−1) by the sign of the triangle's normal, and the occupied length of every voxel along the
+   column is integrated exactly. The result is each voxel's occupied volume fraction, exact along
+   k and sampled ``supersample²`` times across. It works for any mesh whose tets keep positive
+   volume (the boundary of such a mesh is a closed oriented surface).
+2. *Activity.* Myocardium: the tet's relative uptake (1, or the defect factor); cavity: the
+   blood-pool level; everything else (including above the open valve plane, which therefore has
+   no myocardial uptake): the background level.
+3. *Point-spread function.* The activity is rendered on a grid ``oversample`` times finer, blurred
+   with a Gaussian of the given FWHM (``scipy.ndimage.gaussian_filter``), then averaged over each
+   output voxel: a voxel's value is the blurred activity integrated over the voxel, as a detector
+   bin would integrate it. The effective 1-D blur of an edge along any direction is thus a
+   Gaussian of variance ``σ² + h²/12`` (σ = FWHM/√(8 ln 2), h the voxel size) to a good
+   approximation, which is what :mod:`identify.surfaces` models.
+4. *Counts and noise.* The expected counts are the activity times ``counts_per_ml`` times the voxel
+   volume in mL (so the counts per voxel scale with the voxel volume, as for one scanner and dose);
+   a noisy study draws ``numpy.random.default_rng(seed).poisson`` frame by frame.
+
+Study files
+-----------
+HDF5 (:func:`write_study` / :func:`read_study`, ``.h5``/``.hdf5``)::
+
+    /            attrs: format = "heartfem-spect-study", version = 1, axis_order = "f,i,j,k",
+                 length_unit = "mm", time_unit = "s", meta (JSON)
+    images       (F, X, Y, Z) float32 counts
+    spacing      (3,) mm            origin (3,) mm            direction (3, 3)
+    frame_times  (F,) s, strictly increasing, frame 0 at the R wave (end-diastole)
+    truth/       optional ground truth (:class:`GroundTruth`): points (N, 3) rest [mm, world],
+                 tets (E, 4), faces/ENDO|EPI|BASE (M, 3), x (F, N, 3) positions per frame,
+                 params (4,) θ = (λ, μ, φ, ψ), uptake (E,), expected (F, X, Y, Z) noise-free
+                 counts, heart_to_world (4, 4), pressure (F,); attrs: JSON description
+
+NIfTI (``.nii``/``.nii.gz``, read and write): a 4-D image (X, Y, Z, F) whose affine gives
+spacing, direction and origin, and a JSON sidecar ``<name>.json`` holding
+``{"frame_times": [...]}`` in seconds (``"FrameTimesStart"`` is accepted too). Ground truth is
+not written to NIfTI. DICOM (``.dcm``, read and write): one NM multi-frame object, "RECON GATED
+TOMO", frames ordered by (time slot, slice) as told by ``FrameIncrementPointer`` with
+``TimeSlotVector`` and ``SliceVector``; frame times from ``TimeSlotInformationSequence`` (ms) or,
+failing that, from ``NominalInterval``/``NumberOfTimeSlots``. Counts are stored as uint16.
+
+Every reader checks what it reads and raises :class:`StudyError` naming the file, the dataset or
+attribute and what is wrong (missing frames, a grid mismatch, non-finite or negative counts, a
+truth that does not match the images); nothing is guessed.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+__all__ = [
+    "StudyError",
+    "Grid",
+    "GroundTruth",
+    "Study",
+    "FWHM_TO_SIGMA",
+    "voxelize",
+    "closed_surfaces",
+    "render_frame",
+    "expected_counts",
+    "poisson_counts",
+    "read_study",
+    "write_study",
+    "read_hdf5",
+    "write_hdf5",
+    "read_nifti",
+    "write_nifti",
+    "read_dicom",
+    "write_dicom",
+]
+
+FWHM_TO_SIGMA = 1.0 / math.sqrt(8.0 * math.log(2.0))
+"""σ = FWHM × FWHM_TO_SIGMA for a Gaussian (≈ 0.4247)."""
+
+FORMAT = "heartfem-spect-study"
+VERSION = 1
+
+# Local faces of a positively oriented tet, normal out of the tet (as in heartfem.mesh).
+_TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
+
+
+class StudyError(ValueError):
+    """A study (file or array) that cannot be used; the message names the file, field and problem."""
+
+
+# --------------------------------------------------------------------------------------------
+# grids
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class Grid:
+    """A voxel grid: ``shape`` (X, Y, Z), ``spacing`` (3,) [mm], ``origin`` (3,) centre of voxel 0
+    [mm], ``direction`` (3, 3) orthonormal, columns = world directions of the index axes."""
+
+    shape: tuple[int, int, int]
+    spacing: tuple[float, float, float]
+    origin: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    direction: tuple = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+
+    def __post_init__(self):
+        shape = tuple(int(n) for n in np.asarray(self.shape).reshape(-1))
+        spacing = tuple(float(h) for h in np.asarray(self.spacing, dtype=np.float64).reshape(-1))
+        origin = tuple(float(o) for o in np.asarray(self.origin, dtype=np.float64).reshape(-1))
+        D = np.asarray(self.direction, dtype=np.float64)
+        if len(shape) != 3 or min(shape) < 1:
+            raise StudyError(f"grid: shape must be three positive sizes, got {self.shape}")
+        if len(spacing) != 3 or not all(np.isfinite(spacing)) or min(spacing) <= 0:
+            raise StudyError(f"grid: spacing must be three positive finite sizes [mm], got {list(spacing)}")
+        if len(origin) != 3 or not all(np.isfinite(origin)):
+            raise StudyError(f"grid: origin must be three finite coordinates [mm], got {list(origin)}")
+        if D.shape != (3, 3) or not np.all(np.isfinite(D)) or np.abs(D.T @ D - np.eye(3)).max() > 1e-5:
+            raise StudyError(f"grid: direction must be an orthonormal 3×3 matrix, got {D.tolist()}")
+        object.__setattr__(self, "shape", shape)
+        object.__setattr__(self, "spacing", spacing)
+        object.__setattr__(self, "origin", origin)
+        object.__setattr__(self, "direction", tuple(tuple(map(float, r)) for r in D))
+
+    @classmethod
+    def centered(cls, matrix, voxel, center=(0.0, 0.0, 0.0)) -> "Grid":
+        """An axis-aligned grid of ``matrix`` voxels (int or 3) of size ``voxel`` (float or 3)
+        [mm] whose centre is ``center`` [mm]."""
+        shape = np.broadcast_to(np.asarray(matrix, dtype=np.int64), (3,))
+        h = np.broadcast_to(np.asarray(voxel, dtype=np.float64), (3,))
+        origin = np.asarray(center, dtype=np.float64) - 0.5 * (shape - 1) * h
+        return cls(tuple(shape), tuple(h), tuple(origin))
+
+    @property
+    def D(self) -> np.ndarray:
+        return np.asarray(self.direction)
+
+    @property
+    def affine(self) -> np.ndarray:
+        """(4, 4) voxel index → world [mm]."""
+        A = np.eye(4)
+        A[:3, :3] = self.D * np.asarray(self.spacing)[None, :]
+        A[:3, 3] = self.origin
+        return A
+
+    @property
+    def voxel_volume(self) -> float:
+        """[mm³]"""
+        return float(np.prod(self.spacing))
+
+    @property
+    def axis_aligned(self) -> bool:
+        return bool(np.allclose(self.D, np.eye(3)))
+
+    def to_index(self, world) -> np.ndarray:
+        """Continuous voxel indices (…, 3) of world points (…, 3) [mm]."""
+        w = np.asarray(world, dtype=np.float64) - np.asarray(self.origin)
+        return (w @ self.D) / np.asarray(self.spacing)
+
+    def to_world(self, index) -> np.ndarray:
+        """World points (…, 3) [mm] of continuous voxel indices (…, 3)."""
+        i = np.asarray(index, dtype=np.float64) * np.asarray(self.spacing)
+        return i @ self.D.T + np.asarray(self.origin)
+
+    def refined(self, factor: int) -> "Grid":
+        """The grid with each voxel split into ``factor³`` (same extent, same direction)."""
+        f = int(factor)
+        h = np.asarray(self.spacing)
+        corner = np.asarray(self.origin) - self.D @ (0.5 * h)  # world corner of voxel 0
+        fine_h = h / f
+        origin = corner + self.D @ (0.5 * fine_h)
+        return Grid(tuple(np.asarray(self.shape) * f), tuple(fine_h), tuple(origin), self.direction)
+
+    def same_as(self, other: "Grid", tol: float = 1e-6) -> bool:
+        return (self.shape == other.shape and np.allclose(self.spacing, other.spacing, atol=tol)
+                and np.allclose(self.origin, other.origin, atol=tol) and np.allclose(self.D, other.D, atol=tol))
+
+
+# --------------------------------------------------------------------------------------------
+# voxelisation of closed surfaces
+# --------------------------------------------------------------------------------------------
+
+
+def voxelize(vertices, triangles, grid: Grid, supersample: int = 4, *, chunk: int = 2_000_000) -> np.ndarray:
+    """Occupied volume fraction of every voxel inside a closed, outward-oriented triangle surface.
+
+    Signed ray crossings along the k axis (module docstring, step 1): exact along k, with
+    ``supersample²`` columns per voxel across. Overlapping or nested closed surfaces add up
+    (the result is the winding number integrated over each voxel).
+
+    Args:
+        vertices: (V, 3) world positions [mm].
+        triangles: (T, 3) vertex indices, right-hand normal pointing out of the enclosed volume.
+        grid: the voxel grid.
+        supersample: columns per voxel along i and along j (≥ 1).
+
+    Returns:
+        (X, Y, Z) float64 fractions (in [0, 1] for one non-self-intersecting closed surface).
+    """
+    s = int(supersample)
+    if s < 1:
+        raise ValueError(f"supersample must be ≥ 1, got {supersample}")
+    nx, ny, nz = grid.shape
+    tri = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    u = grid.to_index(vertices) + 0.5  # voxel i covers u ∈ [i, i + 1)
+    out = np.zeros(nx * ny * (nz + 1))
+    if len(tri) == 0:
+        return out.reshape(nx, ny, nz + 1)[:, :, :nz]
+    V = u[tri]  # (T, 3, 3)
+    x, y = V[:, :, 0], V[:, :, 1]
+    area2 = (x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0]) - (x[:, 2] - x[:, 0]) * (y[:, 1] - y[:, 0])
+    lo_a = np.maximum(np.ceil(x.min(axis=1) * s - 0.5), 0).astype(np.int64)
+    hi_a = np.minimum(np.floor(x.max(axis=1) * s - 0.5), nx * s - 1).astype(np.int64)
+    lo_b = np.maximum(np.ceil(y.min(axis=1) * s - 0.5), 0).astype(np.int64)
+    hi_b = np.minimum(np.floor(y.max(axis=1) * s - 0.5), ny * s - 1).astype(np.int64)
+    na, nb = hi_a - lo_a + 1, hi_b - lo_b + 1
+    count = np.where((area2 != 0) & (na > 0) & (nb > 0), na * nb, 0)
+    order = np.flatnonzero(count)
+    # chunks of triangles with at most `chunk` candidate columns each
+    csum = np.cumsum(count[order])
+    starts = np.searchsorted(csum, np.arange(0, csum[-1] if len(csum) else 0, chunk), side="right")
+    bounds = list(starts) + [len(order)]
+    for c0, c1 in zip(bounds[:-1], bounds[1:]):
+        if c1 <= c0:
+            continue
+        t = order[c0:c1]
+        out += _crossings(V[t], tri[t], area2[t], lo_a[t], lo_b[t], nb[t], count[t], s, (nx, ny, nz))
+    o = out.reshape(nx, ny, nz + 1)
+    # partial coverage sits at k_c, full steps start at k_c + 1 (stored in the same array
+    # shifted: see _crossings); integrate the steps along k
+    return o[:, :, :nz]
+
+
+def _crossings(V, tri, area2, lo_a, lo_b, nb, count, s, shape):
+    """Accumulated occupancy of the columns crossed by triangles ``V (T, 3, 3)`` (see voxelize)."""
+    nx, ny, nz = shape
+    T = len(V)
+    rep = np.repeat(np.arange(T), count)
+    first = np.cumsum(count) - count
+    local = np.arange(rep.size) - first[rep]
+    a = lo_a[rep] + local // nb[rep]
+    b = lo_b[rep] + local % nb[rep]
+    rx = (a + 0.5) / s
+    ry = (b + 0.5) / s
+    sig = np.sign(area2)[rep]
+    inside = np.ones(rep.size, dtype=bool)
+    E = np.empty((3, rep.size))
+    for k in range(3):
+        p, q = k, (k + 1) % 3
+        swap = tri[:, p] > tri[:, q]  # canonical direction: lower vertex index first
+        P = np.where(swap[:, None], V[:, q, :2], V[:, p, :2])[rep]
+        Q = np.where(swap[:, None], V[:, p, :2], V[:, q, :2])[rep]
+        delta = np.where(swap, -1.0, 1.0)[rep] * sig
+        dx, dy = Q[:, 0] - P[:, 0], Q[:, 1] - P[:, 1]
+        Ec = dx * (ry - P[:, 1]) - dy * (rx - P[:, 0])
+        Ek = delta * Ec  # > 0 on the interior side
+        ddx, ddy = delta * dx, delta * dy  # the edge as traversed counter-clockwise
+        tie = (ddy < 0) | ((ddy == 0) & (ddx > 0))
+        inside &= (Ek > 0) | ((Ek == 0) & tie)
+        E[k] = Ek
+    idx = np.flatnonzero(inside)
+    if idx.size == 0:
+        return np.zeros(nx * ny * (nz + 1))
+    r = rep[idx]
+    A = np.abs(area2)[r]
+    z = V[r, :, 2]
+    # barycentric weight of vertex (k + 2) % 3 is E_k / |area2|
+    wz = (E[0, idx] * z[:, 2] + E[1, idx] * z[:, 0] + E[2, idx] * z[:, 1]) / A
+    sign = -sig[idx] / (s * s)  # normal up (area2 > 0): leaving the volume going up in k
+    col = (a[idx] // s) * ny + (b[idx] // s)
+    kc = np.floor(wz).astype(np.int64)
+    below = kc < 0
+    mid = (~below) & (kc < nz)
+    n = nx * ny * (nz + 1)
+    partial = np.bincount(col[mid] * (nz + 1) + kc[mid], weights=sign[mid] * (kc[mid] + 1 - wz[mid]),
+                          minlength=n)
+    steps = np.bincount(col[mid] * (nz + 1) + kc[mid] + 1, weights=sign[mid], minlength=n)
+    steps += np.bincount(col[below] * (nz + 1), weights=sign[below], minlength=n)
+    steps = np.cumsum(steps.reshape(nx * ny, nz + 1), axis=1).reshape(-1)
+    return partial + steps
+
+
+def _boundary_faces(tets: np.ndarray) -> np.ndarray:
+    """Outward boundary triangles (B, 3) of positively oriented tets (E, 4)."""
+    faces = tets[:, _TET_FACES].reshape(-1, 3)
+    keys = np.sort(faces, axis=1)
+    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    return faces[counts[inv.reshape(-1)] == 1]
+
+
+def _cap(faces: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:
+    """Fan triangles closing the open boundary loops of an oriented surface ``faces``.
+
+    Returns (cap triangles using vertex ``n_vertices`` as the fan centre, rim vertex indices).
+    Each open edge (a, b) of ``faces`` gets the cap triangle (b, a, centre), so the closed surface
+    is consistently oriented.
+    """
+    e = faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2)
+    key = np.sort(e, axis=1)
+    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    open_e = e[counts[inv.reshape(-1)] == 1]
+    cap = np.column_stack([open_e[:, 1], open_e[:, 0], np.full(len(open_e), n_vertices)])
+    return cap, np.unique(open_e)
+
+
+def closed_surfaces(tets, endo_faces, uptake=None) -> dict:
+    """The closed surfaces to voxelise for a mesh (module docstring, step 1).
+
+    Args:
+        tets: (E, 4) positively oriented tets.
+        endo_faces: (M, 3) ENDO triangles, normal out of the wall (into the cavity).
+        uptake: optional (E,) relative uptake per tet (default all 1).
+
+    Returns:
+        ``{"levels": [(value, (B, 3) triangles), ...], "cavity": (C, 3) triangles}``; the cavity
+        triangles use one extra vertex, index N (the centroid of the base rim, see
+        :func:`render_frame`), and its rim vertices under ``"rim"``.
+    """
+    tets = np.asarray(tets, dtype=np.int64)
+    n = int(tets.max()) + 1
+    u = np.ones(len(tets)) if uptake is None else np.asarray(uptake, dtype=np.float64)
+    if u.shape != (len(tets),):
+        raise ValueError(f"uptake must have one value per tet ({len(tets)}), got shape {u.shape}")
+    levels = []
+    for value in np.unique(u):
+        levels.append((float(value), _boundary_faces(tets[u == value])))
+    endo = np.asarray(endo_faces, dtype=np.int64)[:, ::-1]  # cavity normal: out of the cavity
+    cap, rim = _cap(endo, n)
+    return {"levels": levels, "cavity": np.concatenate([endo, cap]), "rim": rim, "n_points": n}
+
+
+def render_frame(
+    tets,
+    x,
+    endo_faces,
+    grid: Grid,
+    *,
+    uptake=None,
+    blood: float = 0.15,
+    background: float = 0.1,
+    fwhm: float = 10.0,
+    oversample: int | None = None,
+    supersample: int = 3,
+    surfaces: dict | None = None,
+) -> np.ndarray:
+    """Expected activity image of one frame (module docstring, steps 1–3).
+
+    Args:
+        tets: (E, 4) tets (positive volume in ``x``).
+        x: (N, 3) world positions of the frame [mm].
+        endo_faces: (M, 3) ENDO triangles oriented out of the wall.
+        grid: output grid.
+        uptake: (E,) relative myocardial uptake per tet (1 healthy, e.g. 0.4 in a defect).
+        blood, background: activity of the cavity and of everything else, relative to healthy
+            myocardium.
+        fwhm: PSF full width at half maximum [mm] (0: no blur).
+        oversample: render on a grid this many times finer before blurring and binning; default
+            the smallest integer making the fine voxel ≤ σ/1.5 (at least 1).
+        supersample: columns per fine voxel along i and j in the occupancy.
+        surfaces: precomputed :func:`closed_surfaces` (the topology is the same every frame).
+
+    Returns:
+        (X, Y, Z) float64 activity (voxel means of the blurred activity).
+    """
+    from scipy.ndimage import gaussian_filter
+
+    x = np.asarray(x, dtype=np.float64)
+    if surfaces is None:
+        surfaces = closed_surfaces(tets, endo_faces, uptake)
+    sigma = float(fwhm) * FWHM_TO_SIGMA
+    if oversample is None:
+        oversample = 1 if sigma == 0 else max(1, int(math.ceil(max(grid.spacing) / (sigma / 1.5))))
+    fine = grid.refined(oversample) if oversample > 1 else grid
+    act = np.full(fine.shape, float(background))
+    for value, faces in surfaces["levels"]:
+        act += (value - background) * voxelize(x, faces, fine, supersample)
+    if len(surfaces["rim"]):  # a cavity (no ENDO faces: a solid body, no blood pool)
+        xc = np.concatenate([x, x[surfaces["rim"]].mean(axis=0)[None]])
+        act += (blood - background) * voxelize(xc, surfaces["cavity"], fine, supersample)
+    if sigma > 0:
+        act = gaussian_filter(act, sigma=[sigma / h for h in fine.spacing], mode="nearest", truncate=4.0)
+    if oversample > 1:
+        f = oversample
+        nx, ny, nz = grid.shape
+        act = act.reshape(nx, f, ny, f, nz, f).mean(axis=(1, 3, 5))
+    return act
+
+
+def expected_counts(activity, grid: Grid, counts_per_ml: float) -> np.ndarray:
+    """Expected counts per voxel: activity × ``counts_per_ml`` × voxel volume [mL]."""
+    return np.asarray(activity, dtype=np.float64) * float(counts_per_ml) * grid.voxel_volume / 1000.0
+
+
+def poisson_counts(expected, seed) -> np.ndarray:
+    """Poisson counts (same shape, float32) drawn frame by frame with ``numpy.random.default_rng(seed)``."""
+    rng = np.random.default_rng(seed)
+    lam = np.asarray(expected, dtype=np.float64)
+    out = np.empty(lam.shape, dtype=np.float32)
+    frames = lam.reshape((-1,) + lam.shape[-3:])
+    view = out.reshape(frames.shape)
+    for f in range(len(frames)):
+        view[f] = rng.poisson(frames[f])
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# the study
+# --------------------------------------------------------------------------------------------
+
+
+def _finite_check(a: np.ndarray, what: str, source: str) -> None:
+    bad = ~np.isfinite(a)
+    if bad.any():
+        first = np.unravel_index(int(np.argmax(bad)), a.shape)
+        raise StudyError(f"{source}: {what} holds {int(bad.sum())} non-finite value(s) (NaN or inf), "
+                         f"the first at index {tuple(int(i) for i in first)}")
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class GroundTruth:
+    """What a synthetic study was made from (all positions in the study's world frame, mm).
+
+    ``points`` (N, 3) rest positions; ``tets`` (E, 4); ``faces`` name → (M, 3) outward triangles
+    (ENDO, EPI, BASE); ``x`` (F, N, 3) positions per frame; ``params`` (4,) θ = (λ, μ, φ, ψ);
+    ``uptake`` (E,) relative uptake; ``expected`` (F, X, Y, Z) noise-free counts or None;
+    ``heart_to_world`` (4, 4) placement of the simulation frame; ``pressure`` (F,) ENDO pressure
+    per frame; ``info`` JSON-able description (config, seed, versions).
+    """
+
+    points: np.ndarray
+    tets: np.ndarray
+    faces: Mapping[str, np.ndarray]
+    x: np.ndarray
+    params: np.ndarray
+    uptake: np.ndarray
+    expected: np.ndarray | None = None
+    heart_to_world: np.ndarray = dataclasses.field(default_factory=lambda: np.eye(4))
+    pressure: np.ndarray | None = None
+    info: Mapping = dataclasses.field(default_factory=dict)
+
+    def check(self, n_frames: int, shape, source: str) -> None:
+        """Raise :class:`StudyError` unless the truth matches ``n_frames`` frames of ``shape``."""
+        pts = np.asarray(self.points)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise StudyError(f"{source}: truth/points must have shape (N, 3), got {pts.shape}")
+        n = len(pts)
+        tets = np.asarray(self.tets)
+        if tets.ndim != 2 or tets.shape[1] != 4 or tets.min() < 0 or tets.max() >= n:
+            raise StudyError(f"{source}: truth/tets must be (E, 4) indices into {n} points, got shape "
+                             f"{tets.shape}")
+        x = np.asarray(self.x)
+        if x.shape != (n_frames, n, 3):
+            raise StudyError(f"{source}: truth/x has shape {x.shape}, expected ({n_frames}, {n}, 3): "
+                             f"one (N, 3) position array per image frame")
+        _finite_check(x, "truth/x", source)
+        for name in ("ENDO", "EPI"):
+            if name not in self.faces:
+                raise StudyError(f"{source}: truth/faces/{name} is missing")
+        for name, f in self.faces.items():
+            f = np.asarray(f)
+            if f.ndim != 2 or f.shape[1] != 3 or f.min() < 0 or f.max() >= n:
+                raise StudyError(f"{source}: truth/faces/{name} must be (M, 3) indices into {n} points")
+        if np.asarray(self.uptake).shape != (len(tets),):
+            raise StudyError(f"{source}: truth/uptake must have one value per tet ({len(tets)}), got "
+                             f"shape {np.asarray(self.uptake).shape}")
+        if self.expected is not None and np.asarray(self.expected).shape != (n_frames,) + tuple(shape):
+            raise StudyError(f"{source}: truth/expected has shape {np.asarray(self.expected).shape}, "
+                             f"images have {(n_frames,) + tuple(shape)}")
+        if self.pressure is not None and np.asarray(self.pressure).shape != (n_frames,):
+            raise StudyError(f"{source}: truth/pressure must have one value per frame ({n_frames})")
+
+    def mesh(self):
+        """The rest :class:`heartfem.TetMesh` with face sets ENDO, EPI (and BASE) in world mm."""
+        from heartfem.mesh import TetMesh
+
+        return TetMesh(self.points, self.tets, {}, dict(self.faces))
+
+    def cavity_volumes(self) -> np.ndarray:
+        """(F,) true cavity volume per frame [mm³] (heartfem.cavity_volume of ENDO)."""
+        from heartfem.mesh import cavity_volume
+
+        m = self.mesh()
+        return np.array([cavity_volume(m, "ENDO", points=xf) for xf in np.asarray(self.x)])
+
+    def surface(self, name: str, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """(vertices (V, 3), triangles (M, 3)) of face set ``name`` at ``frame``, compacted."""
+        f = np.asarray(self.faces[name])
+        used, inv = np.unique(f, return_inverse=True)
+        return np.asarray(self.x)[frame][used], inv.reshape(f.shape)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Study:
+    """A gated SPECT study: ``images`` (F, X, Y, Z) counts on ``grid``, ``frame_times`` (F,) [s],
+    optional ``truth`` (:class:`GroundTruth`), ``meta`` (JSON-able: description, scanner
+    settings), ``source`` (the file it came from, for messages). Validated on construction."""
+
+    images: np.ndarray
+    grid: Grid
+    frame_times: np.ndarray
+    truth: GroundTruth | None = None
+    meta: Mapping = dataclasses.field(default_factory=dict)
+    source: str = "<study>"
+
+    def __post_init__(self):
+        src = self.source
+        img = np.asarray(self.images)
+        if img.ndim != 4:
+            raise StudyError(f"{src}: images must be 4-D (frames, X, Y, Z), got shape {img.shape}")
+        if img.shape[0] < 1:
+            raise StudyError(f"{src}: images hold no frame")
+        if not (np.issubdtype(img.dtype, np.floating) or np.issubdtype(img.dtype, np.integer)):
+            raise StudyError(f"{src}: images must be numeric, got dtype {img.dtype}")
+        img = img.astype(np.float32, copy=False) if img.dtype != np.float64 else img
+        if tuple(img.shape[1:]) != tuple(self.grid.shape):
+            raise StudyError(f"{src}: images have voxel shape {img.shape[1:]} but the grid is {self.grid.shape}")
+        for f in range(img.shape[0]):
+            _finite_check(img[f], f"images frame {f}", src)
+        neg = img < 0
+        if neg.any():
+            first = np.unravel_index(int(np.argmax(neg)), img.shape)
+            raise StudyError(f"{src}: images hold {int(neg.sum())} negative count(s), the first in frame "
+                             f"{first[0]} at voxel {tuple(int(i) for i in first[1:])}")
+        t = np.asarray(self.frame_times, dtype=np.float64).reshape(-1)
+        if t.shape != (img.shape[0],):
+            raise StudyError(f"{src}: frame_times has {t.size} entries but images have {img.shape[0]} frames "
+                             "(axis 0); give one time per frame")
+        _finite_check(t, "frame_times", src)
+        if np.any(np.diff(t) <= 0):
+            k = int(np.argmax(np.diff(t) <= 0))
+            raise StudyError(f"{src}: frame_times must increase strictly; frame {k + 1} ({t[k + 1]:g} s) "
+                             f"is not after frame {k} ({t[k]:g} s)")
+        if self.truth is not None:
+            self.truth.check(img.shape[0], img.shape[1:], src)
+        object.__setattr__(self, "images", img)
+        object.__setattr__(self, "frame_times", t)
+
+    @property
+    def n_frames(self) -> int:
+        return self.images.shape[0]
+
+    def with_images(self, images, **changes) -> "Study":
+        """A copy with new images (same grid and times)."""
+        return dataclasses.replace(self, images=images, **changes)
+
+
+# --------------------------------------------------------------------------------------------
+# files: dispatch
+# --------------------------------------------------------------------------------------------
+
+_H5 = (".h5", ".hdf5")
+_NII = (".nii", ".nii.gz")
+_DCM = (".dcm", ".dicom")
+
+
+def _kind(path: str) -> str:
+    p = path.lower()
+    if p.endswith(_H5):
+        return "hdf5"
+    if p.endswith(_NII):
+        return "nifti"
+    if p.endswith(_DCM):
+        return "dicom"
+    raise StudyError(f"{path}: unknown study format; use .h5/.hdf5 (HDF5), .nii/.nii.gz (NIfTI with a "
+                     ".json frame-time sidecar) or .dcm (DICOM NM multi-frame)")
+
+
+def read_study(path) -> Study:
+    """Read a study from HDF5, NIfTI (+ sidecar) or DICOM, by extension (module docstring)."""
+    path = os.fspath(path)
+    kind = _kind(path)
+    if not os.path.isfile(path):
+        raise StudyError(f"{path}: no such file")
+    return {"hdf5": read_hdf5, "nifti": read_nifti, "dicom": read_dicom}[kind](path)
+
+
+def write_study(path, study: Study) -> None:
+    """Write a study as HDF5, NIfTI (+ sidecar; no ground truth) or DICOM, by extension."""
+    path = os.fspath(path)
+    {"hdf5": write_hdf5, "nifti": write_nifti, "dicom": write_dicom}[_kind(path)](path, study)
+
+
+# --------------------------------------------------------------------------------------------
+# HDF5
+# --------------------------------------------------------------------------------------------
+
+
+def write_hdf5(path, study: Study) -> None:
+    """Write ``study`` (with its truth, if any) to an HDF5 file (layout in the module docstring)."""
+    import h5py
+
+    path = os.fspath(path)
+    g = study.grid
+    with h5py.File(path, "w") as f:
+        f.attrs["format"] = FORMAT
+        f.attrs["version"] = VERSION
+        f.attrs["axis_order"] = "f,i,j,k"
+        f.attrs["length_unit"] = "mm"
+        f.attrs["time_unit"] = "s"
+        f.attrs["meta"] = json.dumps(_jsonable(dict(study.meta)))
+        f.create_dataset("images", data=np.asarray(study.images, dtype=np.float32), compression="gzip",
+                         compression_opts=4, chunks=(1,) + tuple(g.shape))
+        f["spacing"] = np.asarray(g.spacing)
+        f["origin"] = np.asarray(g.origin)
+        f["direction"] = g.D
+        f["frame_times"] = study.frame_times
+        tr = study.truth
+        if tr is not None:
+            t = f.create_group("truth")
+            t["points"] = np.asarray(tr.points, dtype=np.float64)
+            t["tets"] = np.asarray(tr.tets, dtype=np.int64)
+            fg = t.create_group("faces")
+            for name, faces in tr.faces.items():
+                fg[name] = np.asarray(faces, dtype=np.int64)
+            t["x"] = np.asarray(tr.x, dtype=np.float64)
+            t["params"] = np.asarray(tr.params, dtype=np.float64)
+            t["params"].attrs["names"] = "lam,mu,phi,psi"
+            t["uptake"] = np.asarray(tr.uptake, dtype=np.float64)
+            t["heart_to_world"] = np.asarray(tr.heart_to_world, dtype=np.float64)
+            if tr.expected is not None:
+                t.create_dataset("expected", data=np.asarray(tr.expected, dtype=np.float32),
+                                 compression="gzip", compression_opts=4, chunks=(1,) + tuple(g.shape))
+            if tr.pressure is not None:
+                t["pressure"] = np.asarray(tr.pressure, dtype=np.float64)
+            t.attrs["info"] = json.dumps(_jsonable(dict(tr.info)))
+
+
+def _jsonable(v):
+    if isinstance(v, Mapping):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return v.tolist()
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def _dataset(f, name: str, path: str, ndim: int | None = None, shape=None) -> np.ndarray:
+    if name not in f:
+        raise StudyError(f"{path}: dataset {name!r} is missing (a study file holds images, spacing, origin, "
+                         "frame_times and optionally direction and truth/)")
+    obj = f[name]
+    if not hasattr(obj, "shape"):
+        raise StudyError(f"{path}: {name!r} is a group, expected a dataset")
+    a = obj[()]
+    a = np.asarray(a)
+    if not (np.issubdtype(a.dtype, np.number)):
+        raise StudyError(f"{path}: dataset {name!r} must be numeric, got dtype {a.dtype}")
+    if ndim is not None and a.ndim != ndim:
+        raise StudyError(f"{path}: dataset {name!r} must be {ndim}-D, got shape {a.shape}")
+    if shape is not None and a.shape != tuple(shape):
+        raise StudyError(f"{path}: dataset {name!r} must have shape {tuple(shape)}, got {a.shape}")
+    return a
+
+
+def read_hdf5(path) -> Study:
+    """Read and check an HDF5 study (layout in the module docstring); raises :class:`StudyError`."""
+    import h5py
+
+    path = os.fspath(path)
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise StudyError(f"{path}: not a readable HDF5 file ({exc})") from None
+    with f:
+        fmt = f.attrs.get("format")
+        if isinstance(fmt, bytes):
+            fmt = fmt.decode()
+        if fmt is not None and fmt != FORMAT:
+            raise StudyError(f"{path}: attribute 'format' is {fmt!r}, expected {FORMAT!r}")
+        ver = int(f.attrs.get("version", VERSION))
+        if ver > VERSION:
+            raise StudyError(f"{path}: study format version {ver} is newer than this reader ({VERSION})")
+        order = f.attrs.get("axis_order", "f,i,j,k")
+        order = order.decode() if isinstance(order, bytes) else str(order)
+        if order != "f,i,j,k":
+            raise StudyError(f"{path}: attribute 'axis_order' is {order!r}; this reader needs 'f,i,j,k'")
+        images = _dataset(f, "images", path, ndim=4)
+        spacing = _dataset(f, "spacing", path, shape=(3,))
+        origin = _dataset(f, "origin", path, shape=(3,))
+        direction = _dataset(f, "direction", path, shape=(3, 3)) if "direction" in f else np.eye(3)
+        times = _dataset(f, "frame_times", path, ndim=1)
+        try:
+            grid = Grid(images.shape[1:], spacing, origin, direction)
+        except StudyError as exc:
+            raise StudyError(f"{path}: {exc}") from None
+        meta = _json_attr(f.attrs, "meta", path)
+        truth = None
+        if "truth" in f:
+            t = f["truth"]
+            fg = t.get("faces")
+            if fg is None:
+                raise StudyError(f"{path}: group 'truth/faces' is missing")
+            truth = GroundTruth(
+                points=_dataset(t, "points", path + ": truth", ndim=2),
+                tets=_dataset(t, "tets", path + ": truth", ndim=2).astype(np.int64),
+                faces={k: _dataset(fg, k, path + ": truth/faces", ndim=2).astype(np.int64) for k in fg},
+                x=_dataset(t, "x", path + ": truth", ndim=3),
+                params=_dataset(t, "params", path + ": truth", shape=(4,)),
+                uptake=_dataset(t, "uptake", path + ": truth", ndim=1),
+                expected=_dataset(t, "expected", path + ": truth", ndim=4) if "expected" in t else None,
+                heart_to_world=_dataset(t, "heart_to_world", path + ": truth", shape=(4, 4))
+                if "heart_to_world" in t else np.eye(4),
+                pressure=_dataset(t, "pressure", path + ": truth", ndim=1) if "pressure" in t else None,
+                info=_json_attr(t.attrs, "info", path + ": truth"),
+            )
+    return Study(images, grid, times, truth, meta, source=path)
+
+
+def _json_attr(attrs, key, path):
+    raw = attrs.get(key)
+    if raw is None:
+        return {}
+    try:
+        return json.loads(raw.decode() if isinstance(raw, bytes) else raw)
+    except (TypeError, ValueError) as exc:
+        raise StudyError(f"{path}: attribute {key!r} is not valid JSON ({exc})") from None
+
+
+# --------------------------------------------------------------------------------------------
+# NIfTI
+# --------------------------------------------------------------------------------------------
+
+
+def _sidecar(path: str) -> Path:
+    p = Path(path)
+    name = p.name
+    for ext in (".nii.gz", ".nii"):
+        if name.lower().endswith(ext):
+            name = name[: -len(ext)]
+            break
+    return p.with_name(name + ".json")
+
+
+def write_nifti(path, study: Study) -> None:
+    """Write the images as a 4-D NIfTI-1 (X, Y, Z, F) and the frame times to ``<name>.json``."""
+    import nibabel as nib
+
+    path = os.fspath(path)
+    data = np.moveaxis(np.asarray(study.images, dtype=np.float32), 0, -1)
+    img = nib.Nifti1Image(data, study.grid.affine)
+    img.header.set_xyzt_units("mm", "sec")
+    dt = np.diff(study.frame_times)
+    zooms = tuple(study.grid.spacing) + (float(dt.mean()) if len(dt) else 1.0,)
+    img.header.set_zooms(zooms)
+    nib.save(img, path)
+    side = {"frame_times": study.frame_times.tolist(), "time_unit": "s",
+            "axis_order": "i,j,k,f", "meta": _jsonable(dict(study.meta))}
+    _sidecar(path).write_text(json.dumps(side, indent=1))
+
+
+def read_nifti(path, frame_times=None) -> Study:
+    """Read a 4-D NIfTI study; frame times from ``frame_times`` or the JSON sidecar (required).
+
+    Raises :class:`StudyError` for a file nibabel cannot read, a non-4-D image, a sheared affine,
+    a missing or malformed sidecar, or a frame-count mismatch.
+    """
+    import nibabel as nib
+
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise StudyError(f"{path}: no such file")
+    try:
+        img = nib.load(path)
+        data = np.asarray(img.dataobj)
+    except Exception as exc:  # nibabel raises ImageFileError, EOFError, zlib errors, ...
+        raise StudyError(f"{path}: not a readable NIfTI file ({type(exc).__name__}: {exc})") from None
+    if data.ndim != 4:
+        raise StudyError(f"{path}: a gated study must be a 4-D image (X, Y, Z, frames), got shape {data.shape}")
+    A = np.asarray(img.affine, dtype=np.float64)
+    M = A[:3, :3]
+    spacing = np.linalg.norm(M, axis=0)
+    if np.any(spacing <= 0) or not np.all(np.isfinite(A)):
+        raise StudyError(f"{path}: the affine is singular or non-finite: {A.tolist()}")
+    D = M / spacing
+    if np.abs(D.T @ D - np.eye(3)).max() > 1e-4:
+        raise StudyError(f"{path}: the affine has shear (its 3×3 part is not a rotation times voxel sizes); "
+                         "resample to an orthogonal grid first")
+    meta: dict = {}
+    if frame_times is None:
+        side = _sidecar(path)
+        if not side.is_file():
+            raise StudyError(f"{path}: no frame-time sidecar {side}; write one holding "
+                             '{"frame_times": [t0, t1, ...]} in seconds, one per frame')
+        try:
+            info = json.loads(side.read_text())
+        except ValueError as exc:
+            raise StudyError(f"{side}: not valid JSON ({exc})") from None
+        key = "frame_times" if "frame_times" in info else "FrameTimesStart" if "FrameTimesStart" in info else None
+        if key is None or not isinstance(info, dict):
+            raise StudyError(f"{side}: key 'frame_times' (seconds, one per frame) is missing")
+        frame_times = info[key]
+        meta = info.get("meta", {}) if isinstance(info.get("meta", {}), dict) else {}
+        where = f"{side}: {key}"
+    else:
+        where = f"{path}: frame_times"
+    try:
+        t = np.asarray(frame_times, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise StudyError(f"{where} must be a list of numbers") from None
+    if t.size != data.shape[3]:
+        raise StudyError(f"{where} has {t.size} entries but {path} has {data.shape[3]} frames (axis 4)")
+    images = np.moveaxis(data, -1, 0)
+    if not np.issubdtype(images.dtype, np.number):
+        raise StudyError(f"{path}: voxel type {images.dtype} is not numeric")
+    scale = img.dataobj.slope if hasattr(img.dataobj, "slope") else 1.0
+    images = images.astype(np.float32) if scale == 1.0 else images.astype(np.float64)
+    grid = Grid(data.shape[:3], tuple(spacing), tuple(A[:3, 3]), D)
+    return Study(images, grid, t, None, meta, source=path)
+
+
+# --------------------------------------------------------------------------------------------
+# DICOM NM multi-frame
+# --------------------------------------------------------------------------------------------
+
+_NM_SOP = "1.2.840.10008.5.1.4.1.1.20"
+
+
+def write_dicom(path, study: Study) -> None:
+    """Write an NM multi-frame "RECON GATED TOMO" object (frames by time slot, then slice).
+
+    Pixel (row r, column c) of slice k is voxel (i = c, j = r, k); counts are rounded to uint16
+    (a study with non-integer counts, e.g. noise-free expected counts, is refused).
+    """
+    import pydicom
+    from pydicom.dataset import FileDataset, FileMetaDataset
+    from pydicom.sequence import Sequence
+    from pydicom.uid import ExplicitVRLittleEndian, generate_uid
+
+    path = os.fspath(path)
+    img = np.asarray(study.images)
+    if np.any(img != np.round(img)) or img.max() > 65535:
+        raise StudyError(f"{path}: DICOM NM stores integer counts ≤ 65535; these images hold non-integer or "
+                         "larger values (write noise-free studies as HDF5 or NIfTI)")
+    F, nx, ny, nz = img.shape
+    g = study.grid
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = _NM_SOP
+    meta.MediaStorageSOPInstanceUID = generate_uid()
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    ds = FileDataset(path, {}, file_meta=meta, preamble=b"\0" * 128)
+    ds.SOPClassUID = _NM_SOP
+    ds.SOPInstanceUID = meta.MediaStorageSOPInstanceUID
+    ds.StudyInstanceUID = generate_uid()
+    ds.SeriesInstanceUID = generate_uid()
+    ds.Modality = "NM"
+    ds.PatientName = "PHANTOM^HEARTFEM"
+    ds.PatientID = "heartfem"
+    ds.ImageType = ["ORIGINAL", "PRIMARY", "RECON GATED TOMO", "EMISSION"]
+    ds.SeriesDescription = str(study.meta.get("description", "gated SPECT"))[:64]
+    ds.SamplesPerPixel = 1
+    ds.PhotometricInterpretation = "MONOCHROME2"
+    ds.Rows, ds.Columns = ny, nx
+    ds.BitsAllocated, ds.BitsStored, ds.HighBit, ds.PixelRepresentation = 16, 16, 15, 0
+    ds.NumberOfFrames = F * nz
+    ds.FrameIncrementPointer = [pydicom.tag.Tag("TimeSlotVector"), pydicom.tag.Tag("SliceVector")]
+    ds.NumberOfTimeSlots = F
+    ds.NumberOfSlices = nz
+    ds.TimeSlotVector = [t + 1 for t in range(F) for _ in range(nz)]
+    ds.SliceVector = [k + 1 for _ in range(F) for k in range(nz)]
+    ds.PixelSpacing = [f"{g.spacing[1]:.6g}", f"{g.spacing[0]:.6g}"]  # row spacing (j), column spacing (i)
+    ds.SliceThickness = f"{g.spacing[2]:.6g}"
+    ds.SpacingBetweenSlices = f"{g.spacing[2]:.6g}"
+    det = pydicom.Dataset()
+    D = g.D
+    det.ImageOrientationPatient = [f"{v:.9g}" for v in list(D[:, 0]) + list(D[:, 1])]
+    det.ImagePositionPatient = [f"{v:.9g}" for v in g.origin]
+    ds.DetectorInformationSequence = Sequence([det])
+    dt = np.diff(study.frame_times)
+    rr = float(study.frame_times[-1] + (dt.mean() if len(dt) else 1.0) - study.frame_times[0])
+    ds.NominalInterval = int(round(rr * 1000))
+    gated = pydicom.Dataset()
+    data_info = pydicom.Dataset()
+    slots = []
+    for t in study.frame_times:
+        it = pydicom.Dataset()
+        it.TimeSlotTime = f"{t * 1000:.6g}"  # ms
+        slots.append(it)
+    data_info.TimeSlotInformationSequence = Sequence(slots)
+    gated.DataInformationSequence = Sequence([data_info])
+    ds.GatedInformationSequence = Sequence([gated])
+    frames = np.transpose(img, (0, 3, 2, 1)).reshape(F * nz, ny, nx)  # (slot, slice, row=j, col=i)
+    ds.PixelData = np.ascontiguousarray(frames.astype(np.uint16)).tobytes()
+    ds.save_as(path, enforce_file_format=True)
+
+
+def read_dicom(path) -> Study:
+    """Read an NM multi-frame gated study (see :func:`write_dicom`); raises :class:`StudyError`."""
+    import pydicom
+
+    path = os.fspath(path)
+    try:
+        ds = pydicom.dcmread(path)
+    except Exception as exc:  # pydicom raises InvalidDicomError, EOFError, ...
+        raise StudyError(f"{path}: not a readable DICOM file ({type(exc).__name__}: {exc})") from None
+
+    def need(key):
+        if key not in ds:
+            raise StudyError(f"{path}: DICOM attribute {key} is missing")
+        return ds[key].value
+
+    if str(ds.get("Modality", "")) != "NM":
+        raise StudyError(f"{path}: Modality is {ds.get('Modality', None)!r}, expected 'NM'")
+    n_frames = int(need("NumberOfFrames"))
+    n_slots = int(need("NumberOfTimeSlots"))
+    n_slices = int(need("NumberOfSlices"))
+    if n_frames != n_slots * n_slices:
+        raise StudyError(f"{path}: NumberOfFrames is {n_frames} but NumberOfTimeSlots × NumberOfSlices is "
+                         f"{n_slots} × {n_slices} = {n_slots * n_slices}")
+    ptr = need("FrameIncrementPointer")
+    ptr = [pydicom.tag.Tag(p) for p in (ptr if isinstance(ptr, (list, pydicom.multival.MultiValue)) else [ptr])]
+    names = [pydicom.datadict.keyword_for_tag(p) for p in ptr]
+    if "TimeSlotVector" not in names or "SliceVector" not in names:
+        raise StudyError(f"{path}: FrameIncrementPointer lists {names}; a gated tomographic study needs "
+                         "TimeSlotVector and SliceVector")
+    slot = np.asarray(need("TimeSlotVector"), dtype=np.int64)
+    sl = np.asarray(need("SliceVector"), dtype=np.int64)
+    if slot.size != n_frames or sl.size != n_frames:
+        raise StudyError(f"{path}: TimeSlotVector has {slot.size} and SliceVector {sl.size} entries for "
+                         f"{n_frames} frames")
+    seen = np.zeros((n_slots, n_slices), dtype=np.int64)
+    if slot.min() < 1 or slot.max() > n_slots or sl.min() < 1 or sl.max() > n_slices:
+        raise StudyError(f"{path}: TimeSlotVector/SliceVector values out of range 1..{n_slots}/1..{n_slices}")
+    np.add.at(seen, (slot - 1, sl - 1), 1)
+    for bad, what in ((seen == 0, "missing"), (seen > 1, "present more than once")):
+        if bad.any():
+            t, k = np.argwhere(bad)[0]
+            raise StudyError(f"{path}: frame for time slot {t + 1}, slice {k + 1} is {what} "
+                             f"({int(bad.sum())} such (slot, slice) pair(s) in TimeSlotVector/SliceVector)")
+    try:
+        pix = ds.pixel_array
+    except Exception as exc:
+        raise StudyError(f"{path}: cannot decode PixelData ({type(exc).__name__}: {exc})") from None
+    pix = np.asarray(pix).reshape(n_frames, int(ds.Rows), int(ds.Columns))
+    vol = np.empty((n_slots, n_slices, int(ds.Rows), int(ds.Columns)), dtype=np.float32)
+    vol[slot - 1, sl - 1] = pix
+    images = np.transpose(vol, (0, 3, 2, 1))  # (slot, i = column, j = row, k = slice)
+    ps = [float(v) for v in need("PixelSpacing")]
+    dz = float(ds.get("SpacingBetweenSlices", ds.get("SliceThickness", 0)) or 0)
+    if dz <= 0:
+        raise StudyError(f"{path}: SpacingBetweenSlices (or SliceThickness) is missing or not positive")
+    det = ds.get("DetectorInformationSequence")
+    src = det[0] if det else ds
+    iop = src.get("ImageOrientationPatient", [1, 0, 0, 0, 1, 0])
+    ipp = src.get("ImagePositionPatient", None)
+    if ipp is None:
+        raise StudyError(f"{path}: ImagePositionPatient is missing (DetectorInformationSequence)")
+    r, c = np.asarray(iop[:3], float), np.asarray(iop[3:], float)
+    D = np.column_stack([r, c, np.cross(r, c)])
+    times = None
+    try:
+        slots_seq = ds.GatedInformationSequence[0].DataInformationSequence[0].TimeSlotInformationSequence
+        times = np.array([float(it.TimeSlotTime) for it in slots_seq]) / 1000.0
+        if times.size != n_slots:
+            raise StudyError(f"{path}: TimeSlotInformationSequence has {times.size} items for {n_slots} time slots")
+    except (AttributeError, IndexError, KeyError):
+        times = None
+    if times is None:
+        rr = ds.get("NominalInterval")
+        if rr is None:
+            raise StudyError(f"{path}: no frame times: neither TimeSlotInformationSequence/TimeSlotTime nor "
+                             "NominalInterval is present")
+        times = float(rr) / 1000.0 * np.arange(n_slots) / n_slots
+    try:
+        grid = Grid(images.shape[1:], (ps[1], ps[0], dz), tuple(float(v) for v in ipp), D)
+    except StudyError as exc:
+        raise StudyError(f"{path}: {exc}") from None
+    meta = {"description": str(ds.get("SeriesDescription", ""))}
+    return Study(images, grid, times, None, meta, source=path)
