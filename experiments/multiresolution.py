@@ -38,6 +38,7 @@ def _scene(mesh, cfg, refinement=None, centre=None):
 
 
 def run_variant(label, mesh, cfg, refinement=None):
+    print(f"running {label} ...", flush=True)
     st, m = cfg["study"], cfg["material"]
     th = hf.Params(m["lam"], m["mu"], m["phi"], m["psi"])
     model = _scene(mesh, cfg, refinement, st["patch_centre"] if refinement else None).compile(st["integrator"])
@@ -82,7 +83,8 @@ def main(argv=None):
     coarse = hf.shapes.column(st["coarse_n"])
     rows = [run_variant("coarse FE", coarse, cfg)]
     for h in st["spacings"]:
-        ref = efg.Refinement(radius=st["patch_radius"], spacing=h, lumping="hrz")
+        ref = efg.Refinement(radius=st["patch_radius"], spacing=h, lumping="hrz",
+                             subdivisions=st.get("subdivisions", 1), gauss=st.get("gauss", 1))
         rows.append(run_variant(f"coarse FE + EFG h={h:g}", coarse, cfg, ref))
         rows.append(run_variant(f"uniform FE h={h:g}", hf.shapes.column(int(round(1 / h))), cfg))
     ref_row = run_variant("reference FE", hf.shapes.column(st["reference_n"]), cfg)

@@ -232,6 +232,7 @@ class Patch:
     release_nbr: jax.Array
     release_phi: jax.Array
     refinement: Refinement
+    surface: jax.Array = None  # (P,1) 1 for particles placed at removed boundary FE nodes (contact)
 
 
 def _lattice_in_cells(X, tets, cells, h):
@@ -405,7 +406,9 @@ def build_patch(mesh, refinement: Refinement, centre, *, density: float = 1.0, d
     rp = np.zeros((R_cap, Kp))
     rn[: removed.size] = np.maximum(rnbr, 0)
     rp[: removed.size] = np.where(rnbr >= 0, rphi, 0.0)
-    return Patch(disc=disc, n_fe=N, centre=c, n_particles=n_p, n_cells=len(cells),
+    surf = np.zeros((P_cap, 1))
+    surf[: removed.size, 0] = np.isin(removed, np.unique(mesh.boundary_faces()))
+    return Patch(disc=disc, n_fe=N, centre=c, n_particles=n_p, n_cells=len(cells), surface=jnp.asarray(surf, dtype),
                  interp_nodes=jnp.asarray(interp_nodes, jnp.int32), interp_bary=jnp.asarray(interp_bary, dtype),
                  removed=jnp.asarray(rem_pad, jnp.int32), release_nbr=jnp.asarray(rn, jnp.int32),
                  release_phi=jnp.asarray(rp, dtype), refinement=ref)

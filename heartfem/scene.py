@@ -167,9 +167,10 @@ class Model:
             f = g if f is None else f + g
         if self.patch is None or f is None:
             return f
+        f = f * self.disc.active[:N]  # nodes under the patch are frozen: no load on them
         fp = jnp.zeros_like(x[N:])
-        for fn in self._particle_forces:
-            fp = fp + fn(x[N:, None, :], t)[:, 0, :]
+        for fn in self._particle_forces:  # only the particles that carry the boundary
+            fp = fp + fn(x[N:, None, :], t)[:, 0, :] * self.patch.surface
         return jnp.concatenate([f, fp])
 
     def force(self, x, v, params, t):
