@@ -2,6 +2,7 @@
 
     heartfem run [CONFIG.toml] [--out DIR] [--chunk SAVES] [--quiet]
     heartfem info MESH [--lam L --mu M --density RHO] [--json]
+    heartfem experiment CONFIG.toml [--root DIR] [--out DIR] [--quiet]   (heartfem.runner)
 
 ``run`` validates the config (heartfem.config), compiles the scene, checks Δt against the
 scheme's Courant multiple (``time.check_dt``), simulates in chunks of saved frames so a progress
@@ -417,6 +418,20 @@ def _cmd_info(args) -> int:
 
 
 # --------------------------------------------------------------------------------------------
+# heartfem experiment
+# --------------------------------------------------------------------------------------------
+
+
+def _cmd_experiment(args) -> int:
+    from .runner import run_experiment
+
+    rec = run_experiment(args.config, root=args.root, out=args.out, quiet=args.quiet)
+    if not args.quiet:
+        print(f"wrote {rec.folder}/")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
 # entry point
 # --------------------------------------------------------------------------------------------
 
@@ -444,6 +459,15 @@ def _parser() -> argparse.ArgumentParser:
     i.add_argument("--density", type=float, default=1.0, help="rest density ρ (default 1)")
     i.add_argument("--json", action="store_true", help="print one JSON object")
     i.set_defaults(func=_cmd_info)
+
+    e = sub.add_parser("experiment", help="run a study from its TOML config (heartfem.runner)",
+                       description="Validate an experiment config, run its script (experiments/<experiment>.py) "
+                                   "and write results/<name>-<config hash>/.")
+    e.add_argument("config", metavar="CONFIG.toml", help="experiment config, e.g. configs/dt_sweep.toml")
+    e.add_argument("--root", default="results", help="parent of the results folder (default: results)")
+    e.add_argument("--out", metavar="DIR", help="results folder (default: ROOT/<name>-<config hash>/)")
+    e.add_argument("-q", "--quiet", action="store_true", help="no progress bars or log lines")
+    e.set_defaults(func=_cmd_experiment)
     return p
 
 

@@ -136,14 +136,13 @@ class SceneSpec(Strict):
     def build(self, dtype: str = "float64", mesh=None, material: dict | None = None, **scene_kwargs):
         """``(scene, θ)``: a :class:`heartfem.Scene` of this spec (``mesh`` built unless given;
         ``material`` overrides fields of the material; ``scene_kwargs`` go to ``Scene``)."""
+        from .material import Params
         from .scene import Scene
 
         mesh = self.build_mesh() if mesh is None else mesh
         mat = self.material if not material else self.material.model_copy(update=material)
         effects = tuple(e.to_effect(mesh) for e in self.effects)
         kw = {"density": mat.density, "damping": mat.damping, "dtype": dtype, **scene_kwargs}
-        from .material import Params
-
         return Scene(mesh, effects, **kw), Params(mat.lam, mat.mu, mat.phi, mat.psi)
 
 
@@ -473,11 +472,12 @@ class Context:
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
 
+        dpi = kwargs.pop("dpi", 130)
         fig = Figure(figsize=kwargs.pop("figsize", (6.4 * ncols, 4.4 * nrows)), layout="constrained")
         FigureCanvasAgg(fig)
         axes = fig.subplots(nrows, ncols, squeeze=False, **kwargs)
         yield fig, (axes[0, 0] if nrows == ncols == 1 else axes)
-        fig.savefig(self._add(f"{name}.png"), dpi=kwargs.get("dpi", 130))
+        fig.savefig(self._add(f"{name}.png"), dpi=dpi)
 
     # ---------------------------------------------------------------- time and progress
     @contextlib.contextmanager

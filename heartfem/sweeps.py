@@ -20,8 +20,8 @@ Two independent predictions of the explicit limit to compare with:
 
 * :func:`omega_max_matrix_free` — ω_max² = λ_max(M⁻¹K) by Lanczos (``scipy.sparse.linalg.eigsh``)
   on matrix-free products ``K u = −∂f/∂x · u`` from ``jax.jvp`` of the scene's force at rest (no
-  assembled matrix; cross-checks :meth:`heartfem.Model.omega_max`), with the top mode's damping
-  rate ``c = uᵀCu / uᵀMu``, ``C = −∂f/∂v``;
+  assembled matrix; cross-checks :meth:`heartfem.Model.omega_max`), and the largest damping rate
+  c_max of ``M⁻¹C``, ``C = −∂f/∂v``, giving a damped symplectic bound;
 * :func:`linear_stability_limit` — the exact small-amplitude limit of *this* scheme: the largest Δt
   whose step map, linearised at rest by ``jax.jacfwd`` (damping, constraints and the eq 11 filter
   included), has spectral radius ≤ 1; dense, for meshes of up to a few thousand dofs.
@@ -273,10 +273,11 @@ def log_fractions(lo: float, hi: float, n: int) -> np.ndarray:
 
 
 def _fixed_mask(model: Model) -> np.ndarray:
-    fixed = np.zeros((model.mesh.n_nodes, 3), bool)
+    """(3 n,) held components of the state's n nodes (FE nodes, then any EFG particles: free)."""
+    fixed = np.zeros((int(model.X.shape[0]), 3), bool)
     for b in model.bound:
         if b.fixed is not None:
-            fixed |= b.fixed
+            fixed[: b.fixed.shape[0]] |= b.fixed
     return fixed.reshape(-1)
 
 
@@ -285,10 +286,11 @@ def omega_max_matrix_free(model: Model, params, *, tol: float = 1e-10, t: float 
 
     ω_max² is the largest eigenvalue of ``M^{-1/2} K M^{-1/2}`` over the free dofs, K = −∂f/∂x of the
     scene's whole force (internal and effects, at ``t``) applied matrix-free by ``jax.jvp``
-    (Lanczos, ``scipy.sparse.linalg.eigsh``).  For the top mode u, the damping rate is
-    ``c = uᵀCu / uᵀMu`` with C = −∂f/∂v, and ``damped_stable_dt = (−c + sqrt(c² + 4ω²))/ω²`` is
-    symplectic Euler's limit for a mode ``ü + c u̇ + ω² u = 0`` (``ω²Δt² + 2cΔt < 4``).
-    Runs in the model's dtype; use a float64 model for tight values.
+    (Lanczos, ``scipy.sparse.linalg.eigsh``); ``damping_rate`` c_max is the largest eigenvalue of
+    ``M^{-1/2} C M^{-1/2}``, C = −∂f/∂v (0 without damping).  ``damped_stable_dt =
+    (−c + sqrt(c² + 4ω²))/ω²`` with (c_max, ω_max) is symplectic Euler's limit for a mode
+    ``ü + c u̇ + ω² u = 0`` (``ω²Δt² + 2cΔt < 4``), decreasing in both: a conservative estimate of
+    the damped explicit limit (K and C need not share modes).  Runs in the model's dtype.
     """
     import scipy.sparse.linalg as spla
 
@@ -308,19 +310,16 @@ def omega_max_matrix_free(model: Model, params, *, tol: float = 1e-10, t: float 
     kx = jax.jit(lambda u: -jax.jvp(lambda x: model.force(x, zero, p, tj), (X,), (u,))[1])
     cv = jax.jit(lambda u: -jax.jvp(lambda v: model.force(X, v, p, tj), (zero,), (u,))[1])
 
-    def op(fn):
-        return lambda u: s * np.asarray(fn(full(s * np.ravel(u))), np.float64).reshape(-1)[free]
+    def top(fn) -> float:
+        A = spla.LinearOperator((n, n), dtype=np.float64,
+                                matvec=lambda u: s * np.asarray(fn(full(s * np.ravel(u))), np.float64).reshape(-1)[free])
+        if n <= 3:
+            dense = np.stack([A.matvec(e) for e in np.eye(n)], axis=1)
+            return float(np.linalg.eigvalsh(0.5 * (dense + dense.T))[-1])
+        return float(spla.eigsh(A, k=1, which="LA", tol=tol, v0=np.ones(n), return_eigenvectors=False)[0])
 
-    A = spla.LinearOperator((n, n), matvec=op(kx), dtype=np.float64)
-    if n <= 3:
-        dense = np.stack([A.matvec(e) for e in np.eye(n)], axis=1)
-        w, vec = np.linalg.eigh(0.5 * (dense + dense.T))
-        lam, u = float(w[-1]), vec[:, -1]
-    else:
-        w, vec = spla.eigsh(A, k=1, which="LA", tol=tol, v0=np.ones(n))
-        lam, u = float(w[0]), vec[:, 0]
-    omega = math.sqrt(max(lam, 0.0))
-    c = float(u @ op(cv)(u) / (u @ u)) if model.damping else 0.0
+    omega = math.sqrt(max(top(kx), 0.0))
+    c = max(top(cv), 0.0) if model.damping else 0.0
     damped = (-c + math.sqrt(c * c + 4.0 * omega**2)) / omega**2 if omega > 0 else math.inf
     return {"omega_max": omega, "stable_dt": 2.0 / omega if omega > 0 else math.inf,
             "damping_rate": c, "damped_stable_dt": damped}

@@ -1,0 +1,167 @@
+"""The experiment runner (DESIGN.md decision 7): provenance, reproducibility, folders, errors."""
+
+import copy
+import json
+import re
+
+import h5py
+import numpy as np
+import pytest
+
+from heartfem import cli
+from heartfem.config import ConfigError
+from heartfem.runner import git_state, load_experiment, results_folder, run_experiment
+
+#: a short dt_sweep: the column, symplectic Euler only, 32 Δt values of 200 steps
+TINY = {
+    "experiment": "dt_sweep",
+    "name": "tiny_sweep",
+    "seed": 3,
+    "dtype": "float64",
+    "sweep": {"integrators": ["symplectic"], "n_dt": 32, "n_steps": 200, "save_every": 20, "refine": False,
+              "linear_theory": False},
+    "batching": {"enabled": False},
+    "scenes": [{"name": "column", "mesh": {"shape": "column", "options": {"n": 1}},
+                "material": {"lam": 250.0, "mu": 100.0, "psi": 0.1},
+                "effects": [{"kind": "fixed", "nodes": "bottom"}]}],
+}
+
+
+def _toml(cfg: dict) -> str:
+    """Just enough TOML for TINY-like dicts (tests only)."""
+    def val(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, dict):
+            return "{ " + ", ".join(f"{k} = {val(x)}" for k, x in v.items()) + " }"
+        if isinstance(v, list):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        return repr(v)
+
+    lines = [f"{k} = {val(v)}" for k, v in cfg.items() if not isinstance(v, (dict, list))]
+    for k, v in cfg.items():
+        if isinstance(v, dict):
+            lines.append(f"[{k}]")
+            lines += [f"{kk} = {val(vv)}" for kk, vv in v.items()]
+    for k, v in cfg.items():
+        if isinstance(v, list) and v and isinstance(v[0], dict):
+            for item in v:
+                lines.append(f"[[{k}]]")
+                lines += [f"{kk} = {val(vv)}" for kk, vv in item.items()]
+    return "\n".join(lines) + "\n"
+
+
+def _datasets(path) -> dict:
+    out = {}
+    with h5py.File(path, "r") as f:
+        f.visititems(lambda name, obj: out.__setitem__(name, obj[()]) if isinstance(obj, h5py.Dataset) else None)
+    return out
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """The tiny config run twice (from TOML through the CLI, then from a dict) and once changed."""
+    root = tmp_path_factory.mktemp("results")
+    path = tmp_path_factory.mktemp("cfg") / "tiny.toml"
+    path.write_text(_toml(TINY))
+    assert cli.main(["experiment", str(path), "--root", str(root), "-q"]) == 0
+    first = sorted(root.iterdir())
+    assert len(first) == 1
+    second = run_experiment(copy.deepcopy(TINY), root=root, quiet=True)
+    changed = copy.deepcopy(TINY)
+    changed["sweep"]["n_steps"] = 400
+    third = run_experiment(changed, root=root, quiet=True)
+    return root, first[0], second, third
+
+
+def test_provenance_fields_are_recorded(runs):
+    root, folder, rec, _ = runs
+    prov = json.loads((folder / "provenance.json").read_text())
+    for key in ("python", "jax", "jaxlib", "numpy", "heartfem"):
+        assert prov["versions"][key], key
+    assert prov["git"]["commit"] == "unknown" or re.fullmatch(r"[0-9a-f]{40}", prov["git"]["commit"])
+    assert prov["git"]["dirty"] in (True, False, None)
+    assert prov["seeds"]["seed"] == 3 and "column/perturbation" in prov["seeds"]["streams"]
+    assert prov["device"]["platform"] == "cpu" and prov["device"]["count"] >= 1
+    assert prov["machine"]["cores"] >= 1
+    assert prov["timings"] and prov["wall_seconds"] > 0
+    assert prov["config_hash"] == rec.config.hash() and prov["experiment"] == "dt_sweep"
+    for name in ("config.resolved.json", "provenance.json", "summary.json", "data.h5", "limits.csv",
+                 "sweep_column.png", "limits.png", "log.txt"):
+        assert (folder / name).is_file(), name
+        assert name in prov["files"]
+    resolved = json.loads((folder / "config.resolved.json").read_text())
+    assert resolved["sweep"]["fractions"] == [0.1, 3.0]  # defaults filled in
+    assert resolved["scenes"][0]["mesh"]["options"]["size"] == [1.0, 1.0, 4.0]  # mesh pinned
+    assert (folder / "sweep_column.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_same_config_same_folder_and_same_numbers(runs):
+    root, folder, rec, _ = runs
+    assert rec.folder == folder == results_folder(rec.config, root)
+    assert folder.name == f"tiny_sweep-{rec.config.hash()}"
+    # the first run's data were overwritten by the second: compare against a fresh third run
+    again = run_experiment(copy.deepcopy(TINY), root=root / "again", quiet=True)
+    a, b = _datasets(folder / "data.h5"), _datasets(again.folder / "data.h5")
+    assert a.keys() == b.keys() and "column/symplectic/energy" in a
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)  # bitwise
+    # summary values agree to rounding (Model.stable_dt's ARPACK starts from a random vector: its
+    # last digits vary from run to run; the empirical limits come from data.h5's numbers)
+    for r1, r2 in zip(rec.summary["limits"], again.summary["limits"]):
+        assert r1["empirical_limit"] == r2["empirical_limit"] and r1["first_unstable"] == r2["first_unstable"]
+        assert r1["two_over_omega"] == pytest.approx(r2["two_over_omega"], rel=1e-10)
+
+
+def test_changed_config_gives_a_new_folder(runs):
+    root, folder, rec, third = runs
+    assert third.folder != folder and third.config.hash() != rec.config.hash()
+    assert sorted(p.name for p in root.iterdir() if p.name.startswith("tiny")) == sorted(
+        [folder.name, third.folder.name])
+
+
+@pytest.mark.parametrize("patch, key", [
+    (lambda c: c["sweep"].update(n_dtt=40), r"sweep\.n_dtt: unknown key 'n_dtt'; did you mean 'n_dt'"),
+    (lambda c: c["sweep"].update(n_dt=5), r"sweep\.n_dt: Input should be greater than or equal to 32"),
+    (lambda c: c["scenes"][0]["material"].update(mu=-1.0), r"scenes\[0\]\.material\.mu"),
+    (lambda c: c["scenes"][0]["effects"][0].update(kind="glue"), r"scenes\[0\]\.effects\[0\]\.kind"),
+    (lambda c: c["scenes"][0]["mesh"]["options"].update(m=2), r"scenes\[0\]\.mesh\.options: unknown option 'm'"),
+    (lambda c: c.update(name="bad name!"), r"name: 'bad name!' cannot name a results folder"),
+    (lambda c: c.pop("experiment"), r"experiment: missing key 'experiment'"),
+    (lambda c: c.update(experiment="dt_sweeep"), r"experiment: unknown experiment 'dt_sweeep'; did you mean 'dt_sweep'"),
+])
+def test_malformed_config_names_the_key(patch, key):
+    cfg = copy.deepcopy(TINY)
+    patch(cfg)
+    with pytest.raises(ConfigError, match=key):
+        load_experiment(cfg, source="cfg.toml")
+
+
+def test_bad_files_are_named(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("experiment = \n")
+    with pytest.raises(ConfigError, match="bad.toml: invalid TOML"):
+        load_experiment(bad)
+    with pytest.raises(FileNotFoundError, match="nope.toml"):
+        load_experiment(tmp_path / "nope.toml")
+    typo = tmp_path / "typo.toml"
+    cfg = copy.deepcopy(TINY)
+    cfg["sweep"]["n_stpes"] = 10
+    typo.write_text(_toml(cfg))
+    assert cli.main(["experiment", str(typo), "--root", str(tmp_path), "-q"]) == 2
+    assert "typo.toml: sweep.n_stpes: unknown key 'n_stpes'; did you mean 'n_steps'" in capsys.readouterr().err
+    assert not any(p.name.startswith("tiny") for p in tmp_path.iterdir())  # nothing written
+
+
+def test_git_state_outside_a_repository(tmp_path):
+    assert git_state(tmp_path) == {"commit": "unknown", "dirty": None}
+
+
+def test_shipped_configs_validate():
+    from heartfem.runner import default_config_path
+
+    for name in ("dt_sweep", "accuracy_vs_time", "hard_cases", "bench_effects"):
+        _, cfg = load_experiment(default_config_path(name))
+        assert cfg.experiment == name == cfg.name
