@@ -42,7 +42,6 @@ import jax
 import numpy as np
 from pydantic import Field, model_validator
 
-import heartfem as hf
 from heartfem import forces, sweeps
 from heartfem.runner import ExperimentConfig, SceneSpec, Strict
 
@@ -63,6 +62,7 @@ class SweepOptions(Strict):
     energy_growth: float = Field(0.05, ge=0)
     energy_bound: float = Field(100.0, gt=1)
     refine: bool = True
+    lanczos: bool = True
     linear_theory: bool = True
     linear_max_dofs: int = Field(500, ge=0, description="free dofs above which the dense theory is skipped")
 
@@ -134,13 +134,16 @@ def sweep_scene(spec: SceneSpec, cfg: Config, ctx) -> list[dict]:
         s0 = perturbed_state(model, sw.perturbation, ctx.rng(spec.name, "perturbation"))
         courant = model.courant_dt(th)
         limit, _, stable_dt = model.dt_limit(th)
-        with ctx.timer(f"{spec.name}/{integ}/lanczos"):
-            mf = sweeps.omega_max_matrix_free(model, th)
+        mf = {"stable_dt": None, "damped_stable_dt": None}
+        if sw.lanczos:
+            with ctx.timer(f"{spec.name}/{integ}/lanczos"):
+                mf = sweeps.omega_max_matrix_free(model, th)
         lo = sw.low_fraction.get(integ, sw.fractions[0])
         fr = sweeps.log_fractions(lo, sw.fractions[1], sw.n_dt)
         dts = fr * courant
         tic = time.perf_counter()
-        res = sweeps.dt_sweep(model, s0, th, dts, sw.n_steps, sw.save_every).numpy()
+        with ctx.timer(f"{spec.name}/{integ}/sweep"):
+            res = sweeps.dt_sweep(model, s0, th, dts, sw.n_steps, sw.save_every).numpy()
         first_call = time.perf_counter() - tic
         ok = sweeps.stable_mask(res, sw.energy_growth, sw.energy_bound)
         b_lo, b_hi = sweeps.stability_bracket(dts, ok)
@@ -188,8 +191,9 @@ def sweep_scene(spec: SceneSpec, cfg: Config, ctx) -> list[dict]:
         ctx.log(f"{spec.name:8s} {integ:13s} empirical limit "
                 + (f"{r_lo:.4g} ({r_lo / courant:.3f}× Courant, {r_lo / stable_dt:.3f}× 2/ω)" if r_lo else
                    f"< {dts[0]:.3g} ({lo:g}× Courant)")
-                + f"; Courant {courant:.4g}, 2/ω {stable_dt:.4g} (Lanczos {mf['stable_dt']:.4g}, damped "
-                f"{mf['damped_stable_dt']:.4g})" + (f", linear theory {lin:.4g}" if lin else "")
+                + f"; Courant {courant:.4g}, 2/ω {stable_dt:.4g}"
+                + (f" (Lanczos {mf['stable_dt']:.4g}, damped {mf['damped_stable_dt']:.4g})" if sw.lanczos else "")
+                + (f", linear theory {lin:.4g}" if lin else "")
                 + f"; library limit {limit:.4g}")
     if "semi_implicit" in limits and "symplectic" in limits and limits["symplectic"] and limits["semi_implicit"]:
         gain = limits["semi_implicit"] / limits["symplectic"]

@@ -40,7 +40,7 @@ import numpy as np
 from pydantic import Field, field_validator
 
 import heartfem as hf
-from heartfem.runner import ExperimentConfig, Strict
+from heartfem.runner import ExperimentConfig
 from heartfem.scene import INVERTED, REASONS
 
 __all__ = ["Case", "Outcome", "CASES", "case_names", "get_case", "run_case", "drift",

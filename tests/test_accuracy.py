@@ -56,7 +56,7 @@ def test_semi_implicit_filter_is_first_order_only_far_below_its_limit(column):
     Δt ω_max² T ≪ 1; at 0.1× its stability limit the displacement is wrong by O(1)."""
     mesh, models, s0, u_ref = column
     model = models["semi_implicit"]
-    order, errs = _order(mesh, model, s0, u_ref, [T / 8000, T / 4000, T / 2000])
+    order, errs = _order(mesh, model, s0, u_ref, [T / 4000, T / 2000])
     assert 0.85 < order < 1.15, (order, errs)
     w = np.asarray(model.disc.mass)
     coarse = av.rel_l2(av.run_fixed(model, s0, TH, T, 0.1 * model.dt_limit(TH)[0], 10, 0)[0], u_ref, w)

@@ -19,7 +19,7 @@ TINY = {
     "seed": 3,
     "dtype": "float64",
     "sweep": {"integrators": ["symplectic"], "n_dt": 32, "n_steps": 200, "save_every": 20, "refine": False,
-              "linear_theory": False},
+              "lanczos": False, "linear_theory": False},
     "batching": {"enabled": False},
     "scenes": [{"name": "column", "mesh": {"shape": "column", "options": {"n": 1}},
                 "material": {"lam": 250.0, "mu": 100.0, "psi": 0.1},
@@ -62,23 +62,24 @@ def _datasets(path) -> dict:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """The tiny config run twice (from TOML through the CLI, then from a dict) and once changed."""
+    """The tiny config run from TOML through the CLI, and a changed config; ``first_data`` keeps
+    the first run's numbers (a later run of the same config overwrites its folder)."""
     root = tmp_path_factory.mktemp("results")
     path = tmp_path_factory.mktemp("cfg") / "tiny.toml"
     path.write_text(_toml(TINY))
     assert cli.main(["experiment", str(path), "--root", str(root), "-q"]) == 0
-    first = sorted(root.iterdir())
-    assert len(first) == 1
-    second = run_experiment(copy.deepcopy(TINY), root=root, quiet=True)
+    (folder,) = sorted(root.iterdir())
+    first_data = _datasets(folder / "data.h5")
     changed = copy.deepcopy(TINY)
     changed["sweep"]["n_steps"] = 400
     third = run_experiment(changed, root=root, quiet=True)
-    return root, first[0], second, third
+    return root, folder, first_data, third
 
 
 def test_provenance_fields_are_recorded(runs):
-    root, folder, rec, _ = runs
+    root, folder, _, _ = runs
     prov = json.loads((folder / "provenance.json").read_text())
+    _, cfg = load_experiment(copy.deepcopy(TINY))
     for key in ("python", "jax", "jaxlib", "numpy", "heartfem"):
         assert prov["versions"][key], key
     assert prov["git"]["commit"] == "unknown" or re.fullmatch(r"[0-9a-f]{40}", prov["git"]["commit"])
@@ -87,7 +88,7 @@ def test_provenance_fields_are_recorded(runs):
     assert prov["device"]["platform"] == "cpu" and prov["device"]["count"] >= 1
     assert prov["machine"]["cores"] >= 1
     assert prov["timings"] and prov["wall_seconds"] > 0
-    assert prov["config_hash"] == rec.config.hash() and prov["experiment"] == "dt_sweep"
+    assert prov["config_hash"] == cfg.hash() and prov["experiment"] == "dt_sweep"
     for name in ("config.resolved.json", "provenance.json", "summary.json", "data.h5", "limits.csv",
                  "sweep_column.png", "limits.png", "log.txt"):
         assert (folder / name).is_file(), name
@@ -99,25 +100,25 @@ def test_provenance_fields_are_recorded(runs):
 
 
 def test_same_config_same_folder_and_same_numbers(runs):
-    root, folder, rec, _ = runs
-    assert rec.folder == folder == results_folder(rec.config, root)
-    assert folder.name == f"tiny_sweep-{rec.config.hash()}"
-    # the first run's data were overwritten by the second: compare against a fresh third run
-    again = run_experiment(copy.deepcopy(TINY), root=root / "again", quiet=True)
-    a, b = _datasets(folder / "data.h5"), _datasets(again.folder / "data.h5")
-    assert a.keys() == b.keys() and "column/symplectic/energy" in a
-    for k in a:
-        np.testing.assert_array_equal(a[k], b[k], err_msg=k)  # bitwise
+    root, folder, first_data, _ = runs
+    first_summary = json.loads((folder / "summary.json").read_text())
+    again = run_experiment(copy.deepcopy(TINY), root=root, quiet=True)  # from a dict this time
+    assert again.folder == folder == results_folder(again.config, root)
+    assert folder.name == f"tiny_sweep-{again.config.hash()}"
+    b = _datasets(folder / "data.h5")
+    assert first_data.keys() == b.keys() and "column/symplectic/energy" in b
+    for k in b:
+        np.testing.assert_array_equal(first_data[k], b[k], err_msg=k)  # bitwise
     # summary values agree to rounding (Model.stable_dt's ARPACK starts from a random vector: its
     # last digits vary from run to run; the empirical limits come from data.h5's numbers)
-    for r1, r2 in zip(rec.summary["limits"], again.summary["limits"]):
+    for r1, r2 in zip(first_summary["limits"], again.summary["limits"]):
         assert r1["empirical_limit"] == r2["empirical_limit"] and r1["first_unstable"] == r2["first_unstable"]
         assert r1["two_over_omega"] == pytest.approx(r2["two_over_omega"], rel=1e-10)
 
 
 def test_changed_config_gives_a_new_folder(runs):
-    root, folder, rec, third = runs
-    assert third.folder != folder and third.config.hash() != rec.config.hash()
+    root, folder, _, third = runs
+    assert third.folder != folder and third.config.hash() != load_experiment(copy.deepcopy(TINY))[1].hash()
     assert sorted(p.name for p in root.iterdir() if p.name.startswith("tiny")) == sorted(
         [folder.name, third.folder.name])
 
