@@ -39,7 +39,7 @@ import json
 import os
 import tomllib
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated, Literal, Optional
 
 import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, model_validator
@@ -176,8 +176,14 @@ class GatedCycle:
 
 
 def gated_cycle(mesh: TetMesh, params, *, n_frames: int = 16, rr: float = 1.0, p_sys: float = 5.0e-4,
-                step_load: float = 5.0e-5, progress=None) -> GatedCycle:
-    """Equilibrium frames at the gate times ``t_g = g · rr / n_frames`` (module docstring).
+                step_load: float = 5.0e-5, progress=None, dynamics: str = "quasistatic", substeps: int = 8,
+                density: float = 1.0e-9) -> GatedCycle:
+    """Frames at the gate times ``t_g = g · rr / n_frames`` (module docstring).
+
+    ``dynamics="quasistatic"``: an equilibrium per gate (φ, ψ play no role); "viscoelastic": the
+    cycle simulated with damper and inertia by :class:`identify.observe.CycleModel` (``substeps``
+    BDF2 steps per gate interval, density ``density`` [t/mm³]) — the model :mod:`identify.fit`
+    identifies, on the phantom's own (finer) mesh and time step.
 
     Runs in float64 when JAX's x64 mode is on, else float32 (the caller chooses; library code
     never flips the flag).
@@ -201,6 +207,16 @@ def gated_cycle(mesh: TetMesh, params, *, n_frames: int = 16, rr: float = 1.0, p
 
     dtype = "float64" if jax.config.jax_enable_x64 else "float32"
     times = rr * np.arange(n_frames) / n_frames
+    if dynamics != "quasistatic":
+        from .observe import CycleModel, CycleSpec
+
+        cm = CycleModel(mesh, CycleSpec(frames=n_frames, rr=rr, p_sys=p_sys, substeps=substeps, density=density,
+                                        dynamics=dynamics, tol=1e-9), dtype=dtype)
+        res = cm.run(params)
+        cm.check(res)
+        xs = np.concatenate([np.asarray(mesh.points)[None], np.asarray(res.x, np.float64)])
+        w = volume_waveform(times / rr)
+        return GatedCycle(times, xs, -p_sys * w, [int(i) for i in np.r_[0, np.asarray(res.iterations)]])
     w = volume_waveform(times / rr)
     base = mesh.node_set("BASE")
     # one base node at the largest x (on the +x meridian) holds y: no rotation about the axis
@@ -354,11 +370,13 @@ class GeometryConfig(_Strict):
 
 
 class MaterialConfig(_Strict):
-    """θ of the ground truth (MODEL.md §5's heart by default)."""
+    """θ of the ground truth [MPa, MPa·s]: Table 1's heart, with φ = 1e-3 (10× the paper's) so that
+    the bulk damper visibly delays the motion (identify.observe reports each parameter's
+    sensitivity)."""
 
     lam: float = Field(0.04, gt=0)
     mu: float = Field(1.6e-3, gt=0)
-    phi: float = Field(1.0e-4, ge=0)
+    phi: float = Field(1.0e-3, ge=0)
     psi: float = Field(1.0e-4, ge=0)
 
 
@@ -369,6 +387,9 @@ class CycleConfig(_Strict):
     rr: float = Field(1.0, gt=0)
     p_sys: float = Field(5.0e-4, ge=0)
     step_load: float = Field(5.0e-5, gt=0)
+    dynamics: Literal["viscoelastic", "quasistatic"] = "viscoelastic"
+    substeps: int = Field(8, ge=1, le=64)
+    density: float = Field(1.0e-9, ge=0)
 
 
 class PlacementConfig(_Strict):
@@ -531,7 +552,7 @@ def _motion(key: str):
     c = CycleConfig(**cycle)
     mesh = lv_mesh(g.endo, g.epi, g.base_z, g.n_circ, g.n_long, g.n_trans)
     cyc = gated_cycle(mesh, Params(m.lam, m.mu, m.phi, m.psi), n_frames=c.frames, rr=c.rr, p_sys=c.p_sys,
-                      step_load=c.step_load)
+                      step_load=c.step_load, dynamics=c.dynamics, substeps=c.substeps, density=c.density)
     cyc.x.setflags(write=False)
     return mesh, cyc
 

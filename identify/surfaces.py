@@ -308,39 +308,36 @@ def enclosed_volume(vertices, triangles, outward: bool = True) -> float:
     return vol if outward else -vol
 
 
-def _closest_on_triangles(p, a, b, c):
-    """Closest points on triangles (a, b, c) (…, 3) to points p (…, 3) (Ericson, RTCD 5.1.5)."""
+def closest_on_triangles(p, a, b, c, xp=np):
+    """Closest points on triangles (a, b, c) (…, 3) to points p (…, 3) (Ericson, RTCD 5.1.5).
+
+    ``xp`` is the array module (numpy, or jax.numpy inside traced code); every division is
+    guarded, so unused regions never produce NaN (and no NaN gradient under JAX).
+    """
+    dot = lambda u, w: xp.sum(u * w, axis=-1)  # noqa: E731
+    safe = lambda d: xp.where(d == 0, 1.0, d)  # noqa: E731
     ab, ac, ap = b - a, c - a, p - a
-    d1 = np.einsum("...i,...i", ab, ap)
-    d2 = np.einsum("...i,...i", ac, ap)
+    d1, d2 = dot(ab, ap), dot(ac, ap)
     bp = p - b
-    d3 = np.einsum("...i,...i", ab, bp)
-    d4 = np.einsum("...i,...i", ac, bp)
+    d3, d4 = dot(ab, bp), dot(ac, bp)
     cp = p - c
-    d5 = np.einsum("...i,...i", ab, cp)
-    d6 = np.einsum("...i,...i", ac, cp)
+    d5, d6 = dot(ab, cp), dot(ac, cp)
     va = d3 * d6 - d5 * d4
     vb = d5 * d2 - d1 * d6
     vc = d1 * d4 - d3 * d2
-    denom = va + vb + vc
-    with np.errstate(divide="ignore", invalid="ignore"):
-        v = vb / denom
-        w = vc / denom
-        out = a + ab * v[..., None] + ac * w[..., None]
-        # edge regions
-        t_ab = d1 / (d1 - d3)
-        e_ab = a + ab * t_ab[..., None]
-        t_ac = d2 / (d2 - d6)
-        e_ac = a + ac * t_ac[..., None]
-        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
-        e_bc = b + (c - b) * t_bc[..., None]
+    denom = safe(va + vb + vc)
+    v, w = vb / denom, vc / denom
+    out = a + ab * v[..., None] + ac * w[..., None]
+    e_ab = a + ab * (d1 / safe(d1 - d3))[..., None]
+    e_ac = a + ac * (d2 / safe(d2 - d6))[..., None]
+    e_bc = b + (c - b) * ((d4 - d3) / safe((d4 - d3) + (d5 - d6)))[..., None]
     m = lambda cond: cond[..., None]  # noqa: E731
-    out = np.where(m((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)), e_bc, out)
-    out = np.where(m((vb <= 0) & (d2 >= 0) & (d6 <= 0)), e_ac, out)
-    out = np.where(m((vc <= 0) & (d1 >= 0) & (d3 <= 0)), e_ab, out)
-    out = np.where(m((d6 >= 0) & (d5 <= d6)), c, out)
-    out = np.where(m((d3 >= 0) & (d4 <= d3)), b, out)
-    out = np.where(m((d1 <= 0) & (d2 <= 0)), a, out)
+    out = xp.where(m((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)), e_bc, out)
+    out = xp.where(m((vb <= 0) & (d2 >= 0) & (d6 <= 0)), e_ac, out)
+    out = xp.where(m((vc <= 0) & (d1 >= 0) & (d3 <= 0)), e_ab, out)
+    out = xp.where(m((d6 >= 0) & (d5 <= d6)), c, out)
+    out = xp.where(m((d3 >= 0) & (d4 <= d3)), b, out)
+    out = xp.where(m((d1 <= 0) & (d2 <= 0)), a, out)
     return out
 
 
@@ -357,7 +354,7 @@ def _point_to_surface(points, vertices, triangles, k: int = 12) -> np.ndarray:
     idx = idx.reshape(len(points), k)
     tri = V[T[idx]]  # (P, k, 3, 3)
     p = np.asarray(points)[:, None, :]
-    q = _closest_on_triangles(p, tri[:, :, 0], tri[:, :, 1], tri[:, :, 2])
+    q = closest_on_triangles(p, tri[:, :, 0], tri[:, :, 1], tri[:, :, 2])
     return np.sqrt(((q - p) ** 2).sum(-1)).min(axis=1)
 
 

@@ -1,0 +1,331 @@
+"""Implicit time integration (BDF2) with Newton on the sparse ``jax.jacfwd`` tangent — differentiable.
+
+Stiff slow problems — a beating heart whose elastic waves are ~100× faster than the cardiac cycle,
+with a Kelvin–Voigt damper whose explicit limit ``Δt < 2/(ω² τ)`` is microseconds — are integrated
+here with steps set by accuracy, not stability. Each step solves, for the free degrees of freedom,
+
+    R(x) = M a(x) − f_int(x, v(x); θ) − f_ext(x, t_{n+1}) = 0,
+    v(x) = (α x + h_x) / Δt,    a(x) = (α v(x) + h_v) / Δt,
+
+with BDF2 (α = 3/2, h_x = −2 xₙ + ½ xₙ₋₁, h_v = −2 vₙ + ½ vₙ₋₁; the first step is backward Euler,
+α = 1, h_x = −xₙ, h_v = −vₙ). ``inertia=False`` drops ``M a``: the quasi-static viscoelastic
+limit. Newton's tangent ``∂R/∂x = (α/Δt)² M − K − (α/Δt) C − K_ext`` is assembled sparse from
+``jax.jacfwd`` element blocks (of the element force with v tied to x) and of each effect's local
+terms (follower pressure, tool), and each linear solve is SuperLU (scipy) through
+``jax.pure_callback``.
+
+Derivatives. A step is a ``jax.custom_jvp``: its tangent is the implicit-function theorem
+``dx* = −(∂R/∂x)⁻¹ (∂R/∂(history, θ, t, Δt) · d(…))`` — one more factorisation at x* and one solve
+per tangent, no differentiation through the Newton iterations. So ``jax.jacfwd`` of anything
+computed from a trajectory with respect to four parameters costs about one extra Newton iteration
+per step, and stores no trajectory. The solve is a ``lax.custom_linear_solve`` whose transpose
+is the SuperLU solve with ``trans="T"``, so reverse mode (``jax.grad``) works too.
+
+Failure is a status, not an exception, inside jit (STYLE.md, after diffrax): each saved frame
+reports the most Newton iterations a step in it used (``max_iter + 1`` means a step did not
+converge) and the smallest ``det F``; :meth:`ImplicitResult.raise_if_bad` turns them into an
+error that names the step and the time.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .forces import internal_force, point_forces
+from .jacobian import local_jacobians
+from .material import Params
+from .scene import Model
+
+__all__ = ["Implicit", "ImplicitResult", "ConvergenceError"]
+
+
+class ConvergenceError(RuntimeError):
+    """Newton did not converge in a step, or an element inverted; the message names step and time."""
+
+
+class ImplicitResult(NamedTuple):
+    """``x (S, N, 3)`` positions at the saved steps, ``v (S, N, 3)`` velocities, ``t (S,)`` times,
+    ``iterations (S,)`` the most Newton iterations of a step since the previous save
+    (``> max_iter``: not converged), ``min_det (S,)`` the smallest det F at each saved state."""
+
+    x: jax.Array
+    v: jax.Array
+    t: jax.Array
+    iterations: jax.Array
+    min_det: jax.Array
+
+    def raise_if_bad(self, max_iter: int, what: str = "implicit integration") -> None:
+        it = np.asarray(self.iterations)
+        det = np.asarray(self.min_det)
+        t = np.asarray(self.t)
+        bad_it = np.flatnonzero(it > max_iter)
+        bad_det = np.flatnonzero(~(det > 0))
+        if bad_it.size:
+            s = int(bad_it[0])
+            raise ConvergenceError(f"{what}: Newton did not converge in {max_iter} iterations in a step before "
+                                   f"t = {t[s]:.4g} (saved frame {s}); shorten the step or soften the load")
+        if bad_det.size:
+            s = int(bad_det[0])
+            raise ConvergenceError(f"{what}: an element inverted (det F = {det[s]:.3g}) by t = {t[s]:.4g} "
+                                   f"(saved frame {s})")
+
+
+@dataclasses.dataclass(frozen=True)
+class _Pattern:
+    """The CSR pattern of the free–free tangent and where each block entry lands in it."""
+
+    indptr: np.ndarray
+    indices: np.ndarray
+    slots: np.ndarray  # (n_entries,) position in data, nnz for entries touching a held dof
+    nnz: int
+    n: int
+
+
+def _pattern(supports, n_nodes: int, free: np.ndarray) -> _Pattern:
+    """``supports``: list of (M, K) node tables whose (3K × 3K) blocks are assembled (row 3k + i)."""
+    index = -np.ones(3 * n_nodes, np.int64)
+    index[free] = np.arange(free.size)
+    rows, cols = [], []
+    for sup in supports:
+        sup = np.asarray(sup, np.int64)
+        dof = (3 * sup[:, :, None] + np.arange(3)).reshape(sup.shape[0], -1)  # (M, 3K)
+        rows.append(np.repeat(dof, dof.shape[1], axis=1).reshape(-1))
+        cols.append(np.tile(dof, (1, dof.shape[1])).reshape(-1))
+    r, c = index[np.concatenate(rows)], index[np.concatenate(cols)]
+    ok = (r >= 0) & (c >= 0)
+    n = free.size
+    key = r[ok] * n + c[ok]
+    uniq, inv = np.unique(key, return_inverse=True)
+    slots = np.full(r.size, uniq.size, np.int64)
+    slots[ok] = inv
+    urow = uniq // n
+    indptr = np.searchsorted(urow, np.arange(n + 1)).astype(np.int64)
+    return _Pattern(indptr, (uniq % n).astype(np.int64), slots, int(uniq.size), n)
+
+
+def _host_solve(pattern: _Pattern, trans: bool, vals, b):
+    """Solve A y = b (or Aᵀ y = b) with A the CSR (pattern, vals); batched over leading axes.
+
+    A CSR matrix is the CSC of its transpose, so SuperLU factors Aᵀ and ``trans`` flips.
+    """
+    vals = np.asarray(vals, np.float64)
+    b = np.asarray(b)
+    out_dtype = b.dtype
+    batch = np.broadcast_shapes(vals.shape[:-1], b.shape[:-1])
+    V = np.broadcast_to(vals, batch + vals.shape[-1:]).reshape(-1, vals.shape[-1])
+    B = np.broadcast_to(b, batch + b.shape[-1:]).reshape(-1, b.shape[-1]).astype(np.float64)
+    n = pattern.n
+    # one factorisation for all right-hand sides when the matrix is not batched (jacfwd tangents)
+    groups = [(V[0], slice(None))] if int(np.prod(vals.shape[:-1], dtype=np.int64)) == 1 else \
+        [(V[k], slice(k, k + 1)) for k in range(V.shape[0])]
+    out = np.full_like(B, np.nan)  # a singular matrix leaves NaNs: the caller's status sees them
+    for data, rows in groups:
+        if not np.all(np.isfinite(data)):
+            continue
+        try:
+            lu = spla.splu(sp.csc_matrix((data, pattern.indices, pattern.indptr), shape=(n, n)),
+                           permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+        except RuntimeError:
+            continue
+        out[rows] = lu.solve(np.ascontiguousarray(B[rows].T), trans="N" if trans else "T").T
+    return out.reshape(batch + b.shape[-1:]).astype(out_dtype)
+
+
+class Implicit:
+    """BDF2 / Newton integrator of a compiled FE :class:`~heartfem.scene.Model` (module docstring).
+
+    Args:
+        model: the scene (FE only: no refinement patch); its held components (``FixedNodes``)
+            stay at their rest positions; its damping flag decides whether φ, ψ act.
+        inertia: keep ``M a`` (the dynamics); False gives the quasi-static viscoelastic problem.
+        order: 2 (BDF2, first step backward Euler) or 1 (backward Euler throughout).
+        tol: Newton stops when the largest increment is below ``tol`` × the mesh size.
+        max_iter: Newton iterations per step.
+
+    The integrator is hashable by identity; :meth:`run` is jitted with θ, Δt and the initial
+    state traced, so new values never recompile.
+    """
+
+    def __init__(self, model: Model, *, inertia: bool = True, order: int = 2, tol: float | None = None,
+                 max_iter: int = 12):
+        if model.patch is not None:
+            raise ValueError("Implicit integrates FE scenes only (this scene has an EFG refinement)")
+        if order not in (1, 2):
+            raise ValueError(f"order must be 1 (backward Euler) or 2 (BDF2), got {order}")
+        self.model, self.inertia, self.order, self.max_iter = model, bool(inertia), int(order), int(max_iter)
+        dtype = model.dtype
+        if tol is None:
+            tol = 1e-9 if dtype == jnp.float64 else 2e-5
+        n = model.disc.n_nodes
+        fixed = np.zeros((n, 3), bool)
+        for b in model.bound:
+            if b.fixed is not None:
+                fixed |= b.fixed
+        self.fixed = fixed
+        self.free = np.flatnonzero(~fixed.reshape(-1))
+        self.terms = [(np.asarray(s), fn) for b in model.bound for s, fn in b.local_terms() if fn is not None]
+        sup0 = np.asarray(model.disc.supports[0])
+        diag = np.arange(n)[:, None]
+        self.pattern = _pattern([sup0] + [s for s, _ in self.terms] + [diag], n, self.free)
+        pts = np.asarray(model.mesh.points)
+        self.xtol = float(tol) * float(np.linalg.norm(pts.max(0) - pts.min(0)))
+        self._mass = jnp.asarray(np.repeat(np.asarray(model.disc.mass, np.float64), 3).reshape(n, 3), dtype)
+        self._free = jnp.asarray(self.free, jnp.int32)
+        self._solve = jax.custom_jvp(self._newton)
+        self._solve.defjvp(self._newton_jvp)
+
+    def __hash__(self):
+        return id(self)
+
+    def __eq__(self, other):
+        return self is other
+
+    # ------------------------------------------------------------------ residual and tangent
+    def _velocity(self, x, hx, alpha, dt):
+        return (alpha * x + hx) / dt
+
+    def residual(self, x, hx, hv, p: Params, t, dt, alpha):
+        """``R(x)`` (N, 3) of one step (module docstring); zero where components are held."""
+        m = self.model
+        v = self._velocity(x, hx, alpha, dt)
+        f = internal_force(x, v, p, m.disc, m.damping)
+        ext = m.external_force(x, v, t)
+        r = -f if ext is None else -(f + ext)
+        if self.inertia:
+            r = r + self._mass * (alpha * v + hv) / dt
+        return r
+
+    def _free_vec(self, y):
+        return y.reshape(-1)[self._free]
+
+    def _embed(self, x0, y_free):
+        return x0.reshape(-1).at[self._free].set(y_free, unique_indices=True).reshape(x0.shape)
+
+    def tangent_values(self, x, hx, p: Params, t, dt, alpha):
+        """CSR data (nnz,) of ``∂R/∂x`` on the free dofs, from ``jax.jacfwd`` blocks."""
+        m = self.model
+        disc = m.disc
+        sup, grad, w = disc.supports[0], disc.grads[0], disc.weights[0]
+
+        def elem(xe, he, g, we):
+            return point_forces(xe, (alpha * xe + he) / dt, g, we, p, m.damping)
+
+        blocks = [-local_jacobians(elem, x[sup], hx[sup], grad, w).reshape(-1)]
+        for s, fn in self.terms:
+            blocks.append(-local_jacobians(lambda xl: fn(xl, t), x[jnp.asarray(s)]).reshape(-1))
+        if self.inertia:
+            blocks.append(jnp.broadcast_to(((alpha / dt) ** 2) * self._mass[:, :, None] * jnp.eye(3, dtype=x.dtype),
+                                           (x.shape[0], 3, 3)).reshape(-1))
+        else:
+            blocks.append(jnp.zeros(9 * x.shape[0], x.dtype))
+        data = jnp.concatenate(blocks)
+        return jnp.zeros(self.pattern.nnz + 1, x.dtype).at[jnp.asarray(self.pattern.slots)].add(data)[:-1]
+
+    def _linear_solve(self, vals, b, trans=False):
+        shape = jax.ShapeDtypeStruct(b.shape, b.dtype)
+        return jax.pure_callback(functools.partial(_host_solve, self.pattern, trans), shape, vals, b,
+                                 vmap_method="expand_dims")
+
+    # ------------------------------------------------------------------ one step
+    def _newton(self, guess, hx, hv, p, t, dt, alpha):
+        """Newton from ``guess``; returns (x*, iterations as a float, max_iter + 1 if not converged)."""
+        def cond(c):
+            _, it, step = c
+            return (it < self.max_iter) & (step > self.xtol)
+
+        def body(c):
+            x, it, _ = c
+            r = self._free_vec(self.residual(x, hx, hv, p, t, dt, alpha))
+            vals = self.tangent_values(x, hx, p, t, dt, alpha)
+            dx = self._linear_solve(vals, -r)
+            step = jnp.max(jnp.abs(dx))
+            step = jnp.where(jnp.isfinite(step), step, 0.0)  # a NaN ends the loop; the caller sees it
+            return self._embed(x, self._free_vec(x) + dx), it + 1, step
+
+        x, it, step = jax.lax.while_loop(cond, body, (guess, jnp.asarray(0, jnp.int32),
+                                                      jnp.asarray(jnp.inf, guess.dtype)))
+        bad = (step > self.xtol) | ~jnp.all(jnp.isfinite(x))
+        return x, jnp.where(bad, self.max_iter + 1, it).astype(x.dtype)
+
+    def _newton_jvp(self, primals, tangents):
+        guess, hx, hv, p, t, dt, alpha = primals  # the guess and α (a scheme constant) carry no tangent
+        _, dhx, dhv, dp, dt_t, ddt, _ = tangents
+        x, it = self._solve(*primals)
+        xf = self._free_vec(x)
+
+        def r_in(hx, hv, p, t, dt):
+            return self._free_vec(self.residual(x, hx, hv, p, t, dt, alpha))
+
+        _, dr = jax.jvp(r_in, (hx, hv, p, t, dt), (dhx, dhv, dp, dt_t, ddt))
+        vals = self.tangent_values(x, hx, p, t, dt, alpha)
+
+        def matvec(u):
+            return jax.jvp(lambda y: self._free_vec(self.residual(self._embed(x, y), hx, hv, p, t, dt, alpha)),
+                           (xf,), (u,))[1]
+
+        du = jax.lax.custom_linear_solve(
+            matvec, -dr,
+            solve=lambda _, b: self._linear_solve(vals, b),
+            transpose_solve=lambda _, b: self._linear_solve(vals, b, trans=True),
+        )
+        dx = jnp.zeros_like(x).reshape(-1).at[self._free].set(du, unique_indices=True).reshape(x.shape)
+        return (x, it), (dx, jnp.zeros_like(it))
+
+    def step(self, x, x_prev, v, v_prev, p: Params, t_next, dt, first):
+        """One step from (xₙ, xₙ₋₁, vₙ, vₙ₋₁) to (xₙ₊₁, vₙ₊₁) at ``t_next``; returns (x, v, iterations).
+
+        ``first`` (a traced bool) selects backward Euler (no history yet) over BDF2.
+        """
+        bdf1 = first | (self.order == 1)
+        alpha = jnp.where(bdf1, 1.0, 1.5).astype(x.dtype)
+        hx = jnp.where(bdf1, -x, -2.0 * x + 0.5 * x_prev)
+        hv = jnp.where(bdf1, -v, -2.0 * v + 0.5 * v_prev)
+        guess = jnp.where(first, x + dt * v, 2.0 * x - x_prev)
+        xn, it = self._solve(jax.lax.stop_gradient(guess), hx, hv, p, t_next, dt, alpha)
+        return xn, self._velocity(xn, hx, alpha, dt), jax.lax.stop_gradient(it).astype(jnp.int32)
+
+    # ------------------------------------------------------------------ trajectories
+    def run(self, params, dt, n_steps: int, save_every: int = 1, x0=None, v0=None, t0=0.0) -> ImplicitResult:
+        """Integrate ``n_steps`` steps of ``dt`` from (x0, v0) (default: rest), saving every ``save_every``.
+
+        ``params`` (θ) and ``dt`` are traced: ``jax.jacfwd`` / ``jax.grad`` / ``jax.vmap`` over them work.
+        Returns :class:`ImplicitResult` with ``n_steps // save_every`` saved frames (the initial state
+        is not included).
+        """
+        if n_steps < 1 or save_every < 1 or n_steps % save_every:
+            raise ValueError(f"n_steps ({n_steps}) must be a positive multiple of save_every ({save_every})")
+        m = self.model
+        x0 = m.X if x0 is None else jnp.asarray(x0, m.dtype)
+        v0 = jnp.zeros_like(x0) if v0 is None else jnp.asarray(v0, m.dtype)
+        return _run(self, m.params(params), jnp.asarray(dt, m.dtype), x0, v0, jnp.asarray(t0, m.dtype),
+                    int(n_steps), int(save_every))
+
+
+@functools.partial(jax.jit, static_argnums=(0, 6, 7))
+def _run(integ: Implicit, p, dt, x0, v0, t0, n_steps, save_every):
+    model = integ.model
+
+    def one(carry, k):
+        x, xp, v, vp, itmax = carry
+        xn, vn, it = integ.step(x, xp, v, vp, p, t0 + (k + 1) * dt, dt, k == 0)
+        return (xn, x, vn, v, jnp.maximum(itmax, it)), None
+
+    def block(carry, s):
+        x, xp, v, vp = carry
+        ks = s * save_every + jnp.arange(save_every)
+        (x, xp, v, vp, itmax), _ = jax.lax.scan(one, (x, xp, v, vp, jnp.asarray(0, jnp.int32)), ks)
+        jmin, _ = model.min_det_f(x)
+        return (x, xp, v, vp), (x, v, itmax, jmin)
+
+    n_blocks = n_steps // save_every
+    _, (xs, vs, its, js) = jax.lax.scan(block, (x0, x0, v0, v0), jnp.arange(n_blocks))
+    ts = t0 + dt * save_every * jnp.arange(1, n_blocks + 1)
+    return ImplicitResult(xs, vs, ts, its, js)

@@ -1,0 +1,352 @@
+"""Fitting θ = (λ, μ, φ, ψ) to observed surfaces, and the uncertainty of the estimate.
+
+Parametrisation: z = log θ (positivity; the four parameters span four decades, and a step in z
+is a relative change). Every path minimises ``L(z) = ½ ‖r(z)‖²`` with r the residual vector of
+:func:`identify.observe.residuals`.
+
+* :func:`levenberg_marquardt` — the default. The residual Jacobian ``J = ∂r/∂z`` comes from
+  ``jax.jacfwd`` (four tangents through the implicit steps, no stored trajectory); each trial
+  point costs one evaluation of (r, J). Marquardt's scaling ``diag(JᵀJ)``, Nielsen's damping
+  update; a trial whose simulation fails (no convergence, inverted element) is rejected and
+  the damping raised.
+* :func:`lbfgs` — optax L-BFGS with its zoom (strong-Wolfe) line search; :func:`adam` — optax
+  Adam. Their gradient ``Jᵀr`` is the same forward-mode product (a ``custom_vjp`` on the loss).
+* :func:`multistart` — runs a method from a spread of initial guesses and keeps the best.
+* :func:`laplace` — the Laplace approximation at the optimum: ``Cov(z) = s² (JᵀJ)⁻¹`` with
+  ``s² = ‖r‖² / (n − 4)``, standard errors, 95 % intervals (in z, mapped to θ: asymmetric),
+  correlations, the condition number of the scaled ``JᵀJ``, its weakest direction, and plain
+  statements of what the data determine. Its assumption — independent residuals of equal
+  variance — is optimistic for surfaces reconstructed from a blurred image (neighbouring
+  residuals share the reconstruction's errors); ``correlation_length`` scales the covariance by
+  the number of residuals per independent patch, and experiments/identify_coverage.py measures
+  how often the intervals cover the truth.
+
+Every optimiser returns a :class:`FitResult` with the reason it stopped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+NAMES = ("lam", "mu", "phi", "psi")
+SYMBOLS = {"lam": "λ", "mu": "μ", "phi": "φ", "psi": "ψ"}
+
+__all__ = ["NAMES", "Problem", "FitResult", "Uncertainty", "levenberg_marquardt", "lbfgs", "adam", "multistart",
+           "laplace", "spread_starts"]
+
+
+class Problem:
+    """Residuals of a log-parameter vector: ``residual(z)``, ``residual_and_jacobian(z)`` (jitted)
+    and ``loss_and_grad(z)``; ``fn(z) → r`` is any traced residual function of z (4,)."""
+
+    def __init__(self, fn: Callable, n_params: int = 4):
+        self.fn = fn
+        self.n = n_params
+        self.residual = jax.jit(fn)
+
+        def rj(z):
+            push = lambda t: jax.jvp(fn, (z,), (t,))  # noqa: E731
+            return jax.vmap(push, out_axes=(None, -1))(jnp.eye(z.shape[0], dtype=z.dtype))
+
+        self.residual_and_jacobian = jax.jit(rj)
+
+        @jax.custom_vjp
+        def loss(z):
+            r = fn(z)
+            return 0.5 * jnp.sum(r**2)
+
+        def loss_fwd(z):
+            r, J = rj(z)
+            return 0.5 * jnp.sum(r**2), J.T @ r
+
+        loss.defvjp(loss_fwd, lambda g, gr: (g * gr,))
+        self.loss = loss
+        self.evaluations = 0
+
+    def rj(self, z):
+        """(r, J) as float64 numpy arrays; (None, None) when the simulation failed."""
+        self.evaluations += 1
+        r, J = self.residual_and_jacobian(jnp.asarray(z))
+        r, J = np.asarray(r, np.float64), np.asarray(J, np.float64)
+        if not (np.all(np.isfinite(r)) and np.all(np.isfinite(J))):
+            return None, None
+        return r, J
+
+
+@dataclasses.dataclass
+class FitResult:
+    """``z`` the estimate (log θ), ``loss`` ½‖r‖², ``reason`` why it stopped, ``iterations``,
+    ``history`` (loss after each iteration), ``start`` (initial z), ``r``/``J`` at the estimate,
+    ``seconds``, ``method``, and for multi-start the other runs in ``runs``."""
+
+    z: np.ndarray
+    loss: float
+    reason: str
+    iterations: int
+    history: list
+    start: np.ndarray
+    r: np.ndarray | None
+    J: np.ndarray | None
+    seconds: float
+    method: str
+    converged: bool = True
+    runs: list = dataclasses.field(default_factory=list)
+
+    @property
+    def theta(self) -> np.ndarray:
+        return np.exp(self.z)
+
+
+def levenberg_marquardt(problem: Problem, z0, *, max_iter: int = 30, gtol: float = 1e-9, xtol: float = 1e-6,
+                        ftol: float = 1e-10, damping: float = 1e-3, progress=None) -> FitResult:
+    """Levenberg–Marquardt in z (module docstring).
+
+    Stops when the scaled gradient ``max |Jᵀr| / (‖r‖ ‖J_k‖)`` ≤ gtol ("gradient"), the step
+    ``max |Δz|`` ≤ xtol ("step": a relative change of θ below xtol), the relative decrease of the
+    loss over an accepted step ≤ ftol ("loss"), or after ``max_iter`` iterations ("max_iter").
+    """
+    tic = time.perf_counter()
+    z = np.asarray(z0, np.float64)
+    r, J = problem.rj(z)
+    if r is None:
+        return FitResult(z, math.inf, "the simulation fails at the initial guess", 0, [], z.copy(), None, None,
+                         time.perf_counter() - tic, "lm", converged=False)
+    loss = 0.5 * float(r @ r)
+    history = [loss]
+    mu, nu = None, 2.0
+    reason, converged, it = "max_iter", False, 0
+    for it in range(1, max_iter + 1):
+        A, g = J.T @ J, J.T @ r
+        D = np.maximum(np.diag(A), 1e-12 * max(np.diag(A).max(), 1e-300))
+        if mu is None:
+            mu = damping * D.max()
+        scale = np.linalg.norm(r) * np.sqrt(D) + 1e-300
+        if np.max(np.abs(g) / scale) <= gtol:
+            reason, converged = "gradient", True
+            break
+        while True:
+            dz = np.linalg.solve(A + mu * np.diag(D), -g)
+            z_new = z + dz
+            r_new, J_new = problem.rj(z_new)
+            loss_new = math.inf if r_new is None else 0.5 * float(r_new @ r_new)
+            predicted = -(g @ dz) - 0.5 * dz @ A @ dz
+            rho = (loss - loss_new) / predicted if predicted > 0 else -1.0
+            if np.isfinite(loss_new) and rho > 0:
+                mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                nu = 2.0
+                break
+            mu *= nu
+            nu *= 2.0
+            if np.max(np.abs(dz)) <= xtol or mu > 1e20:
+                break
+        if not np.isfinite(loss_new) or rho <= 0:
+            reason, converged = ("step" if np.max(np.abs(dz)) <= xtol else "no decrease possible"), \
+                np.max(np.abs(dz)) <= xtol
+            break
+        rel = (loss - loss_new) / max(loss, 1e-300)
+        z, r, J, loss = z_new, r_new, J_new, loss_new
+        history.append(loss)
+        if progress is not None:
+            progress(it, loss, z)
+        if np.max(np.abs(dz)) <= xtol:
+            reason, converged = "step", True
+            break
+        if rel <= ftol:
+            reason, converged = "loss", True
+            break
+    return FitResult(z, loss, reason, it, history, np.asarray(z0, np.float64), r, J, time.perf_counter() - tic, "lm",
+                     converged=converged)
+
+
+def _optax_loop(problem: Problem, z0, opt, max_iter, gtol, use_linesearch, name, progress):
+    import optax
+
+    tic = time.perf_counter()
+    z = jnp.asarray(z0, jnp.float64)
+    state = opt.init(z)
+    vg = jax.jit(jax.value_and_grad(problem.loss))
+
+    @jax.jit
+    def update(z, state, value, grad):
+        if use_linesearch:
+            upd, state = opt.update(grad, state, z, value=value, grad=grad, value_fn=problem.loss)
+        else:
+            upd, state = opt.update(grad, state, z)
+        return optax.apply_updates(z, upd), state
+
+    value, grad = vg(z)
+    history = [float(value)]
+    reason, converged, it = "max_iter", False, 0
+    if not np.isfinite(float(value)):
+        return FitResult(np.asarray(z0), math.inf, "the simulation fails at the initial guess", 0, [], np.asarray(z0),
+                         None, None, time.perf_counter() - tic, name, converged=False)
+    for it in range(1, max_iter + 1):
+        g = np.asarray(grad)
+        if np.max(np.abs(g)) <= gtol * max(float(value), 1e-300):
+            reason, converged = "gradient", True
+            break
+        z_new, state = update(z, state, value, grad)
+        v_new, g_new = vg(z_new)
+        if not np.isfinite(float(v_new)):
+            reason = "the simulation failed at a trial point"
+            break
+        z, value, grad = z_new, v_new, g_new
+        history.append(float(value))
+        if progress is not None:
+            progress(it, float(value), np.asarray(z))
+    r, J = problem.rj(np.asarray(z))
+    return FitResult(np.asarray(z, np.float64), float(value), reason, it, history, np.asarray(z0, np.float64), r, J,
+                     time.perf_counter() - tic, name, converged=converged)
+
+
+def lbfgs(problem: Problem, z0, *, max_iter: int = 60, gtol: float = 1e-7, memory: int = 10, progress=None) -> FitResult:
+    """optax L-BFGS with the zoom line search; stops on ``max |∇L| ≤ gtol · L`` or ``max_iter``."""
+    import optax
+
+    opt = optax.lbfgs(memory_size=memory, linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=20))
+    return _optax_loop(problem, z0, opt, max_iter, gtol, True, "lbfgs", progress)
+
+
+def adam(problem: Problem, z0, *, learning_rate: float = 0.05, max_iter: int = 200, gtol: float = 1e-7,
+         progress=None) -> FitResult:
+    """optax Adam on z (a step of ``learning_rate`` is a ~5 % change of θ)."""
+    import optax
+
+    return _optax_loop(problem, z0, optax.adam(learning_rate), max_iter, gtol, False, "adam", progress)
+
+
+METHODS = {"lm": levenberg_marquardt, "lbfgs": lbfgs, "adam": adam}
+
+
+def spread_starts(z0, n: int, factor: float = 3.0) -> np.ndarray:
+    """``n`` initial guesses: ``z0`` and points of a scrambled two-level design at ``log factor``
+    from it (each parameter off by ``factor`` up or down), deterministic."""
+    z0 = np.asarray(z0, np.float64)
+    pts = [z0]
+    signs = np.array([[1, -1, 1, -1], [-1, 1, -1, 1], [1, 1, -1, -1], [-1, -1, 1, 1], [1, -1, -1, 1],
+                      [-1, 1, 1, -1], [1, 1, 1, 1], [-1, -1, -1, -1]], float)[:, : z0.size]
+    for k in range(n - 1):
+        pts.append(z0 + math.log(factor) * signs[k % len(signs)] * (1.0 if k < len(signs) else 0.5))
+    return np.stack(pts)
+
+
+def multistart(problem: Problem, starts: Sequence, method: str = "lm", progress=None, **options) -> FitResult:
+    """Run ``method`` from each start; the lowest loss wins, the others are kept in ``runs``."""
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose one of {sorted(METHODS)}")
+    runs = []
+    for k, z0 in enumerate(starts):
+        cb = (lambda it, loss, z, k=k: progress(k, it, loss, z)) if progress is not None else None
+        runs.append(METHODS[method](problem, z0, progress=cb, **options))
+    ok = [r for r in runs if np.isfinite(r.loss)]
+    if not ok:
+        raise RuntimeError("every start failed: " + "; ".join(r.reason for r in runs))
+    best = min(ok, key=lambda r: r.loss)
+    best = dataclasses.replace(best, runs=runs)
+    return best
+
+
+# --------------------------------------------------------------------------------------------
+# uncertainty
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Uncertainty:
+    """Laplace approximation at the estimate (module docstring); all in z = log θ unless named θ.
+
+    ``se`` (4,) standard errors of z, ``ci95`` {name: (lo, hi)} in θ (NaN bounds for an
+    unidentified parameter), ``corr`` (4, 4), ``cond`` condition number of the scaled JᵀJ,
+    ``weakest`` (4,) its weakest unit direction, ``sigma`` residual standard deviation [mm],
+    ``inflation`` covariance factor for correlated residuals, ``identifiable`` {name: bool},
+    ``statements`` plain-language findings."""
+
+    se: np.ndarray
+    ci95: dict
+    corr: np.ndarray
+    cond: float
+    weakest: np.ndarray
+    sigma: float
+    inflation: float
+    identifiable: dict
+    statements: list
+
+    def as_dict(self) -> dict:
+        return {"se_log": dict(zip(NAMES, self.se.tolist())), "ci95": {k: list(v) for k, v in self.ci95.items()},
+                "corr": self.corr.tolist(), "cond": self.cond, "weakest_direction": dict(zip(NAMES, self.weakest.tolist())),
+                "sigma_mm": self.sigma, "inflation": self.inflation, "identifiable": self.identifiable,
+                "statements": self.statements}
+
+
+def laplace(z, r, J, *, names: Sequence[str] = NAMES, inflation: float = 1.0, max_se: float = math.log(10.0) / 1.96,
+            sigma: float | None = None) -> Uncertainty:
+    """Laplace approximation from the residuals ``r (n,)`` and Jacobian ``J (n, p)`` at ``z`` (p,).
+
+    Args:
+        inflation: covariance factor (≥ 1) for residuals that are not independent (e.g. the
+            number of residuals per independent patch of a reconstructed surface).
+        max_se: a parameter whose standard error in log space exceeds this (default: a 95 %
+            interval wider than a factor 10 either way) is reported as not identified.
+        sigma: the residual standard deviation if known; default the estimate ‖r‖ / √(n − p).
+    """
+    z, r, J = (np.asarray(a, np.float64) for a in (z, r, J))
+    n, p = J.shape
+    s = float(np.sqrt(r @ r / max(n - p, 1))) if sigma is None else float(sigma)
+    A = J.T @ J
+    d = np.sqrt(np.maximum(np.diag(A), 0.0))
+    dead = d <= 1e-12 * max(d.max(), 1e-300)
+    ds = np.where(dead, 1.0, d)
+    As = A / np.outer(ds, ds)
+    w, V = np.linalg.eigh(As)
+    cond = float(w[-1] / w[0]) if w[0] > 0 else math.inf
+    weakest = V[:, 0] * np.sign(V[np.argmax(np.abs(V[:, 0])), 0])
+    # covariance by the pseudo-inverse in scaled coordinates (dead directions: infinite)
+    keep = w > 1e-14 * w[-1]
+    cov_s = (V[:, keep] / w[keep]) @ V[:, keep].T
+    cov = s**2 * inflation * cov_s / np.outer(ds, ds)
+    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    if (~keep).any():  # a direction the data do not see: the parameters in it are unbounded
+        for j in range(p):
+            if np.abs(V[j, ~keep]).max() > 1e-3:
+                se[j] = math.inf
+    se[dead] = math.inf
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(se, se)
+    corr[~np.isfinite(corr)] = np.nan
+    np.fill_diagonal(corr, 1.0)
+    ident = {nm: bool(np.isfinite(se[j]) and se[j] <= max_se) for j, nm in enumerate(names)}
+    ci = {}
+    for j, nm in enumerate(names):
+        if np.isfinite(se[j]):
+            ci[nm] = (float(np.exp(z[j] - 1.96 * se[j])), float(np.exp(z[j] + 1.96 * se[j])))
+        else:
+            ci[nm] = (float("nan"), float("nan"))
+    statements = []
+    sym = [SYMBOLS.get(nm, nm) for nm in names]
+    for j, nm in enumerate(names):
+        if dead[j]:
+            statements.append(f"{sym[j]} is not identifiable: the predicted motion does not depend on it.")
+        elif not ident[nm]:
+            statements.append(f"{sym[j]} is not identified by these data: its 95 % interval spans more than a factor "
+                              f"{math.exp(1.96 * min(se[j], 50)):.3g} either way.")
+    for i in range(p):
+        for j in range(i + 1, p):
+            c = corr[i, j]
+            if np.isfinite(c) and abs(c) >= 0.9 and not (dead[i] or dead[j]):
+                what = "their ratio" if c > 0 else "their product"
+                other = "product" if c > 0 else "ratio"
+                statements.append(f"{sym[i]} and {sym[j]} are correlated at {c:.2f}: {what} is determined better "
+                                  f"than their {other}.")
+    main = [f"{'+' if v > 0 else '−'}{abs(v):.2f} log {sym[k]}" for k, v in enumerate(weakest) if abs(v) >= 0.2]
+    statements.append(f"Condition number of the scaled information matrix: {cond:.3g}; the least determined "
+                      f"combination is {' '.join(main)}.")
+    if all(ident.values()):
+        statements.append("All four parameters are identified (95 % intervals within a factor 10).")
+    return Uncertainty(se, ci, corr, cond, weakest, s, float(inflation), ident, statements)

@@ -1,0 +1,285 @@
+"""Observation model: the patient's LV simulated through the cycle, and its distance to the observed surfaces.
+
+Forward model (:class:`CycleModel`)
+-----------------------------------
+The patient mesh (rest = end-diastolic frame, in the heart frame: z from apex to base, the valve
+plane at the BASE face set) carries a known ENDO follower pressure ``p(t) = −p_sys · w(t/rr)``
+(``w`` the clinical-shaped systolic waveform of :mod:`identify.phantom`, or a user's table); the
+base is held along the axis and slides in its plane (``base="sliding"``: the lowest node is also
+held in x, y and one base node in y, which removes the in-plane rigid modes) or is clamped
+(``base="fixed"``). The wall obeys the paper's law with its Kelvin–Voigt damper (φ, ψ) and its
+inertia, integrated with :class:`heartfem.implicit.Implicit` (BDF2, ``substeps`` steps per gate
+interval; a heart's elastic waves are far faster than the cycle and its damper makes explicit
+steps microseconds long). Positions are sampled at the gate times ``t_g = g · rr / F``; gate 0 is
+the rest state.
+
+Units: mm, s, MPa (N/mm²) and t/mm³, so θ = (λ, μ) in MPa and (φ, ψ) in MPa·s; the paper's heart
+(λ = 0.04, μ = 1.6e-3) is then a 40 kPa / 1.6 kPa wall, and ρ = 1e-9 t/mm³ is water.
+
+Loss (:func:`residuals`)
+------------------------
+For each observed frame f and each predicted surface node p (the ENDO and EPI nodes of the mesh)
+the residual is the signed distance from p to the observed surface of the same name:
+``r = n̂ · (p − q)`` at the closest point q on the nearest of the ``k`` triangles whose centroids
+are nearest (exact point-to-triangle, Ericson's regions; differentiable almost everywhere: the
+candidate set and the region are locally constant). Each frame's residuals are multiplied by
+``sqrt(w_f)``; the robust option replaces r by ``sign(r) √(2 ρ_δ(r))`` with Huber's ρ_δ, so the
+sum of squares is the Huber loss. Frame 0 defines the mesh and carries no information about θ;
+it is left out by default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from heartfem.effects import FixedNodes, Pressure
+from heartfem.implicit import Implicit, ImplicitResult
+from heartfem.material import Params
+from heartfem.mesh import TetMesh
+from heartfem.scene import Scene
+
+from .phantom import _WAVE_PHASE, _WAVE_VALUE
+from .spect import StudyError
+from .surfaces import LVAxis, Reconstruction, closest_on_triangles
+
+__all__ = ["CycleSpec", "CycleModel", "Observation", "signed_distance", "residuals", "check_gates", "heart_frame"]
+
+
+@dataclasses.dataclass(frozen=True)
+class CycleSpec:
+    """How the cycle is simulated (module docstring). Lengths mm, times s, stresses MPa.
+
+    ``waveform``: (phase, value) knots of the normalised load w ∈ [0, 1] over one R–R (default:
+    the clinical-shaped curve); ``dynamics``: "viscoelastic" (damper and inertia), "quasistatic"
+    (neither: equilibrium at each gate, φ and ψ invisible) or "elastic-dynamic" (inertia, no damper).
+    """
+
+    frames: int = 16
+    rr: float = 1.0
+    p_sys: float = 5.0e-4
+    substeps: int = 4
+    base: str = "sliding"
+    density: float = 1.0e-9
+    dynamics: str = "viscoelastic"
+    waveform: tuple = (_WAVE_PHASE, _WAVE_VALUE)
+    tol: float = 1e-7
+    max_iter: int = 12
+
+    def __post_init__(self):
+        if self.base not in ("sliding", "fixed"):
+            raise ValueError(f"base must be 'sliding' or 'fixed', got {self.base!r}")
+        if self.dynamics not in ("viscoelastic", "quasistatic", "elastic-dynamic"):
+            raise ValueError(f"dynamics must be 'viscoelastic', 'quasistatic' or 'elastic-dynamic', got {self.dynamics!r}")
+        if self.frames < 2 or self.substeps < 1:
+            raise ValueError(f"need frames ≥ 2 and substeps ≥ 1, got {self.frames}, {self.substeps}")
+        ph, val = (np.asarray(a, np.float64) for a in self.waveform)
+        if ph.shape != val.shape or ph.ndim != 1 or ph.size < 2 or np.any(np.diff(ph) <= 0) or ph[0] < 0 or ph[-1] > 1:
+            raise ValueError("waveform must be two equal-length lists (phase increasing in [0, 1], value)")
+
+    @property
+    def dt(self) -> float:
+        return self.rr / (self.frames * self.substeps)
+
+    @property
+    def gate_times(self) -> np.ndarray:
+        return self.rr * np.arange(self.frames) / self.frames
+
+
+def _constraints(mesh: TetMesh, base: str):
+    if base == "fixed":
+        return (FixedNodes("BASE"),)
+    b = mesh.node_set("BASE")
+    anchor = int(b[np.argmax(mesh.points[b, 0])])
+    if "APEX" in mesh.node_sets:
+        apex = tuple(int(i) for i in mesh.node_set("APEX"))
+    else:
+        apex = (int(np.argmin(mesh.points[:, 2])),)
+    return (FixedNodes("BASE", components=(2,)), FixedNodes(apex, components=(0, 1)),
+            FixedNodes((anchor,), components=(1,)))
+
+
+class CycleModel:
+    """The patient's LV through one cycle (module docstring); ``mesh`` in the heart frame.
+
+    ``positions(θ)`` → (F, N, 3) at the gates, traced in θ (``jax.jacfwd``/``jax.grad``/``vmap``).
+    """
+
+    def __init__(self, mesh: TetMesh, spec: CycleSpec = CycleSpec(), dtype: str = "float64"):
+        for name in ("ENDO", "EPI", "BASE"):
+            if name not in mesh.face_sets and name not in mesh.node_sets:
+                raise StudyError(f"the heart mesh has no {name} set (sets: {sorted(mesh.face_sets)})")
+        self.mesh, self.spec = mesh, spec
+        ph, val = (np.asarray(a, np.float64) for a in spec.waveform)
+        load = Pressure("ENDO", times=tuple(spec.rr * ph), values=tuple(-spec.p_sys * val))
+        damping = spec.dynamics == "viscoelastic"
+        self.model = Scene(mesh, (load,) + _constraints(mesh, spec.base), density=spec.density, damping=damping,
+                           dtype=dtype).compile("symplectic")
+        self.integrator = Implicit(self.model, inertia=spec.dynamics != "quasistatic", tol=spec.tol,
+                                   max_iter=spec.max_iter)
+        self.endo_nodes = np.unique(mesh.face_set("ENDO"))
+        self.epi_nodes = np.unique(mesh.face_set("EPI"))
+
+    def run(self, params: Params) -> ImplicitResult:
+        s = self.spec
+        return self.integrator.run(params, s.dt, (s.frames - 1) * s.substeps, s.substeps)
+
+    def positions(self, params: Params, nan_if_failed: bool = True) -> jax.Array:
+        """(F, N, 3) positions at the gates (gate 0: rest).
+
+        A simulation that failed (a step's Newton did not converge, an element inverted) returns
+        NaN positions when ``nan_if_failed`` (the default; an optimiser then rejects the point).
+        """
+        res = self.run(params)
+        x = jnp.concatenate([self.model.X[None], res.x])
+        if not nan_if_failed:
+            return x
+        ok = jnp.all(res.iterations <= self.spec.max_iter) & jnp.all(res.min_det > 0)
+        return jnp.where(ok, x, jnp.nan)
+
+    def check(self, result: ImplicitResult) -> None:
+        result.raise_if_bad(self.spec.max_iter, "cycle simulation")
+
+
+# --------------------------------------------------------------------------------------------
+# observations
+# --------------------------------------------------------------------------------------------
+
+
+def heart_frame(rec: Reconstruction, frame: int = 0) -> LVAxis:
+    """The heart frame of a reconstruction: origin on the valve plane of ``frame``, e3 its normal
+    (towards the atria, i.e. apex → base)."""
+    f = rec.frames[frame]
+    return LVAxis.from_direction(f.base_point, f.base_normal)
+
+
+def check_gates(times, rr: float | None, source: str) -> tuple[int, float]:
+    """Check that ``times`` are the gates ``g · rr / F`` of one R–R interval; returns (F, rr).
+
+    A missing frame shows as a gap (one interval twice as long): refused with the missing gate.
+    """
+    t = np.asarray(times, np.float64)
+    if t.size < 2:
+        raise StudyError(f"{source}: a gated study needs at least 2 frames, got {t.size}")
+    d = np.diff(t)
+    if abs(t[0]) > 1e-6 * max(1.0, abs(d).max()):
+        raise StudyError(f"{source}: the first frame must be the R-wave gate (t = 0), got t = {t[0]:g} s")
+    step = float(np.median(d))
+    bad = np.flatnonzero(np.abs(d - step) > 1e-3 * step)
+    if bad.size:
+        k = int(bad[0])
+        if abs(d[k] - 2 * step) <= 1e-3 * step:
+            raise StudyError(f"{source}: frame missing between frame {k} (t = {t[k]:g} s) and frame {k + 1} "
+                             f"(t = {t[k + 1]:g} s): the gates are {step:g} s apart")
+        raise StudyError(f"{source}: frame times are not equally spaced gates: frames {k} and {k + 1} are "
+                         f"{d[k]:g} s apart, the others {step:g} s")
+    F = t.size
+    if rr is not None and abs(F * step - rr) > 1e-3 * rr:
+        raise StudyError(f"{source}: {F} frames {step:g} s apart do not fill the R–R interval of {rr:g} s "
+                         f"(expected {rr / step:.3g} frames); is a frame missing at the end?")
+    return F, F * step
+
+
+def _pad(tris: list[np.ndarray]) -> np.ndarray:
+    T = max(len(t) for t in tris)
+    out = np.empty((len(tris), T, 3, 3))
+    for i, t in enumerate(tris):
+        out[i, : len(t)] = t
+        out[i, len(t):] = t[0]  # repeated triangles do not change a minimum distance
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class Observation:
+    """Observed surfaces per used frame, in the heart frame.
+
+    ``frames (G,)`` gate indices; ``endo``, ``epi`` (G, T, 3, 3) triangle vertices [mm] (padded by
+    repetition); ``weights (G,)`` per-frame weights.
+    """
+
+    frames: np.ndarray
+    endo: np.ndarray
+    epi: np.ndarray
+    weights: np.ndarray
+
+    @staticmethod
+    def from_reconstruction(rec: Reconstruction, axis: LVAxis, frames: Sequence[int] | None = None,
+                            weights=None, source: str = "reconstruction") -> "Observation":
+        """Frames (default all but 0) of ``rec`` in the frame of ``axis``; refuses non-finite surfaces."""
+        recon_frames = list(rec.settings.get("frames", range(len(rec.frames))))
+        frames = [g for g in recon_frames if g != 0] if frames is None else list(frames)
+        if not frames:
+            raise StudyError(f"{source}: no frame to fit")
+        endo, epi = [], []
+        for g in frames:
+            if g not in recon_frames:
+                raise StudyError(f"{source}: frame {g} was not reconstructed (frames {recon_frames})")
+            fs = rec.frames[recon_frames.index(g)]
+            for name, s, out in (("endo", fs.endo, endo), ("epi", fs.epi, epi)):
+                v = axis.to_local(s.vertices)
+                if not np.all(np.isfinite(v)):
+                    raise StudyError(f"{source}: frame {g}: the {name} surface has non-finite vertices")
+                out.append(v[np.asarray(s.triangles)])
+        w = np.ones(len(frames)) if weights is None else np.asarray(weights, np.float64)
+        if w.shape != (len(frames),) or np.any(~np.isfinite(w)) or np.any(w < 0):
+            raise StudyError(f"{source}: frame weights must be {len(frames)} finite values ≥ 0, got {w.tolist()}")
+        return Observation(np.asarray(frames), _pad(endo), _pad(epi), w)
+
+    @staticmethod
+    def from_positions(model: CycleModel, x: np.ndarray, frames: Sequence[int] | None = None, weights=None):
+        """Observations made by the model itself: the mesh's own ENDO/EPI triangles at positions
+        ``x (F, N, 3)`` (noise-free self-consistency tests)."""
+        F = x.shape[0]
+        frames = list(range(1, F)) if frames is None else list(frames)
+        te, tp = model.mesh.face_set("ENDO"), model.mesh.face_set("EPI")
+        w = np.ones(len(frames)) if weights is None else np.asarray(weights, np.float64)
+        return Observation(np.asarray(frames), np.stack([x[g][te] for g in frames]),
+                           np.stack([x[g][tp] for g in frames]), w)
+
+
+def signed_distance(points, tris, k: int = 6):
+    """Signed distance (P,) of ``points (P, 3)`` to the triangle surface ``tris (T, 3, 3)``.
+
+    Exact over the ``k`` triangles with the nearest centroids (chosen without gradient); the sign
+    is that of the nearest triangle's normal ``(b − a) × (c − a)``.
+    """
+    cen = tris.mean(axis=1)
+    k = min(k, tris.shape[0])
+    d2 = jnp.sum((jax.lax.stop_gradient(points)[:, None, :] - cen[None]) ** 2, axis=-1)
+    _, idx = jax.lax.top_k(-d2, k)
+    cand = tris[idx]  # (P, k, 3, 3)
+    p = points[:, None, :]
+    q = closest_on_triangles(p, cand[:, :, 0], cand[:, :, 1], cand[:, :, 2], xp=jnp)
+    dist2 = jnp.sum((p - q) ** 2, axis=-1)
+    j = jnp.argmin(dist2, axis=1)
+    best = jnp.take_along_axis(cand, j[:, None, None, None], axis=1)[:, 0]
+    qb = jnp.take_along_axis(q, j[:, None, None], axis=1)[:, 0]
+    n = jnp.cross(best[:, 1] - best[:, 0], best[:, 2] - best[:, 0])
+    n = n / jnp.linalg.norm(n, axis=-1, keepdims=True)
+    dvec = points - qb
+    # |p − q| with the side's sign: continuous where the nearest triangle changes, and equal to
+    # n̂·(p − q) when q is inside a face; at p = q the derivative n̂ comes from the linear branch
+    dn = jnp.sum(dvec * n, axis=-1)
+    d2 = jnp.sum(dvec**2, axis=-1)
+    far = d2 > 1e-24
+    return jnp.where(far, jnp.sign(dn) * jnp.sqrt(jnp.where(far, d2, 1.0)), dn)
+
+
+def residuals(x_frames, model: CycleModel, obs: Observation, huber: float | None = None, k: int = 6):
+    """Residual vector (G · (P_endo + P_epi),) [mm] of positions ``x_frames (F, N, 3)`` (module docstring).
+
+    NaN positions (a failed simulation) give NaN residuals."""
+    xe = x_frames[jnp.asarray(obs.frames)][:, model.endo_nodes]
+    xp = x_frames[jnp.asarray(obs.frames)][:, model.epi_nodes]
+    de = jax.vmap(lambda p, t: signed_distance(p, t, k))(xe, jnp.asarray(obs.endo))
+    dp = jax.vmap(lambda p, t: signed_distance(p, t, k))(xp, jnp.asarray(obs.epi))
+    r = jnp.concatenate([de, dp], axis=1) * jnp.sqrt(jnp.asarray(obs.weights))[:, None]
+    if huber is not None:
+        a = jnp.abs(r)
+        rho = jnp.where(a <= huber, 0.5 * r**2, huber * a - 0.5 * huber**2)
+        r = jnp.sign(r) * jnp.sqrt(2.0 * rho)
+    return r.reshape(-1)
