@@ -111,31 +111,58 @@ def _pattern(supports, n_nodes: int, free: np.ndarray) -> _Pattern:
     return _Pattern(indptr, (uniq % n).astype(np.int64), slots, int(uniq.size), n)
 
 
-def _host_solve(pattern: _Pattern, trans: bool, vals, b):
+class _Factors:
+    """A small memo of SuperLU factorisations keyed by random projections of the matrix values
+    (so the solve stays a pure function of its inputs, safe behind ``jax.pure_callback``): the
+    chord iterations, the refinement of the tangent solves and the transposed solves of reverse
+    mode reuse one factorisation instead of repeating it."""
+
+    def __init__(self, size: int = 16):
+        self.size = size
+        self.store: dict = {}
+
+    def get(self, pattern: _Pattern, data: np.ndarray, key: np.ndarray):
+        key = (id(pattern), np.ascontiguousarray(key).tobytes())
+        lu = self.store.pop(key, None)
+        if lu is None:
+            lu = False
+            if np.all(np.isfinite(data)):
+                try:
+                    lu = spla.splu(sp.csc_matrix((data, pattern.indices, pattern.indptr), shape=(pattern.n, pattern.n)),
+                                   permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+                except RuntimeError:  # singular
+                    lu = False
+        self.store[key] = lu
+        while len(self.store) > self.size:
+            self.store.pop(next(iter(self.store)))
+        return lu
+
+
+_FACTORS = _Factors()
+
+
+def _host_solve(pattern: _Pattern, trans: bool, vals, key, b):
     """Solve A y = b (or Aᵀ y = b) with A the CSR (pattern, vals); batched over leading axes.
 
-    A CSR matrix is the CSC of its transpose, so SuperLU factors Aᵀ and ``trans`` flips.
+    A CSR matrix is the CSC of its transpose, so SuperLU factors Aᵀ and ``trans`` flips. A
+    singular or non-finite matrix gives NaNs (the caller's status sees them).
     """
     vals = np.asarray(vals, np.float64)
+    key = np.asarray(key, np.float64)
     b = np.asarray(b)
     out_dtype = b.dtype
     batch = np.broadcast_shapes(vals.shape[:-1], b.shape[:-1])
     V = np.broadcast_to(vals, batch + vals.shape[-1:]).reshape(-1, vals.shape[-1])
+    Kk = np.broadcast_to(key, batch + key.shape[-1:]).reshape(-1, key.shape[-1])
     B = np.broadcast_to(b, batch + b.shape[-1:]).reshape(-1, b.shape[-1]).astype(np.float64)
-    n = pattern.n
     # one factorisation for all right-hand sides when the matrix is not batched (jacfwd tangents)
-    groups = [(V[0], slice(None))] if int(np.prod(vals.shape[:-1], dtype=np.int64)) == 1 else \
-        [(V[k], slice(k, k + 1)) for k in range(V.shape[0])]
-    out = np.full_like(B, np.nan)  # a singular matrix leaves NaNs: the caller's status sees them
-    for data, rows in groups:
-        if not np.all(np.isfinite(data)):
-            continue
-        try:
-            lu = spla.splu(sp.csc_matrix((data, pattern.indices, pattern.indptr), shape=(n, n)),
-                           permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
-        except RuntimeError:
-            continue
-        out[rows] = lu.solve(np.ascontiguousarray(B[rows].T), trans="N" if trans else "T").T
+    groups = [(V[0], Kk[0], slice(None))] if int(np.prod(vals.shape[:-1], dtype=np.int64)) == 1 else \
+        [(V[k], Kk[k], slice(k, k + 1)) for k in range(V.shape[0])]
+    out = np.full_like(B, np.nan)
+    for data, k, rows in groups:
+        lu = _FACTORS.get(pattern, data, k)
+        if lu is not False:
+            out[rows] = lu.solve(np.ascontiguousarray(B[rows].T), trans="N" if trans else "T").T
     return out.reshape(batch + b.shape[-1:]).astype(out_dtype)
 
 
@@ -155,12 +182,13 @@ class Implicit:
     """
 
     def __init__(self, model: Model, *, inertia: bool = True, order: int = 2, tol: float | None = None,
-                 max_iter: int = 12):
+                 max_iter: int = 12, exact_tangent: bool = True, reverse: bool = True):
         if model.patch is not None:
             raise ValueError("Implicit integrates FE scenes only (this scene has an EFG refinement)")
         if order not in (1, 2):
             raise ValueError(f"order must be 1 (backward Euler) or 2 (BDF2), got {order}")
         self.model, self.inertia, self.order, self.max_iter = model, bool(inertia), int(order), int(max_iter)
+        self.exact_tangent, self.reverse = bool(exact_tangent), bool(reverse)
         dtype = model.dtype
         if tol is None:
             tol = 1e-9 if dtype == jnp.float64 else 2e-5
@@ -179,6 +207,8 @@ class Implicit:
         self.xtol = float(tol) * float(np.linalg.norm(pts.max(0) - pts.min(0)))
         self._mass = jnp.asarray(np.repeat(np.asarray(model.disc.mass, np.float64), 3).reshape(n, 3), dtype)
         self._free = jnp.asarray(self.free, jnp.int32)
+        self.contraction, self.refine_tol, self.max_refine = 0.25, 1e-12 if dtype == jnp.float64 else 1e-6, 40
+        self._proj = jnp.asarray(np.random.default_rng(0).uniform(0.5, 1.5, (2, self.pattern.nnz)), dtype)
         self._solve = jax.custom_jvp(self._newton)
         self._solve.defjvp(self._newton_jvp)
 
@@ -222,50 +252,87 @@ class Implicit:
         for s, fn in self.terms:
             blocks.append(-local_jacobians(lambda xl: fn(xl, t), x[jnp.asarray(s)]).reshape(-1))
         if self.inertia:
-            blocks.append(jnp.broadcast_to(((alpha / dt) ** 2) * self._mass[:, :, None] * jnp.eye(3, dtype=x.dtype),
+            blocks.append(jnp.broadcast_to(((alpha / dt) ** 2) * self._mass[:, :, None] * jnp.eye(3, dtype=x.dtype)[None],
                                            (x.shape[0], 3, 3)).reshape(-1))
         else:
             blocks.append(jnp.zeros(9 * x.shape[0], x.dtype))
         data = jnp.concatenate(blocks)
         return jnp.zeros(self.pattern.nnz + 1, x.dtype).at[jnp.asarray(self.pattern.slots)].add(data)[:-1]
 
-    def _linear_solve(self, vals, b, trans=False):
+    def factor(self, vals):
+        """A chord matrix: the CSR data (nnz,) with a key (2,) for the host's factorisation memo
+        (two random projections of the data: equal keys mean equal matrices)."""
+        return vals, jnp.stack([jnp.dot(vals, self._proj[0]), jnp.dot(vals, self._proj[1])])
+
+    def _linear_solve(self, mat, b, trans=False):
+        vals, key = mat
         shape = jax.ShapeDtypeStruct(b.shape, b.dtype)
-        return jax.pure_callback(functools.partial(_host_solve, self.pattern, trans), shape, vals, b,
+        return jax.pure_callback(functools.partial(_host_solve, self.pattern, trans), shape, vals, key, b,
                                  vmap_method="expand_dims")
 
-    # ------------------------------------------------------------------ one step
-    def _newton(self, guess, hx, hv, p, t, dt, alpha):
-        """Newton from ``guess``; returns (x*, iterations as a float, max_iter + 1 if not converged)."""
+    def _refined_solve(self, mat, op, b, trans: bool):
+        """Solve ``op(y) = b`` (op: the exact tangent, or its transpose) by iterative refinement
+        preconditioned with the chord factorisation ``mat`` (one solve per iteration); to a
+        relative residual of ``refine_tol`` within ``max_refine`` iterations."""
+        solve = lambda c: self._linear_solve(mat, c, trans=trans)  # noqa: E731
+        bn = jnp.max(jnp.abs(b))
+        tol = self.refine_tol * bn
+
         def cond(c):
-            _, it, step = c
+            _, res, k = c
+            return (k < self.max_refine) & (jnp.max(jnp.abs(res)) > tol)
+
+        def body(c):
+            y, res, k = c
+            y = y + solve(res)
+            return y, b - op(y), k + 1
+
+        y0 = solve(b)
+        y, _, _ = jax.lax.while_loop(cond, body, (y0, b - op(y0), jnp.asarray(0, jnp.int32)))
+        return y
+
+    # ------------------------------------------------------------------ one step
+    def _newton(self, guess, mat, hx, hv, p, t, dt, alpha):
+        """Chord–Newton from ``guess`` with the chord matrix ``mat`` (see :meth:`factor`).
+
+        Returns (x*, iterations as a float — ``max_iter + 1`` if not converged —, the chord matrix
+        last used). The matrix is re-assembled at the current iterate when an iteration fails to
+        shrink the increment by half (or at the first iteration when ``mat`` holds no matrix yet):
+        within a step, and from one step to the next, the tangent changes little, so most
+        iterations cost one residual and one solve with a memoised factorisation.
+        """
+
+        def cond(c):
+            _, _, it, step, _ = c
             return (it < self.max_iter) & (step > self.xtol)
 
         def body(c):
-            x, it, _ = c
+            x, m, it, step_prev, slow = c
+            m = jax.lax.cond(slow, lambda: self.factor(self.tangent_values(x, hx, p, t, dt, alpha)), lambda: m)
             r = self._free_vec(self.residual(x, hx, hv, p, t, dt, alpha))
-            vals = self.tangent_values(x, hx, p, t, dt, alpha)
-            dx = self._linear_solve(vals, -r)
+            dx = self._linear_solve(m, -r)
             step = jnp.max(jnp.abs(dx))
             step = jnp.where(jnp.isfinite(step), step, 0.0)  # a NaN ends the loop; the caller sees it
-            return self._embed(x, self._free_vec(x) + dx), it + 1, step
+            return self._embed(x, self._free_vec(x) + dx), m, it + 1, step, step > self.contraction * step_prev
 
-        x, it, step = jax.lax.while_loop(cond, body, (guess, jnp.asarray(0, jnp.int32),
-                                                      jnp.asarray(jnp.inf, guess.dtype)))
+        inf = jnp.asarray(jnp.inf, guess.dtype)
+        fresh = ~jnp.all(jnp.isfinite(mat[0]))
+        x, m, it, step, _ = jax.lax.while_loop(cond, body, (guess, mat, jnp.asarray(0, jnp.int32), inf, fresh))
         bad = (step > self.xtol) | ~jnp.all(jnp.isfinite(x))
-        return x, jnp.where(bad, self.max_iter + 1, it).astype(x.dtype)
+        return x, jnp.where(bad, self.max_iter + 1, it).astype(x.dtype), m
 
     def _newton_jvp(self, primals, tangents):
-        guess, hx, hv, p, t, dt, alpha = primals  # the guess and α (a scheme constant) carry no tangent
-        _, dhx, dhv, dp, dt_t, ddt, _ = tangents
-        x, it = self._solve(*primals)
+        guess, mat, hx, hv, p, t, dt, alpha = primals  # guess, chord matrix and α carry no tangent
+        _, _, dhx, dhv, dp, dt_t, ddt, _ = tangents
+        x, it, m = self._solve(*primals)
         xf = self._free_vec(x)
 
         def r_in(hx, hv, p, t, dt):
             return self._free_vec(self.residual(x, hx, hv, p, t, dt, alpha))
 
         _, dr = jax.jvp(r_in, (hx, hv, p, t, dt), (dhx, dhv, dp, dt_t, ddt))
-        vals = self.tangent_values(x, hx, p, t, dt, alpha)
+        if self.exact_tangent:  # factorise ∂R/∂x at x* itself: the refinement then ends at once
+            m = self.factor(self.tangent_values(x, hx, p, t, dt, alpha))
 
         def matvec(u):
             return jax.jvp(lambda y: self._free_vec(self.residual(self._embed(x, y), hx, hv, p, t, dt, alpha)),
@@ -273,14 +340,16 @@ class Implicit:
 
         du = jax.lax.custom_linear_solve(
             matvec, -dr,
-            solve=lambda _, b: self._linear_solve(vals, b),
-            transpose_solve=lambda _, b: self._linear_solve(vals, b, trans=True),
+            solve=lambda op, b: self._refined_solve(m, op, b, False),
+            transpose_solve=(lambda op, b: self._refined_solve(m, op, b, True)) if self.reverse else None,
         )
         dx = jnp.zeros_like(x).reshape(-1).at[self._free].set(du, unique_indices=True).reshape(x.shape)
-        return (x, it), (dx, jnp.zeros_like(it))
+        zero_m = (jnp.zeros_like(m[0]), jnp.zeros_like(m[1]))
+        return (x, it, m), (dx, jnp.zeros_like(it), zero_m)
 
-    def step(self, x, x_prev, v, v_prev, p: Params, t_next, dt, first):
-        """One step from (xₙ, xₙ₋₁, vₙ, vₙ₋₁) to (xₙ₊₁, vₙ₊₁) at ``t_next``; returns (x, v, iterations).
+    def step(self, x, x_prev, v, v_prev, mat, p: Params, t_next, dt, first):
+        """One step from (xₙ, xₙ₋₁, vₙ, vₙ₋₁) to (xₙ₊₁, vₙ₊₁) at ``t_next`` with the chord matrix
+        ``mat``; returns (x, v, iterations, chord matrix).
 
         ``first`` (a traced bool) selects backward Euler (no history yet) over BDF2.
         """
@@ -289,8 +358,9 @@ class Implicit:
         hx = jnp.where(bdf1, -x, -2.0 * x + 0.5 * x_prev)
         hv = jnp.where(bdf1, -v, -2.0 * v + 0.5 * v_prev)
         guess = jnp.where(first, x + dt * v, 2.0 * x - x_prev)
-        xn, it = self._solve(jax.lax.stop_gradient(guess), hx, hv, p, t_next, dt, alpha)
-        return xn, self._velocity(xn, hx, alpha, dt), jax.lax.stop_gradient(it).astype(jnp.int32)
+        mat = jax.tree.map(jax.lax.stop_gradient, mat)
+        xn, it, mat = self._solve(jax.lax.stop_gradient(guess), mat, hx, hv, p, t_next, dt, alpha)
+        return xn, self._velocity(xn, hx, alpha, dt), jax.lax.stop_gradient(it).astype(jnp.int32), mat
 
     # ------------------------------------------------------------------ trajectories
     def run(self, params, dt, n_steps: int, save_every: int = 1, x0=None, v0=None, t0=0.0) -> ImplicitResult:
@@ -312,20 +382,22 @@ class Implicit:
 @functools.partial(jax.jit, static_argnums=(0, 6, 7))
 def _run(integ: Implicit, p, dt, x0, v0, t0, n_steps, save_every):
     model = integ.model
+    # no chord matrix yet: NaN data makes the first iteration assemble one
+    mat0 = (jnp.full(integ.pattern.nnz, jnp.nan, x0.dtype), jnp.zeros(2, x0.dtype))
 
     def one(carry, k):
-        x, xp, v, vp, itmax = carry
-        xn, vn, it = integ.step(x, xp, v, vp, p, t0 + (k + 1) * dt, dt, k == 0)
-        return (xn, x, vn, v, jnp.maximum(itmax, it)), None
+        x, xp, v, vp, mat, itmax = carry
+        xn, vn, it, mat = integ.step(x, xp, v, vp, mat, p, t0 + (k + 1) * dt, dt, k == 0)
+        return (xn, x, vn, v, mat, jnp.maximum(itmax, it)), None
 
     def block(carry, s):
-        x, xp, v, vp = carry
+        x, xp, v, vp, mat = carry
         ks = s * save_every + jnp.arange(save_every)
-        (x, xp, v, vp, itmax), _ = jax.lax.scan(one, (x, xp, v, vp, jnp.asarray(0, jnp.int32)), ks)
+        (x, xp, v, vp, mat, itmax), _ = jax.lax.scan(one, (x, xp, v, vp, mat, jnp.asarray(0, jnp.int32)), ks)
         jmin, _ = model.min_det_f(x)
-        return (x, xp, v, vp), (x, v, itmax, jmin)
+        return (x, xp, v, vp, mat), (x, v, itmax, jmin)
 
     n_blocks = n_steps // save_every
-    _, (xs, vs, its, js) = jax.lax.scan(block, (x0, x0, v0, v0), jnp.arange(n_blocks))
+    _, (xs, vs, its, js) = jax.lax.scan(block, (x0, x0, v0, v0, mat0), jnp.arange(n_blocks))
     ts = t0 + dt * save_every * jnp.arange(1, n_blocks + 1)
     return ImplicitResult(xs, vs, ts, its, js)

@@ -3,6 +3,7 @@
     identify phantom [CONFIG.toml] --out STUDY [--seed N] [--no-noise] [--quiet]
     identify surfaces STUDY [--out SURFACES.h5] [--figure FIG.png] [--fwhm MM] [--frames 0,6] [--json M.json]
     identify mesh STUDY --elements N --out HEART.msh [--surfaces SURFACES.h5] [--frame 0] [--fwhm MM]
+    identify fit [CONFIG.toml | STUDY] [--out DIR] [--starts N] [--method lm|lbfgs|adam] [--quiet]
 
 ``phantom`` builds the study of a phantom config (identify.phantom; every key has a default, see
 configs/phantom_default.toml) and writes it by extension: ``.h5`` (with ground truth), ``.nii.gz``
@@ -15,7 +16,13 @@ writes it with heartfem.write_mesh (.msh, .vtu, .xdmf).
 
 Long steps show tqdm progress bars on stderr (``--quiet`` turns them off). Exit status 0 on
 success, 2 for a bad config, study, mesh, file or usage, with ``identify: error: <message>`` on
-stderr and no traceback. (``identify fit``, parameter identification, will join these.)
+stderr and no traceback.
+
+``fit`` is the main job (identify.job): with no argument it synthesises the built-in patient
+(known θ), reconstructs its surfaces, meshes the wall by advancing front, fits θ = (λ, μ, φ, ψ)
+and prints true value, estimate and 95 % interval per parameter with the total time; ``--out``
+(default ``results/identify``) receives summary.json, fitted.h5/.xdmf, loss.png, surfaces.png.
+The argument is a fit config (.toml, configs/identify_heart.toml documents it) or a study file.
 """
 
 from __future__ import annotations
@@ -38,10 +45,13 @@ class _Usage(ValueError):
 def _errors():
     from heartfem.mesh import MeshError
 
+    from heartfem.implicit import ConvergenceError
+
+    from .job import FitConfigError
     from .phantom import PhantomConfigError
     from .spect import StudyError
 
-    return (StudyError, PhantomConfigError, MeshError, FileNotFoundError, _Usage)
+    return (StudyError, PhantomConfigError, FitConfigError, MeshError, ConvergenceError, FileNotFoundError, _Usage)
 
 
 def _bar(total, desc, quiet, unit="frame"):
@@ -208,13 +218,47 @@ def _cmd_mesh(args) -> int:
 
 
 # --------------------------------------------------------------------------------------------
+# fit
+# --------------------------------------------------------------------------------------------
+
+
+def _cmd_fit(args) -> int:
+    import jax
+
+    from .job import FitConfig, load_fit_config, run_fit
+
+    jax.config.update("jax_enable_x64", True)  # identification defaults to float64 (DESIGN.md 5)
+    src = args.config
+    if src is not None and not str(src).endswith(".toml"):
+        cfg, folder = FitConfig(study={"file": str(src)}), None
+    else:
+        cfg, folder = load_fit_config(src)
+    changes = {}
+    if args.starts is not None:
+        changes["starts"] = args.starts
+    if args.method is not None:
+        changes["method"] = args.method
+    if changes:
+        data = cfg.model_dump()
+        data["fit"].update(changes)
+        cfg = FitConfig.from_dict(data, "command line")
+    log = (lambda *a: None) if args.quiet else (lambda line: print(line, file=sys.stderr, flush=True))
+    print(f"identify fit: {cfg.name} ({'study ' + cfg.study.file if cfg.study.file else 'synthetic patient'}) "
+          f"→ {args.out}", file=sys.stderr)
+    report = run_fit(cfg, args.out, folder=folder, log=log)
+    print(report.table())
+    print(f"wrote {args.out}/summary.json")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
 # entry point
 # --------------------------------------------------------------------------------------------
 
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="Gated SPECT → LV surfaces → tet mesh (heartfem).")
-    sub = p.add_subparsers(dest="command", required=True, metavar="{phantom,surfaces,mesh}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="{phantom,surfaces,mesh,fit}")
     a = sub.add_parser("phantom", help="synthesise a gated SPECT study from a phantom config")
     a.add_argument("config", nargs="?", help="phantom TOML (default: every default of identify.phantom)")
     a.add_argument("--out", required=True, help="study file: .h5, .nii/.nii.gz or .dcm")
@@ -241,6 +285,13 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--fwhm", type=float, help="PSF FWHM [mm] if the study does not record it")
     c.add_argument("--quiet", action="store_true")
     c.set_defaults(run=_cmd_mesh)
+    d = sub.add_parser("fit", help="fit λ, μ, φ, ψ to a gated study (default: the built-in synthetic patient)")
+    d.add_argument("config", nargs="?", help="fit config (.toml) or a study file (default: built-in patient)")
+    d.add_argument("--out", default="results/identify", help="output folder (default results/identify)")
+    d.add_argument("--starts", type=int, help="override fit.starts")
+    d.add_argument("--method", choices=("lm", "lbfgs", "adam"), help="override fit.method")
+    d.add_argument("--quiet", action="store_true", help="no progress lines")
+    d.set_defaults(run=_cmd_fit)
     return p
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["study_figure", "slice_image", "surface_section"]
+__all__ = ["study_figure", "slice_image", "surface_section", "loss_figure", "fit_figure"]
 
 
 def slice_image(study, frame: int, origin, u, v, half: float = 70.0, step: float = 1.0):
@@ -107,4 +107,67 @@ def study_figure(study, rec, path, metrics: dict | None = None, title: str | Non
     fig.suptitle(title or f"{study.source} — solid: reconstructed, dashed: true", fontsize=11)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def loss_figure(summary: dict, path) -> None:
+    """Loss ½‖r‖² [mm²] against iteration for every start of a fit (the winner bold)."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig, a = plt.subplots(figsize=(6, 4))
+    for k, run in enumerate(summary.get("runs_history") or [summary["loss_history"]]):
+        a.semilogy(np.arange(len(run)), run, "o-", lw=1.0, ms=3, label=f"start {k}")
+    a.semilogy(np.arange(len(summary["loss_history"])), summary["loss_history"], "k-", lw=2.2, label="best")
+    a.set_xlabel("iteration")
+    a.set_ylabel("loss ½‖r‖² [mm²]")
+    a.grid(alpha=0.3, which="both")
+    a.legend(fontsize=8)
+    a.set_title(f"{summary.get('name', '')}: {summary.get('method', '')} ({summary.get('reason', '')})", fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def fit_figure(rec, axis, model, x, obs, path, title: str | None = None) -> None:
+    """Observed (solid) against fitted (dashed) ENDO/EPI per frame, on the long-axis plane
+    (e1, e3) of the heart frame; ``x (F, N, 3)`` fitted positions in that frame."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+
+    frames = list(obs.frames)
+    recf = list(rec.settings.get("frames", range(len(rec.frames))))
+    n = len(frames)
+    cols = min(n, 5)
+    rows = int(np.ceil(n / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(3.0 * cols, 3.3 * rows), squeeze=False)
+    o, u, v = np.zeros(3), np.array([1.0, 0, 0]), np.array([0, 0, 1.0])
+    m = model.mesh
+    for k, g in enumerate(frames):
+        a = axes[k // cols, k % cols]
+        fs = rec.frames[recf.index(g)]
+        for surf, colour in ((fs.endo, "tab:red"), (fs.epi, "tab:cyan")):
+            a.add_collection(LineCollection(surface_section(axis.to_local(surf.vertices), surf.triangles, o, u, v),
+                                            colors=colour, linewidths=1.3))
+        for nm, colour in (("ENDO", "darkred"), ("EPI", "teal")):
+            a.add_collection(LineCollection(surface_section(x[g], m.face_set(nm), o, u, v), colors=colour,
+                                            linewidths=1.0, linestyles="dashed"))
+        pts = axis.to_local(fs.epi.vertices)
+        a.set_xlim(pts[:, 0].min() - 5, pts[:, 0].max() + 5)
+        a.set_ylim(pts[:, 2].min() - 5, pts[:, 2].max() + 5)
+        a.set_aspect("equal")
+        a.set_xticks([])
+        a.set_yticks([])
+        a.set_title(f"frame {g}", fontsize=9)
+    for k in range(n, rows * cols):
+        axes[k // cols, k % cols].axis("off")
+    fig.suptitle(title and f"{title}: observed (solid) and fitted (dashed) surfaces, long-axis section"
+                 or "observed (solid) and fitted (dashed) surfaces", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -27,6 +27,7 @@ Every optimiser returns a :class:`FitResult` with the reason it stopped.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time
 from typing import Callable, Sequence
@@ -43,27 +44,27 @@ __all__ = ["NAMES", "Problem", "FitResult", "Uncertainty", "levenberg_marquardt"
 
 
 class Problem:
-    """Residuals of a log-parameter vector: ``residual(z)``, ``residual_and_jacobian(z)`` (jitted)
-    and ``loss_and_grad(z)``; ``fn(z) → r`` is any traced residual function of z (4,)."""
+    """Residuals of a log-parameter vector z (p,): ``residual(z)``, ``residual_and_jacobian(z)``
+    (jitted) and the scalar ``loss(z)`` whose reverse-mode gradient is the forward-mode ``Jᵀr``.
 
-    def __init__(self, fn: Callable, n_params: int = 4):
-        self.fn = fn
-        self.n = n_params
-        self.residual = jax.jit(fn)
+    ``fn(z, data) → r`` is a traced residual function; ``data`` (a pytree of arrays, e.g. an
+    :class:`identify.observe.Observation`) is a traced argument, so problems that differ only in
+    their data values share one compiled function.
+    """
 
-        def rj(z):
-            push = lambda t: jax.jvp(fn, (z,), (t,))  # noqa: E731
-            return jax.vmap(push, out_axes=(None, -1))(jnp.eye(z.shape[0], dtype=z.dtype))
-
-        self.residual_and_jacobian = jax.jit(rj)
+    def __init__(self, fn: Callable, data=None):
+        self.fn, self.data = fn, data
+        jr, jrj = _jit_r(fn), _jit_rj(fn)
+        self.residual = lambda z: jr(jnp.asarray(z), data)
+        self.residual_and_jacobian = lambda z: jrj(jnp.asarray(z), data)
 
         @jax.custom_vjp
         def loss(z):
-            r = fn(z)
+            r = jr(z, data)
             return 0.5 * jnp.sum(r**2)
 
         def loss_fwd(z):
-            r, J = rj(z)
+            r, J = jrj(z, data)
             return 0.5 * jnp.sum(r**2), J.T @ r
 
         loss.defvjp(loss_fwd, lambda g, gr: (g * gr,))
@@ -73,11 +74,25 @@ class Problem:
     def rj(self, z):
         """(r, J) as float64 numpy arrays; (None, None) when the simulation failed."""
         self.evaluations += 1
-        r, J = self.residual_and_jacobian(jnp.asarray(z))
+        r, J = self.residual_and_jacobian(z)
         r, J = np.asarray(r, np.float64), np.asarray(J, np.float64)
         if not (np.all(np.isfinite(r)) and np.all(np.isfinite(J))):
             return None, None
         return r, J
+
+
+@functools.lru_cache(maxsize=32)
+def _jit_r(fn):
+    return jax.jit(lambda z, data: fn(z, data=data))
+
+
+@functools.lru_cache(maxsize=32)
+def _jit_rj(fn):
+    def rj(z, data):
+        push = lambda t: jax.jvp(lambda y: fn(y, data=data), (z,), (t,))  # noqa: E731
+        return jax.vmap(push, out_axes=(None, -1))(jnp.eye(z.shape[0], dtype=z.dtype))
+
+    return jax.jit(rj)
 
 
 @dataclasses.dataclass
@@ -105,12 +120,16 @@ class FitResult:
 
 
 def levenberg_marquardt(problem: Problem, z0, *, max_iter: int = 30, gtol: float = 1e-9, xtol: float = 1e-6,
-                        ftol: float = 1e-10, damping: float = 1e-3, progress=None) -> FitResult:
+                        ftol: float = 1e-10, stat_tol: float | None = 0.05, damping: float = 1e-3,
+                        progress=None) -> FitResult:
     """Levenberg–Marquardt in z (module docstring).
 
     Stops when the scaled gradient ``max |Jᵀr| / (‖r‖ ‖J_k‖)`` ≤ gtol ("gradient"), the step
-    ``max |Δz|`` ≤ xtol ("step": a relative change of θ below xtol), the relative decrease of the
-    loss over an accepted step ≤ ftol ("loss"), or after ``max_iter`` iterations ("max_iter").
+    ``max |Δz|`` ≤ xtol ("step": a relative change of θ below xtol), every component of an
+    accepted step is below ``stat_tol`` times its standard error ``s √((JᵀJ)⁻¹)_kk`` with
+    ``s² = ‖r‖²/(n − p)`` ("step below stat_tol of the standard errors": further iterations
+    would move θ by a negligible fraction of its uncertainty; None: off), the relative decrease of
+    the loss over an accepted step ≤ ftol ("loss"), or after ``max_iter`` iterations ("max_iter").
     """
     tic = time.perf_counter()
     z = np.asarray(z0, np.float64)
@@ -158,6 +177,13 @@ def levenberg_marquardt(problem: Problem, z0, *, max_iter: int = 30, gtol: float
         if np.max(np.abs(dz)) <= xtol:
             reason, converged = "step", True
             break
+        if stat_tol is not None:
+            s2 = float(r @ r) / max(r.size - z.size, 1)
+            live = np.abs(J).max(axis=0) > 0  # parameters the residuals do not see cannot stop it
+            se = np.sqrt(np.maximum(np.diag(np.linalg.pinv(J[:, live].T @ J[:, live])) * s2, 0.0))
+            if live.any() and np.all(np.abs(dz[live]) <= stat_tol * se):
+                reason, converged = f"step below {stat_tol:g} of the standard errors", True
+                break
         if rel <= ftol:
             reason, converged = "loss", True
             break

@@ -31,6 +31,7 @@ it is left out by default.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Sequence
 
 import jax
@@ -47,7 +48,7 @@ from .phantom import _WAVE_PHASE, _WAVE_VALUE
 from .spect import StudyError
 from .surfaces import LVAxis, Reconstruction, closest_on_triangles
 
-__all__ = ["CycleSpec", "CycleModel", "Observation", "signed_distance", "residuals", "check_gates", "heart_frame"]
+__all__ = ["CycleSpec", "CycleModel", "Observation", "signed_distance", "residuals", "residual_function", "check_gates", "heart_frame"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,7 +64,7 @@ class CycleSpec:
     rr: float = 1.0
     p_sys: float = 5.0e-4
     substeps: int = 4
-    base: str = "sliding"
+    base: str = "fixed"
     density: float = 1.0e-9
     dynamics: str = "viscoelastic"
     waveform: tuple = (_WAVE_PHASE, _WAVE_VALUE)
@@ -193,15 +194,17 @@ def _pad(tris: list[np.ndarray]) -> np.ndarray:
     return out
 
 
+@functools.partial(jax.tree_util.register_dataclass, data_fields=["endo", "epi", "weights"], meta_fields=["frames"])
 @dataclasses.dataclass(frozen=True)
 class Observation:
     """Observed surfaces per used frame, in the heart frame.
 
-    ``frames (G,)`` gate indices; ``endo``, ``epi`` (G, T, 3, 3) triangle vertices [mm] (padded by
-    repetition); ``weights (G,)`` per-frame weights.
+    ``frames`` (G,) gate indices (a tuple: static); ``endo``, ``epi`` (G, T, 3, 3) triangle
+    vertices [mm] (padded by repetition); ``weights (G,)`` per-frame weights. A JAX pytree: the
+    arrays are traced, so a compiled residual serves every observation of the same shapes.
     """
 
-    frames: np.ndarray
+    frames: tuple
     endo: np.ndarray
     epi: np.ndarray
     weights: np.ndarray
@@ -227,7 +230,7 @@ class Observation:
         w = np.ones(len(frames)) if weights is None else np.asarray(weights, np.float64)
         if w.shape != (len(frames),) or np.any(~np.isfinite(w)) or np.any(w < 0):
             raise StudyError(f"{source}: frame weights must be {len(frames)} finite values ≥ 0, got {w.tolist()}")
-        return Observation(np.asarray(frames), _pad(endo), _pad(epi), w)
+        return Observation(tuple(int(g) for g in frames), _pad(endo), _pad(epi), w)
 
     @staticmethod
     def from_positions(model: CycleModel, x: np.ndarray, frames: Sequence[int] | None = None, weights=None):
@@ -237,20 +240,40 @@ class Observation:
         frames = list(range(1, F)) if frames is None else list(frames)
         te, tp = model.mesh.face_set("ENDO"), model.mesh.face_set("EPI")
         w = np.ones(len(frames)) if weights is None else np.asarray(weights, np.float64)
-        return Observation(np.asarray(frames), np.stack([x[g][te] for g in frames]),
+        return Observation(tuple(int(g) for g in frames), np.stack([x[g][te] for g in frames]),
                            np.stack([x[g][tp] for g in frames]), w)
+
+
+def _kdtree_query(points, centres, k):
+    from scipy.spatial import cKDTree
+
+    points, centres = np.asarray(points), np.asarray(centres)
+    points = np.where(np.isfinite(points), points, 0.0)  # a failed simulation: its residuals are NaN anyway
+    batch = np.broadcast_shapes(points.shape[:-2], centres.shape[:-2])
+    P = np.broadcast_to(points, batch + points.shape[-2:]).reshape((-1,) + points.shape[-2:])
+    C = np.broadcast_to(centres, batch + centres.shape[-2:]).reshape((-1,) + centres.shape[-2:])
+    out = np.empty(P.shape[:2] + (k,), np.int32)
+    for b in range(P.shape[0]):
+        out[b] = cKDTree(C[b]).query(P[b], k=k)[1].reshape(P.shape[1], k)
+    return out.reshape(batch + out.shape[1:])
+
+
+def _nearest(points, centres, k: int):
+    """Indices (P, k) of the ``k`` centres nearest to each point (scipy's k-d tree on the host;
+    constant under differentiation, so callers pass stop-gradient values)."""
+    shape = jax.ShapeDtypeStruct(points.shape[:-1] + (k,), jnp.int32)
+    return jax.pure_callback(lambda p, c: _kdtree_query(p, c, k), shape, points, centres, vmap_method="expand_dims")
 
 
 def signed_distance(points, tris, k: int = 6):
     """Signed distance (P,) of ``points (P, 3)`` to the triangle surface ``tris (T, 3, 3)``.
 
-    Exact over the ``k`` triangles with the nearest centroids (chosen without gradient); the sign
+    Exact over the ``k`` triangles with the nearest centroids (a k-d tree query, without gradient); the sign
     is that of the nearest triangle's normal ``(b − a) × (c − a)``.
     """
     cen = tris.mean(axis=1)
     k = min(k, tris.shape[0])
-    d2 = jnp.sum((jax.lax.stop_gradient(points)[:, None, :] - cen[None]) ** 2, axis=-1)
-    _, idx = jax.lax.top_k(-d2, k)
+    idx = _nearest(jax.lax.stop_gradient(points), jax.lax.stop_gradient(cen), k)
     cand = tris[idx]  # (P, k, 3, 3)
     p = points[:, None, :]
     q = closest_on_triangles(p, cand[:, :, 0], cand[:, :, 1], cand[:, :, 2], xp=jnp)
@@ -267,6 +290,16 @@ def signed_distance(points, tris, k: int = 6):
     d2 = jnp.sum(dvec**2, axis=-1)
     far = d2 > 1e-24
     return jnp.where(far, jnp.sign(dn) * jnp.sqrt(jnp.where(far, d2, 1.0)), dn)
+
+
+def residual_function(model: CycleModel, huber: float | None = None, k: int = 6):
+    """``fn(z, data) → r``: the residuals of ``θ = exp(z)`` against the observation ``data`` (the
+    form :class:`identify.fit.Problem` compiles once per model)."""
+
+    def fn(z, data):
+        return residuals(model.positions(Params(*jnp.exp(z))), model, data, huber, k)
+
+    return fn
 
 
 def residuals(x_frames, model: CycleModel, obs: Observation, huber: float | None = None, k: int = 6):

@@ -176,147 +176,49 @@ class GatedCycle:
 
 
 def gated_cycle(mesh: TetMesh, params, *, n_frames: int = 16, rr: float = 1.0, p_sys: float = 5.0e-4,
-                step_load: float = 5.0e-5, progress=None, dynamics: str = "quasistatic", substeps: int = 8,
-                density: float = 1.0e-9) -> GatedCycle:
+                progress=None, dynamics: str = "viscoelastic", substeps: int = 4, density: float = 1.0e-9,
+                base: str = "fixed") -> GatedCycle:
     """Frames at the gate times ``t_g = g · rr / n_frames`` (module docstring).
 
-    ``dynamics="quasistatic"``: an equilibrium per gate (φ, ψ play no role); "viscoelastic": the
-    cycle simulated with damper and inertia by :class:`identify.observe.CycleModel` (``substeps``
-    BDF2 steps per gate interval, density ``density`` [t/mm³]) — the model :mod:`identify.fit`
-    identifies, on the phantom's own (finer) mesh and time step.
-
+    The cycle is simulated by :class:`identify.observe.CycleModel` — the model :mod:`identify.fit`
+    identifies, here on the phantom's own (finer) mesh and time step: ``substeps`` BDF2 steps per
+    gate interval, density ``density`` [t/mm³], the base ``"fixed"`` or ``"sliding"``.
+    ``dynamics="viscoelastic"``: damper and inertia; ``"quasistatic"``: an equilibrium at every
+    step (φ, ψ play no role; the substeps are the load continuation).
     Runs in float64 when JAX's x64 mode is on, else float32 (the caller chooses; library code
     never flips the flag).
 
     Args:
-        mesh: the rest (end-diastolic) LV with sets ENDO, BASE and APEX.
-        params: θ = heartfem.Params (only λ, μ matter at equilibrium).
+        mesh: the rest (end-diastolic) LV with sets ENDO, EPI, BASE (and APEX).
+        params: θ = heartfem.Params.
         n_frames: gates per cycle (8 or 16 clinically).
         rr: R–R interval [s].
-        p_sys: end-systolic suction on ENDO [stress units of θ] (p = −p_sys · w(t)).
-        step_load: largest load increment between Newton solves along the load path.
-        progress: optional callable(frame) called after each frame (progress bars).
+        p_sys: end-systolic suction on ENDO [MPa] (p = −p_sys · w(t)).
+        progress: optional callable(frame) called once the cycle is done.
 
     Returns:
-        :class:`GatedCycle`; frames with w = 0 are the rest positions exactly.
+        :class:`GatedCycle`; frame 0 is the rest position exactly.
+
+    Raises:
+        heartfem.implicit.ConvergenceError: a step's Newton iteration failed or an element inverted.
     """
     import jax
 
-    from heartfem.effects import FixedNodes, Pressure
-    from heartfem.scene import Scene
+    from .observe import CycleModel, CycleSpec
 
     dtype = "float64" if jax.config.jax_enable_x64 else "float32"
     times = rr * np.arange(n_frames) / n_frames
-    if dynamics != "quasistatic":
-        from .observe import CycleModel, CycleSpec
-
-        cm = CycleModel(mesh, CycleSpec(frames=n_frames, rr=rr, p_sys=p_sys, substeps=substeps, density=density,
-                                        dynamics=dynamics, tol=1e-9), dtype=dtype)
-        res = cm.run(params)
-        cm.check(res)
-        xs = np.concatenate([np.asarray(mesh.points)[None], np.asarray(res.x, np.float64)])
-        w = volume_waveform(times / rr)
-        return GatedCycle(times, xs, -p_sys * w, [int(i) for i in np.r_[0, np.asarray(res.iterations)]])
+    cm = CycleModel(mesh, CycleSpec(frames=n_frames, rr=rr, p_sys=p_sys, substeps=substeps, density=density,
+                                    dynamics=dynamics, base=base, tol=1e-9 if dtype == "float64" else 1e-5),
+                    dtype=dtype)
+    res = cm.run(params)
+    cm.check(res)
+    xs = np.concatenate([np.asarray(mesh.points, np.float64)[None], np.asarray(res.x, np.float64)])
+    if progress is not None:
+        for g in range(n_frames):
+            progress(g)
     w = volume_waveform(times / rr)
-    base = mesh.node_set("BASE")
-    # one base node at the largest x (on the +x meridian) holds y: no rotation about the axis
-    anchor = int(base[np.argmax(mesh.points[base, 0])])
-    effects = (
-        Pressure("ENDO", times=(0.0,), values=(-float(p_sys),)),
-        FixedNodes("BASE", components=(2,)),
-        FixedNodes("APEX", components=(0, 1)),
-        FixedNodes((anchor,), components=(1,)),
-    )
-    model = Scene(mesh, effects, damping=False, dtype=dtype).compile("symplectic")
-    solve = _LoadPath(model, params, tol=1e-8 if dtype == "float64" else 1e-5)
-    xs = np.empty((n_frames,) + mesh.points.shape)
-    its = [0] * n_frames
-    # continuation in increasing load: each frame starts from the previous (in load) equilibrium
-    x, s_prev = np.asarray(mesh.points, np.float64), 0.0
-    for g in np.argsort(w, kind="stable"):
-        if w[g] > s_prev:
-            n = max(1, int(np.ceil((w[g] - s_prev) * abs(p_sys) / step_load)))
-            for s in np.linspace(s_prev, w[g], n + 1)[1:]:
-                x, k = solve(x, float(s))
-                its[g] += k
-            s_prev = float(w[g])
-        xs[g] = x if w[g] > 0 else mesh.points
-        if progress is not None:
-            progress(int(g))
-    return GatedCycle(times, xs, -p_sys * w, its)
-
-
-class _LoadPath:
-    """Newton solves of ``f_int(x) + s f_ext(x) = 0`` for a traced load factor s, compiled once.
-
-    The same equations as :func:`heartfem.static.solve_static` (whose jitted closures are rebuilt
-    on every call, ~1.5 s of compilation per frame); here the residual and the jacfwd element and
-    pressure blocks take s as an argument so a whole load path compiles once.
-    """
-
-    def __init__(self, model, params, tol: float, max_iter: int = 30):
-        import jax
-        import jax.numpy as jnp
-
-        from heartfem.forces import internal_force
-        from heartfem.jacobian import assemble_sparse, element_jacobians, local_jacobians
-
-        p = model.params(params)
-        n = model.disc.n_nodes
-        fixed = np.zeros((n, 3), bool)
-        for b in model.bound:
-            if b.fixed is not None:
-                fixed |= b.fixed
-        self.free = np.flatnonzero(~fixed.reshape(-1))
-        zeros = jnp.zeros((n, 3), model.dtype)
-        t0 = jnp.asarray(0.0, model.dtype)
-        terms = [(np.asarray(sup), fn) for b in model.bound for sup, fn in b.local_terms() if fn is not None]
-
-        @jax.jit
-        def residual(x, s):
-            return internal_force(x, zeros, p, model.disc, False) + s * model.external_force(x, zeros, t0)
-
-        @jax.jit
-        def blocks(x, s):
-            out = [element_jacobians(x, None, p, model.disc, 0, damping=False)]
-            for sup, fn in terms:
-                out.append(s * local_jacobians(lambda xl: fn(xl, t0), x[jnp.asarray(sup)]))
-            return out
-
-        def tangent(x, s):
-            bl = blocks(x, s)
-            K = assemble_sparse(bl[0], model.mesh.tets, n)
-            for (sup, _), b in zip(terms, bl[1:]):
-                K = K + assemble_sparse(b, sup, n)
-            return K.tocsr()[self.free][:, self.free]
-
-        self.residual, self.tangent, self.dtype = residual, tangent, model.dtype
-        f_ext = np.asarray(model.external_force(model.X, zeros, t0)).reshape(-1)[self.free]
-        self.scale = float(np.linalg.norm(f_ext)) or 1.0
-        self.tol, self.max_iter, self.n = tol, max_iter, n
-
-    def __call__(self, x, s: float):
-        import jax.numpy as jnp
-        import scipy.sparse as sp
-        import scipy.sparse.linalg as spla
-
-        x = jnp.asarray(x, self.dtype)
-        sj = jnp.asarray(s, self.dtype)
-        for it in range(self.max_iter + 1):
-            r = np.asarray(self.residual(x, sj), np.float64).reshape(-1)[self.free]
-            rn = float(np.linalg.norm(r))
-            if rn <= self.tol * self.scale:
-                return np.asarray(x, np.float64), it
-            if it == self.max_iter or not np.isfinite(rn):
-                raise RuntimeError(
-                    f"phantom cycle: Newton did not converge at load factor {s:.4g}: |r| = {rn:.3e} "
-                    f"after {it} iterations (target {self.tol * self.scale:.3e}); lower cycle.p_sys "
-                    "or cycle.step_load"
-                )
-            dx = spla.spsolve(sp.csc_matrix(self.tangent(x, sj)), -r)
-            full = np.zeros(3 * self.n)
-            full[self.free] = dx
-            x = x + jnp.asarray(full.reshape(self.n, 3), self.dtype)
+    return GatedCycle(times, xs, -p_sys * w, [0] + [int(i) for i in np.asarray(res.iterations)])
 
 
 # --------------------------------------------------------------------------------------------
@@ -370,11 +272,12 @@ class GeometryConfig(_Strict):
 
 
 class MaterialConfig(_Strict):
-    """θ of the ground truth [MPa, MPa·s]: Table 1's heart, with φ = 1e-3 (10× the paper's) so that
-    the bulk damper visibly delays the motion (identify.observe reports each parameter's
-    sensitivity)."""
+    """θ of the ground truth [MPa, MPa·s]: Table 1's heart μ and ψ; λ = 0.01 (ν = 0.43 instead of
+    the paper's 0.48, where linear tets lock so badly that the cavity's motion changes by 20 %
+    between meshes of 3k and 27k tets) and φ = 1e-3 (10× the paper's, so that the bulk damper
+    visibly delays the motion). docs/identify.md reports each parameter's sensitivity."""
 
-    lam: float = Field(0.04, gt=0)
+    lam: float = Field(0.01, gt=0)
     mu: float = Field(1.6e-3, gt=0)
     phi: float = Field(1.0e-3, ge=0)
     psi: float = Field(1.0e-4, ge=0)
@@ -386,10 +289,10 @@ class CycleConfig(_Strict):
     frames: int = Field(16, ge=2, le=64)
     rr: float = Field(1.0, gt=0)
     p_sys: float = Field(5.0e-4, ge=0)
-    step_load: float = Field(5.0e-5, gt=0)
     dynamics: Literal["viscoelastic", "quasistatic"] = "viscoelastic"
-    substeps: int = Field(8, ge=1, le=64)
+    substeps: int = Field(4, ge=1, le=64)
     density: float = Field(1.0e-9, ge=0)
+    base: Literal["fixed", "sliding"] = "fixed"
 
 
 class PlacementConfig(_Strict):
@@ -469,19 +372,23 @@ class PhantomConfig(_Strict):
         return PhantomConfig.from_dict(data)
 
 
-def _format_errors(exc: ValidationError, source: str) -> str:
+def _format_errors(exc: ValidationError, source: str, root: type | None = None) -> str:
+    """One line per pydantic error: ``source: dotted.key: message``; an unknown key gets the closest
+    valid name and the list of valid keys (``root``: the top-level model, default PhantomConfig)."""
     lines = []
     for err in exc.errors(include_url=False):
         loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
         msg = err["msg"]
         if err["type"] == "extra_forbidden":
             key = str(err["loc"][-1])
-            model = PhantomConfig
+            model = PhantomConfig if root is None else root
             for part in err["loc"][:-1]:
                 field = model.model_fields.get(str(part)) if isinstance(model, type) else None
                 ann = getattr(field, "annotation", None)
-                model = ann if isinstance(ann, type) and issubclass(ann, BaseModel) else DefectConfig \
-                    if part == "defect" else None
+                if not (isinstance(ann, type) and issubclass(ann, BaseModel)):  # Optional[Model]
+                    ann = next((a for a in getattr(ann, "__args__", ()) if isinstance(a, type)
+                                and issubclass(a, BaseModel)), None)
+                model = ann
             valid = list(model.model_fields) if model is not None else []
             hint = difflib.get_close_matches(key, valid, n=1)
             msg = f"unknown key {key!r}" + (f"; did you mean {hint[0]!r}?" if hint else "") + \
@@ -552,7 +459,7 @@ def _motion(key: str):
     c = CycleConfig(**cycle)
     mesh = lv_mesh(g.endo, g.epi, g.base_z, g.n_circ, g.n_long, g.n_trans)
     cyc = gated_cycle(mesh, Params(m.lam, m.mu, m.phi, m.psi), n_frames=c.frames, rr=c.rr, p_sys=c.p_sys,
-                      step_load=c.step_load, dynamics=c.dynamics, substeps=c.substeps, density=c.density)
+                      dynamics=c.dynamics, substeps=c.substeps, density=c.density, base=c.base)
     cyc.x.setflags(write=False)
     return mesh, cyc
 

@@ -1,0 +1,315 @@
+"""The main job: a gated SPECT study in, the patient's θ = (λ, μ, φ, ψ) with uncertainty out.
+
+    study (a synthetic phantom with known θ, or a user's file)
+      → surfaces per frame (identify.surfaces.reconstruct)
+      → wall mesh from the frame-0 surfaces by advancing front (heartfem.shapes.from_surfaces)
+      → the cycle simulated for θ (identify.observe.CycleModel) → residuals to the surfaces
+      → fit (identify.fit: Levenberg–Marquardt from several starts by default)
+      → Laplace uncertainty, summary.json, fitted trajectory (HDF5, XDMF), loss curve, figure.
+
+:class:`FitConfig` is the TOML file (``configs/identify_heart.toml`` documents every key; every
+key has a default, so an empty file — or none — runs the built-in synthetic patient).
+Errors in the config name the file and the dotted key (:class:`FitConfigError`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+import tomllib
+from pathlib import Path
+from typing import Literal, Optional
+
+import numpy as np
+from pydantic import Field, ValidationError, model_validator
+
+from .phantom import PhantomConfig, _format_errors, _Strict
+
+__all__ = ["FitConfig", "FitConfigError", "load_fit_config", "run_fit", "FitReport"]
+
+
+class FitConfigError(ValueError):
+    """A fit config that cannot be used; the message names the file and the dotted key."""
+
+
+class ThetaConfig(_Strict):
+    lam: float = Field(gt=0)
+    mu: float = Field(gt=0)
+    phi: float = Field(gt=0)
+    psi: float = Field(gt=0)
+
+
+class StudyConfig(_Strict):
+    """Where the observations come from: ``file`` (a study file), else ``phantom`` (a phantom
+    config: a path to its TOML relative to this file, or the phantom's tables inline)."""
+
+    file: Optional[str] = None
+    phantom: Optional[str | dict] = None
+    fwhm: Optional[float] = Field(None, gt=0)
+    rr: Optional[float] = Field(None, gt=0)
+
+
+class MeshConfig(_Strict):
+    elements: int = Field(1352, ge=50)
+
+
+class ForwardConfig(_Strict):
+    """The cycle model (identify.observe.CycleSpec); frames and R–R come from the study."""
+
+    p_sys: float = Field(5.0e-4, ge=0)
+    substeps: int = Field(4, ge=1, le=64)
+    base: Literal["fixed", "sliding"] = "fixed"
+    density: float = Field(1.0e-9, ge=0)
+    dynamics: Literal["viscoelastic", "quasistatic", "elastic-dynamic"] = "viscoelastic"
+    waveform_phase: Optional[list[float]] = None
+    waveform_value: Optional[list[float]] = None
+
+    @model_validator(mode="after")
+    def _wave(self):
+        if (self.waveform_phase is None) != (self.waveform_value is None):
+            raise ValueError("give both waveform_phase and waveform_value, or neither")
+        if self.waveform_phase is not None:
+            ph = np.asarray(self.waveform_phase)
+            if len(ph) != len(self.waveform_value) or len(ph) < 2 or np.any(np.diff(ph) <= 0) or ph[0] < 0 or ph[-1] > 1:
+                raise ValueError("waveform_phase must increase within [0, 1] and match waveform_value in length")
+        return self
+
+
+class FitOptions(_Strict):
+    method: Literal["lm", "lbfgs", "adam"] = "lm"
+    starts: int = Field(3, ge=1, le=16)
+    spread: float = Field(2.0, ge=1.0)
+    initial: ThetaConfig = Field(default_factory=lambda: ThetaConfig(lam=0.02, mu=3.0e-3, phi=4.0e-4, psi=2.5e-4))
+    max_iter: int = Field(30, ge=1)
+    huber: Optional[float] = Field(None, gt=0)
+    frames: Optional[list[int]] = None
+    frame_weights: Optional[list[float]] = None
+    correlation_length: Optional[float] = Field(None, ge=0)
+
+
+class OutputConfig(_Strict):
+    trajectory: bool = True
+    figures: bool = True
+
+
+class FitConfig(_Strict):
+    name: str = "identify_heart"
+    description: str = ""
+    study: StudyConfig = Field(default_factory=StudyConfig)
+    mesh: MeshConfig = Field(default_factory=MeshConfig)
+    forward: ForwardConfig = Field(default_factory=ForwardConfig)
+    fit: FitOptions = Field(default_factory=FitOptions)
+    output: OutputConfig = Field(default_factory=OutputConfig)
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str = "<config>") -> "FitConfig":
+        try:
+            return cls.model_validate(data)
+        except ValidationError as exc:
+            raise FitConfigError(_format_errors(exc, source, root=cls)) from None
+
+
+def load_fit_config(path=None) -> tuple[FitConfig, Path | None]:
+    """Read and validate a fit TOML (None: every default); returns (config, its folder)."""
+    if path is None:
+        return FitConfig(), None
+    path = Path(os.fspath(path))
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such config file")
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except tomllib.TOMLDecodeError as exc:
+        raise FitConfigError(f"{path}: invalid TOML: {exc}") from None
+    return FitConfig.from_dict(data, source=str(path)), path.parent
+
+
+def _phantom_config(cfg: FitConfig, folder: Path | None) -> PhantomConfig:
+    from .phantom import PhantomConfigError, load_phantom_config
+
+    ph = cfg.study.phantom
+    if ph is None:
+        return PhantomConfig()
+    if isinstance(ph, dict):
+        try:
+            return PhantomConfig.from_dict(ph, source="study.phantom")
+        except PhantomConfigError as exc:
+            raise FitConfigError(str(exc)) from None
+    p = Path(ph)
+    if not p.is_absolute() and folder is not None:
+        p = folder / p
+    return load_phantom_config(p)
+
+
+class FitReport(dict):
+    """The summary (what summary.json holds) plus ``table()`` for the terminal."""
+
+    def table(self) -> str:
+        from .fit import NAMES, SYMBOLS
+
+        true = self.get("true")
+        lines = [f"{'':4}{'true':>11}{'estimate':>12}{'95 % interval':>27}"]
+        for k in NAMES:
+            t = f"{true[k]:11.4g}" if true else f"{'—':>11}"
+            lo, hi = self["ci95"][k]
+            ci = f"[{lo:.4g}, {hi:.4g}]" if np.isfinite(lo) else "not identified"
+            lines.append(f"{SYMBOLS[k]:4}{t}{self['estimate'][k]:12.4g}{ci:>27}")
+        lines.append(f"{self['n_frames']} frames, loss {self['loss']:.4g} mm², residual sd {self['sigma_mm']:.3f} mm, "
+                     f"{self['method']} stopped on '{self['reason']}' after {self['iterations']} iterations; "
+                     f"{self['seconds']:.1f} s in all")
+        lines.extend("  " + s for s in self["statements"])
+        return "\n".join(lines)
+
+
+def _inflation(rec, obs, model, length):
+    """Residuals per independent patch: the surface area per residual against π ℓ² (≥ 1)."""
+    if not length:
+        return 1.0
+    area = sum(s.area() for f in rec.frames[:1] for s in (f.endo, f.epi))
+    per_frame = len(model.endo_nodes) + len(model.epi_nodes)
+    return float(max(1.0, per_frame * math.pi * length**2 / area))
+
+
+def run_fit(cfg: FitConfig | None = None, out: str | os.PathLike | None = None, *, folder: Path | None = None,
+            progress=None, log=print) -> FitReport:
+    """Run the whole job (module docstring); writes ``out/summary.json`` and the other outputs when
+    ``out`` is given. ``progress(stage, info)`` is called as stages finish; ``log`` prints lines."""
+    import jax
+    import jax.numpy as jnp
+
+    from heartfem.material import Params
+    from heartfem.shapes import from_surfaces
+
+    from .fit import NAMES, Problem, laplace, multistart, spread_starts
+    from .observe import CycleModel, CycleSpec, Observation, check_gates, heart_frame, residual_function
+    from .phantom import make_phantom
+    from .spect import StudyError, read_study
+    from .surfaces import reconstruct
+
+    cfg = FitConfig() if cfg is None else cfg
+    if not jax.config.jax_enable_x64:
+        raise RuntimeError("identification runs in float64: enable jax_enable_x64 before run_fit "
+                           "(the identify command does)")
+    say = log or (lambda *a: None)
+    stages = {}
+    tic0 = tic = time.perf_counter()
+
+    def stage(name):
+        nonlocal tic
+        now = time.perf_counter()
+        stages[name] = now - tic
+        tic = now
+        say(f"  {name}: {stages[name]:.1f} s")
+        if progress is not None:
+            progress(name, stages[name])
+
+    # 1. the study
+    if cfg.study.file:
+        p = Path(cfg.study.file)
+        if not p.is_absolute() and folder is not None:
+            p = folder / p
+        study = read_study(p)
+        truth = None
+    else:
+        study = make_phantom(_phantom_config(cfg, folder))
+        truth = study.truth
+    rr = cfg.study.rr or (study.meta or {}).get("rr_s")
+    F, rr = check_gates(study.frame_times, rr, study.source)
+    stage("study")
+
+    # 2. surfaces, 3. mesh
+    rec = reconstruct(study, fwhm=cfg.study.fwhm)
+    stage("surfaces")
+    axis = heart_frame(rec)
+    f0 = rec.frames[0]
+    mesh = from_surfaces((axis.to_local(f0.endo.vertices), f0.endo.triangles),
+                         (axis.to_local(f0.epi.vertices), f0.epi.triangles), n_elements=cfg.mesh.elements)
+    stage("mesh")
+
+    # 4. forward model and observations
+    fw = cfg.forward
+    wave = {} if fw.waveform_phase is None else {"waveform": (tuple(fw.waveform_phase), tuple(fw.waveform_value))}
+    spec = CycleSpec(frames=F, rr=rr, p_sys=fw.p_sys, substeps=fw.substeps, base=fw.base, density=fw.density,
+                     dynamics=fw.dynamics, **wave)
+    model = CycleModel(mesh, spec)
+    frames = cfg.fit.frames
+    if frames is not None and any(not 0 <= g < F for g in frames):
+        raise FitConfigError(f"fit.frames: gate indices must lie in 0..{F - 1}, got {frames}")
+    obs = Observation.from_reconstruction(rec, axis, frames, cfg.fit.frame_weights, source=study.source)
+    problem = Problem(residual_function(model, cfg.fit.huber), obs)
+    ini = cfg.fit.initial
+    z0 = np.log([ini.lam, ini.mu, ini.phi, ini.psi])
+    starts = spread_starts(z0, cfg.fit.starts, cfg.fit.spread)
+
+    def report(k, it, loss, z):
+        say(f"    start {k}: iteration {it}: loss {loss:.5g}, θ = " + ", ".join(f"{v:.4g}" for v in np.exp(z)))
+
+    best = multistart(problem, starts, cfg.fit.method, progress=report, max_iter=cfg.fit.max_iter)
+    stage("fit")
+
+    # 5. uncertainty
+    length = cfg.fit.correlation_length
+    length = rec.sigma if length is None else length
+    infl = _inflation(rec, obs, model, length)
+    unc = laplace(best.z, best.r, best.J, inflation=infl)
+    seconds = time.perf_counter() - tic0
+    est = dict(zip(NAMES, np.exp(best.z).tolist()))
+    summary = FitReport(
+        name=cfg.name, estimate=est, ci95={k: list(v) for k, v in unc.ci95.items()},
+        true=dict(zip(NAMES, np.asarray(truth.params, float).tolist())) if truth is not None else None,
+        seconds=seconds, n_frames=int(F), loss=float(best.loss), method=best.method, reason=best.reason,
+        iterations=int(best.iterations), converged=bool(best.converged), sigma_mm=unc.sigma,
+        n_residuals=int(best.r.size), statements=unc.statements, uncertainty=unc.as_dict(),
+        stages=stages, evaluations=problem.evaluations, mesh={"tets": mesh.n_tets, "nodes": mesh.n_nodes},
+        starts=[{"initial": dict(zip(NAMES, np.exp(r.start).tolist())), "estimate": dict(zip(NAMES, r.theta.tolist())),
+                 "loss": r.loss, "reason": r.reason, "iterations": r.iterations} for r in best.runs],
+        loss_history=[float(v) for v in best.history], runs_history=[[float(v) for v in r.history] for r in best.runs],
+        study=study.source, config=cfg.model_dump(mode="json"),
+    )
+    if out is not None:
+        _write_outputs(Path(out), summary, cfg, model, axis, best, rec, obs)
+        summary["seconds"] = time.perf_counter() - tic0
+        with open(Path(out) / "summary.json", "w") as fh:
+            json.dump(_clean(dict(summary)), fh, indent=1)
+    return summary
+
+
+def _clean(o):
+    if isinstance(o, dict):
+        return {k: _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean(v) for v in o]
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    if isinstance(o, (np.floating, np.integer)):
+        return _clean(o.item())
+    return o
+
+
+def _write_outputs(out: Path, summary, cfg, model, axis, best, rec, obs) -> None:
+    import jax.numpy as jnp
+
+    from heartfem.io import write_hdf5, write_xdmf
+    from heartfem.material import Params
+    from heartfem.mesh import TetMesh
+    from heartfem.scene import Trajectory
+
+    out.mkdir(parents=True, exist_ok=True)
+    x = np.asarray(model.positions(Params(*jnp.exp(jnp.asarray(best.z))), nan_if_failed=False))
+    t = model.spec.gate_times
+    xw = axis.to_world(x)
+    m = model.mesh
+    world = TetMesh(axis.to_world(m.points), m.tets, dict(m.node_sets), dict(m.face_sets))
+    dt = t[1] - t[0]
+    v = np.gradient(xw, dt, axis=0)
+    traj = Trajectory(t, xw, v, np.int32(-1))
+    if cfg.output.trajectory:
+        write_hdf5(out / "fitted.h5", world, traj, attrs={"estimate": summary["estimate"], "ci95": summary["ci95"]})
+        write_xdmf(out / "fitted.xdmf", world, traj)
+    if cfg.output.figures:
+        from .figures import fit_figure, loss_figure
+
+        loss_figure(summary, out / "loss.png")
+        fit_figure(rec, axis, model, x, obs, out / "surfaces.png", title=summary["name"])

@@ -1,0 +1,203 @@
+"""identify.observe / identify.fit / identify.job: recovery, derivatives, uncertainty, refusals."""
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import heartfem as hf
+from identify.fit import NAMES, Problem, adam, laplace, lbfgs, levenberg_marquardt
+from identify.job import FitConfig, FitConfigError, load_fit_config, run_fit
+from identify.observe import CycleModel, CycleSpec, Observation, check_gates, residual_function
+from identify.phantom import lv_mesh
+from identify.spect import Grid, Study, StudyError, write_study
+
+jax.config.update("jax_enable_x64", True)
+
+TRUTH = np.array([0.01, 1.6e-3, 1.0e-3, 1.0e-4])
+SPEC = CycleSpec(frames=8, substeps=2, p_sys=1.5e-4, tol=1e-10)
+
+
+@pytest.fixture(scope="module")
+def small():
+    """A coarse LV (396 tets) through an 8-gate cycle, its residual function and its own motion."""
+    model = CycleModel(lv_mesh(n_circ=12, n_long=6, n_trans=1), SPEC)
+    x = np.asarray(model.positions(hf.Params(*TRUTH)))
+    return model, residual_function(model), x
+
+
+def _noisy(model, x, sigma, seed):
+    obs = Observation.from_positions(model, x)
+    rng = np.random.default_rng(seed)
+    return Observation(obs.frames, obs.endo + rng.normal(0.0, sigma, obs.endo.shape),
+                       obs.epi + rng.normal(0.0, sigma, obs.epi.shape), obs.weights)
+
+
+def test_every_parameter_moves_the_surfaces(small):
+    model, fn, x = small
+    obs = Observation.from_positions(model, x)
+    r, J = Problem(fn, obs).rj(np.log(TRUTH))
+    assert np.abs(r).max() < 1e-6  # the model sees its own motion
+    sens = np.sqrt((J**2).mean(axis=0))
+    assert np.all(sens > 1e-3 * sens.max()), dict(zip(NAMES, sens))
+
+
+def test_noise_free_recovery_within_one_percent_from_factor_three_guesses(small):
+    model, fn, x = small
+    problem = Problem(fn, Observation.from_positions(model, x))
+    for signs in ([1, -1, 1, -1], [-1, 1, -1, 1]):
+        z0 = np.log(TRUTH) + math.log(3.0) * np.array(signs)
+        res = levenberg_marquardt(problem, z0, max_iter=40)
+        assert res.converged, res.reason
+        assert np.all(np.abs(res.theta / TRUTH - 1) < 0.01), (signs, res.theta / TRUTH, res.reason)
+
+
+def test_residual_jacobian_and_gradient_match_finite_differences(small):
+    model, fn, x = small
+    obs = Observation.from_positions(model, x)
+    problem = Problem(fn, obs)
+    z = np.log(TRUTH) + np.array([0.2, -0.1, 0.3, -0.2])
+    r, J = problem.rj(z)
+    h = 1e-5
+    for k in range(4):
+        e = np.zeros(4)
+        e[k] = h
+        fd = (problem.rj(z + e)[0] - problem.rj(z - e)[0]) / (2 * h)  # one compiled function
+        assert np.abs(fd - J[:, k]).max() < 1e-5 * np.abs(J[:, k]).max(), NAMES[k]
+    g = np.asarray(jax.grad(problem.loss)(jnp.asarray(z)))
+    assert np.allclose(g, J.T @ r, rtol=1e-10)
+
+
+def test_laplace_intervals_shrink_with_noise_and_cover(small):
+    model, fn, x = small
+    widths = {}
+    for sigma in (0.2, 0.05):
+        obs = _noisy(model, x, sigma, seed=7)
+        res = levenberg_marquardt(Problem(fn, obs), np.log(TRUTH), max_iter=8)
+        u = laplace(res.z, res.r, res.J)
+        widths[sigma] = np.array([math.log(u.ci95[k][1] / u.ci95[k][0]) for k in NAMES])
+        assert 0.3 * sigma < u.sigma < 1.5 * sigma  # moving vertices moves the surface by less than σ
+        assert all(u.identifiable.values())
+        lo = np.array([u.ci95[k][0] for k in NAMES])
+        hi = np.array([u.ci95[k][1] for k in NAMES])
+        # independent noise: the Laplace intervals are honest here (4 of 4 is likely, 3 allowed)
+        assert ((lo <= TRUTH) & (TRUTH <= hi)).sum() >= 3
+    ratio = widths[0.05] / widths[0.2]
+    assert np.all((ratio > 0.15) & (ratio < 0.4)), ratio  # ∝ σ: a quarter
+
+
+def test_no_dynamics_makes_the_dampers_unidentifiable():
+    model = CycleModel(lv_mesh(n_circ=12, n_long=6, n_trans=1),
+                       CycleSpec(frames=8, substeps=2, p_sys=1.5e-4, dynamics="quasistatic"))
+    x = np.asarray(model.positions(hf.Params(*TRUTH)))
+    obs = _noisy(model, x, 0.02, seed=3)
+    problem = Problem(residual_function(model), obs)
+    res = levenberg_marquardt(problem, np.log(TRUTH * [1.2, 0.9, 1.0, 1.0]), max_iter=20)
+    u = laplace(res.z, res.r, res.J)
+    assert u.identifiable == {"lam": True, "mu": True, "phi": False, "psi": False}
+    assert all(math.isnan(b) for k in ("phi", "psi") for b in u.ci95[k])
+    text = " ".join(u.statements)
+    assert "φ is not identifiable" in text and "ψ is not identifiable" in text
+    # what the data do determine is still found (a rough observed surface biases the distance a
+    # little: by far less than the factor-10 unidentified band)
+    assert np.all(np.abs(res.theta[:2] / TRUTH[:2] - 1) < 0.05), res.theta[:2] / TRUTH[:2]
+
+
+def test_laplace_matches_linear_least_squares():
+    rng = np.random.default_rng(1)
+    A = rng.normal(size=(200, 3))
+    z_true = np.array([0.5, -1.0, 2.0])
+    r = A @ z_true + rng.normal(0, 0.3, 200)
+    z = np.linalg.lstsq(A, r, rcond=None)[0]
+    res = A @ z - r
+    u = laplace(z, res, A, names=("a", "b", "c"))
+    s2 = res @ res / (200 - 3)
+    assert np.allclose(u.se, np.sqrt(np.diag(s2 * np.linalg.inv(A.T @ A))), rtol=1e-10)
+    assert u.cond >= 1.0 and abs(np.linalg.norm(u.weakest) - 1) < 1e-12
+    # two copies of one column: the split is unidentifiable and said so
+    B = np.column_stack([A[:, 0], A[:, 0], A[:, 1]])
+    u2 = laplace(np.zeros(3), res, B, names=("a", "b", "c"))
+    assert not u2.identifiable["a"] and not u2.identifiable["b"] and u2.identifiable["c"]
+    assert math.isinf(u2.cond) or u2.cond > 1e12
+
+
+def _rosenbrock(z, data=None):
+    return jnp.stack([10.0 * (z[1] - z[0] ** 2), 1.0 - z[0]])
+
+
+@pytest.mark.parametrize("method", ["lm", "lbfgs", "adam"])
+def test_optimisers_find_the_rosenbrock_minimum(method):
+    problem = Problem(_rosenbrock)
+    z0 = np.array([-1.2, 1.0])
+    if method == "lm":
+        res = levenberg_marquardt(problem, z0, max_iter=100, stat_tol=None)
+        tol = 1e-8
+    elif method == "lbfgs":
+        res = lbfgs(problem, z0, max_iter=200, gtol=1e-12)
+        tol = 1e-5
+    else:
+        res = adam(problem, z0, learning_rate=0.05, max_iter=3000, gtol=1e-10)
+        tol = 2e-2
+    assert np.abs(res.z - 1.0).max() < tol, (method, res.z, res.reason)
+    assert res.reason and res.history[-1] <= res.history[0]
+
+
+def test_gates_and_studies_are_checked(tmp_path):
+    assert check_gates(np.arange(16) / 16, 1.0, "s") == (16, 1.0)
+    with pytest.raises(StudyError, match=r"frame missing between frame 4 \(t = 0.25 s\) and frame 5"):
+        check_gates(np.delete(np.arange(16) / 16, 5), 1.0, "s")
+    with pytest.raises(StudyError, match="do not fill the R–R interval"):
+        check_gates(np.arange(15) / 16, 1.0, "s")
+    grid = Grid.centered((8, 8, 8), 4.0)
+    img = np.ones((4, 8, 8, 8), np.float32)
+    with pytest.raises(StudyError, match="non-finite"):
+        bad = img.copy()
+        bad[2, 1, 1, 1] = np.nan
+        Study(bad, grid, np.arange(4) / 4)
+    with pytest.raises(StudyError, match="voxel shape"):
+        Study(img[:, :7], grid, np.arange(4) / 4)
+    # the job refuses a study file with a missing gate before any work on it
+    path = tmp_path / "gap.h5"
+    write_study(path, Study(img, grid, np.array([0.0, 0.25, 0.75, 1.0]) * 0.8, meta={"rr_s": 1.0, "fwhm_mm": 10.0}))
+    with pytest.raises(StudyError, match="frame missing between frame 1"):
+        run_fit(FitConfig(study={"file": str(path)}), log=None)
+
+
+def test_fit_config_errors_name_the_key(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text("[fit]\nmethd = 'lm'\n")
+    with pytest.raises(FitConfigError, match=r"bad.toml: fit.methd: unknown key 'methd'; did you mean 'method'"):
+        load_fit_config(p)
+    p.write_text("[fit]\nstarts = 0\n")
+    with pytest.raises(FitConfigError, match=r"fit.starts"):
+        load_fit_config(p)
+    p.write_text("[forward]\nwaveform_phase = [0.0, 1.0]\n")
+    with pytest.raises(FitConfigError, match="waveform_value"):
+        load_fit_config(p)
+
+
+def test_identify_fit_end_to_end_small(tmp_path):
+    """The main job on a small synthetic patient: every stage runs, the outputs are written."""
+    from identify.cli import main
+
+    cfg = tmp_path / "small.toml"
+    cfg.write_text(
+        'name = "small"\n[study.phantom]\nname = "small"\n[study.phantom.geometry]\nn_circ = 12\nn_long = 6\n'
+        'n_trans = 1\n[study.phantom.cycle]\nframes = 8\nsubsteps = 2\n[study.phantom.scanner]\nmatrix = 28\n'
+        '[mesh]\nelements = 400\n[forward]\nsubsteps = 2\n[fit]\nstarts = 1\nmax_iter = 4\n')
+    out = tmp_path / "out"
+    assert main(["fit", str(cfg), "--out", str(out), "--quiet"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    for key in ("estimate", "ci95", "true", "seconds", "n_frames", "loss"):
+        assert key in s
+    assert s["n_frames"] == 8 and set(s["estimate"]) == set(NAMES) and s["true"]["lam"] == pytest.approx(0.01)
+    assert all(np.isfinite(v) and v > 0 for v in s["estimate"].values())
+    assert s["loss"] < s["loss_history"][0] or s["iterations"] == 0
+    for f in ("fitted.h5", "fitted.xdmf", "loss.png", "surfaces.png"):
+        assert (out / f).stat().st_size > 0
+    rec = hf.read_hdf5(out / "fitted.h5")
+    assert rec.traj.x.shape == (8, rec.mesh.n_nodes, 3)
+    assert rec.attrs["estimate"] == pytest.approx(s["estimate"])

@@ -1,0 +1,111 @@
+"""heartfem.implicit: BDF2/Newton steps, their implicit-function-theorem derivatives, failure status."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import heartfem as hf
+from heartfem.implicit import ConvergenceError, Implicit, _run
+from heartfem.static import solve_static
+
+jax.config.update("jax_enable_x64", True)
+
+THETA = hf.Params(250.0, 100.0, 0.5, 1.0)
+
+
+def _column(effects, damping=True, density=1.0):
+    mesh = hf.shapes.column(1)
+    return hf.Scene(mesh, (hf.FixedNodes("bottom"),) + tuple(effects), density=density, damping=damping,
+                    dtype="float64").compile("symplectic")
+
+
+@pytest.fixture(scope="module")
+def loaded():
+    """A column under a suddenly applied end load: a damped oscillation (inertia + damper)."""
+    mesh = hf.shapes.column(1)
+    top = np.flatnonzero(np.isclose(mesh.points[:, 2], mesh.points[:, 2].max()))
+    load = hf.NodalLoad(tuple(int(i) for i in top), force=(2.0, 0.0, -6.0))
+    return Implicit(_column([load]))
+
+
+def test_quasistatic_limit_is_the_static_equilibrium():
+    model = _column([hf.Gravity((0.0, 0.0, -4.0))], damping=False)
+    integ = Implicit(model, inertia=False)
+    res = integ.run(THETA, 0.1, 3, 1)
+    ref = solve_static(model, THETA, load_steps=2)
+    # no inertia, no damper: every step is the equilibrium itself, whatever Δt
+    assert np.abs(np.asarray(res.x[-1]) - ref.x).max() < 1e-9 * np.abs(ref.x).max()
+    assert np.abs(ref.x - model.mesh.points).max() > 1e-3  # and it did move
+
+
+def test_bdf2_converges_at_second_order(loaded):
+    T = 0.2
+    ref = np.asarray(loaded.run(THETA, T / 1280, 1280, 1280).x[-1])
+    X = loaded.model.mesh.points
+    assert np.abs(ref - X).max() > 1e-3
+    errs = []
+    for n in (20, 40, 80):
+        x = np.asarray(loaded.run(THETA, T / n, n, n).x[-1])
+        errs.append(np.abs(x - ref).max())
+    rates = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    assert np.all(rates > 1.7), (errs, rates)  # the backward-Euler start step does not spoil order 2
+
+
+def test_backward_euler_is_first_order(loaded):
+    be = Implicit(loaded.model, order=1)
+    T = 0.2
+    ref = np.asarray(loaded.run(THETA, T / 1280, 1280, 1280).x[-1])
+    errs = [np.abs(np.asarray(be.run(THETA, T / n, n, n).x[-1]) - ref).max() for n in (40, 80, 160)]
+    rates = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
+    assert np.all((rates > 0.8) & (rates < 1.3)), rates
+
+
+def test_jacfwd_and_grad_match_finite_differences(loaded):
+    X = loaded.model.mesh.points
+
+    def obs(z):
+        return (loaded.run(hf.Params(*jnp.exp(z)), 0.01, 12, 4).x - X[None]).reshape(-1)
+
+    z0 = jnp.log(jnp.array(THETA))
+    J = np.asarray(jax.jacfwd(obs)(z0))
+    f = jax.jit(obs)
+    h = 1e-5
+    for k in range(4):
+        e = np.zeros(4)
+        e[k] = h
+        fd = (np.asarray(f(z0 + e)) - np.asarray(f(z0 - e))) / (2 * h)
+        assert np.abs(fd - J[:, k]).max() < 1e-6 * np.abs(J).max() + 1e-10, k
+    assert np.abs(J).min(axis=0).max() >= 0 and np.all(np.abs(J).max(axis=0) > 0)  # every θ moves it
+    # reverse mode goes through the same tangent rule (custom_linear_solve transposes the solve)
+    w = np.random.default_rng(0).normal(size=J.shape[0])
+    g = jax.grad(lambda z: jnp.dot(obs(z), w))(z0)
+    assert np.allclose(np.asarray(g), J.T @ w, rtol=1e-8, atol=1e-12)
+
+
+def test_vmap_over_theta_matches_a_loop_and_no_recompile(loaded):
+    thetas = np.array([THETA, [300.0, 80.0, 0.3, 2.0], [200.0, 120.0, 1.0, 0.5]])
+    run = lambda th: loaded.run(hf.Params(*th), 0.01, 8, 4).x  # noqa: E731
+    batched = np.asarray(jax.vmap(run)(jnp.asarray(thetas)))
+    for k, th in enumerate(thetas):
+        assert np.abs(batched[k] - np.asarray(run(th))).max() < 1e-10
+    n = _run._cache_size()
+    loaded.run(hf.Params(123.0, 45.0, 0.2, 0.3), 0.007, 8, 4)
+    assert _run._cache_size() == n  # new θ and Δt: same executable
+
+
+def test_failure_is_a_status_and_a_named_error():
+    mesh = hf.shapes.column(1)
+    top = np.flatnonzero(np.isclose(mesh.points[:, 2], mesh.points[:, 2].max()))
+    crush = hf.NodalLoad(tuple(int(i) for i in top), force=(0.0, 0.0, -5e4))  # far beyond SVK's collapse
+    integ = Implicit(_column([crush], damping=False), inertia=False, max_iter=8)
+    res = integ.run(THETA, 0.1, 4, 1)
+    bad = (np.asarray(res.iterations) > 8) | ~(np.asarray(res.min_det) > 0)
+    assert bad.any()
+    with pytest.raises(ConvergenceError, match=r"t = 0\.\d+"):
+        res.raise_if_bad(8)
+
+
+def test_refuses_efg_scenes_and_bad_orders():
+    with pytest.raises(ValueError, match="order"):
+        Implicit(_column([]), order=3)
