@@ -17,9 +17,10 @@ is a relative change). Every path minimises ``L(z) = ½ ‖r(z)‖²`` with r th
   correlations, the condition number of the scaled ``JᵀJ``, its weakest direction, and plain
   statements of what the data determine. Its assumption — independent residuals of equal
   variance — is optimistic for surfaces reconstructed from a blurred image (neighbouring
-  residuals share the reconstruction's errors); ``correlation_length`` scales the covariance by
-  the number of residuals per independent patch, and experiments/identify_coverage.py measures
-  how often the intervals cover the truth.
+  residuals share the reconstruction's errors); ``inflation`` scales the covariance for that
+  (:func:`identify.observe.correlation_inflation` measures it from the residuals), and
+  experiments/identify_coverage.py measures how often the intervals cover the truth. No
+  interval here includes the bias of the model itself (mesh, time step, surfaces).
 
 Every optimiser returns a :class:`FitResult` with the reason it stopped.
 """
@@ -40,7 +41,7 @@ NAMES = ("lam", "mu", "phi", "psi")
 SYMBOLS = {"lam": "λ", "mu": "μ", "phi": "φ", "psi": "ψ"}
 
 __all__ = ["NAMES", "Problem", "FitResult", "Uncertainty", "levenberg_marquardt", "lbfgs", "adam", "multistart",
-           "laplace", "spread_starts"]
+           "laplace", "spread_starts", "fit_cohort", "stack_data"]
 
 
 class Problem:
@@ -81,12 +82,12 @@ class Problem:
         return r, J
 
 
-@functools.lru_cache(maxsize=32)
+@functools.lru_cache(maxsize=4)  # a compiled cycle holds its mesh: keep a few
 def _jit_r(fn):
     return jax.jit(lambda z, data: fn(z, data=data))
 
 
-@functools.lru_cache(maxsize=32)
+@functools.lru_cache(maxsize=4)  # a compiled cycle holds its mesh: keep a few
 def _jit_rj(fn):
     def rj(z, data):
         push = lambda t: jax.jvp(lambda y: fn(y, data=data), (z,), (t,))  # noqa: E731
@@ -376,3 +377,112 @@ def laplace(z, r, J, *, names: Sequence[str] = NAMES, inflation: float = 1.0, ma
     if all(ident.values()):
         statements.append("All four parameters are identified (95 % intervals within a factor 10).")
     return Uncertainty(se, ci, corr, cond, weakest, s, float(inflation), ident, statements)
+
+
+# --------------------------------------------------------------------------------------------
+# cohorts: many studies of one mesh at once (vmap), sharded over devices (jax.sharding)
+# --------------------------------------------------------------------------------------------
+
+
+def stack_data(datas):
+    """Stack same-shaped data pytrees (e.g. Observations) along a new leading axis."""
+    return jax.tree.map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *datas)
+
+
+@functools.lru_cache(maxsize=4)
+def _batched_rj(fn, mesh):
+    def one(z, data):
+        push = lambda t: jax.jvp(lambda y: fn(y, data=data), (z,), (t,))  # noqa: E731
+        return jax.vmap(push, out_axes=(None, -1))(jnp.eye(z.shape[0], dtype=z.dtype))
+
+    batched = jax.vmap(one)
+    if mesh is None:
+        return jax.jit(batched)
+    from jax.sharding import PartitionSpec as P
+
+    spec = P(mesh.axis_names[0])
+    return jax.jit(jax.shard_map(batched, mesh=mesh, in_specs=(spec, spec), out_specs=(spec, spec)))
+
+
+def fit_cohort(fn: Callable, datas, z0, *, max_iter: int = 30, xtol: float = 1e-6, ftol: float = 1e-10,
+               stat_tol: float | None = 0.05, damping: float = 1e-3, mesh=None) -> list[FitResult]:
+    """Levenberg–Marquardt for a cohort: ``datas`` (a list of same-shaped data pytrees, e.g. the
+    observations of many studies on one mesh), every member fitted at once.
+
+    Each iteration evaluates (r, J) of all members in one ``vmap``-ped call — or, with ``mesh`` (a
+    ``jax.sharding.Mesh`` with one batch axis), in one call sharded over its devices by
+    ``jax.shard_map`` (the batch is padded to a multiple of the device count). Each member keeps
+    its own damping and stopping rule (as :func:`levenberg_marquardt`, one trial per iteration);
+    a member that has stopped is carried along unchanged. ``z0`` (p,) or (B, p) initial guesses.
+    """
+    tic = time.perf_counter()
+    B = len(datas)
+    data = stack_data(datas)
+    z = np.broadcast_to(np.asarray(z0, np.float64), (B, np.shape(z0)[-1])).copy()
+    pad = 0
+    if mesh is not None:
+        n_dev = mesh.devices.size
+        pad = (-B) % n_dev
+        if pad:
+            data = jax.tree.map(lambda a: np.concatenate([a, np.repeat(a[-1:], pad, axis=0)]), data)
+    f = _batched_rj(fn, mesh)
+
+    def evaluate(zb):
+        zz = np.concatenate([zb, np.repeat(zb[-1:], pad, axis=0)]) if pad else zb
+        r, J = f(jnp.asarray(zz), data)
+        return np.array(r, np.float64)[:B], np.array(J, np.float64)[:B]
+
+    r, J = evaluate(z)
+    loss = 0.5 * np.einsum("bi,bi->b", r, r)
+    ok = np.isfinite(loss)
+    mu = np.full(B, np.nan)
+    nu = np.full(B, 2.0)
+    done = ~ok
+    reason = ["the simulation fails at the initial guess" if not o else "max_iter" for o in ok]
+    history = [[float(v)] if o else [] for v, o in zip(loss, ok)]
+    iters = np.zeros(B, int)
+    start = z.copy()
+    for _ in range(max_iter):
+        if done.all():
+            break
+        dz = np.zeros_like(z)
+        pred = np.zeros(B)
+        for b in np.flatnonzero(~done):
+            A, g = J[b].T @ J[b], J[b].T @ r[b]
+            D = np.maximum(np.diag(A), 1e-12 * max(np.diag(A).max(), 1e-300))
+            if np.isnan(mu[b]):
+                mu[b] = damping * D.max()
+            dz[b] = np.linalg.solve(A + mu[b] * np.diag(D), -g)
+            pred[b] = -(g @ dz[b]) - 0.5 * dz[b] @ A @ dz[b]
+        r_new, J_new = evaluate(z + dz)
+        loss_new = 0.5 * np.einsum("bi,bi->b", r_new, r_new)
+        for b in np.flatnonzero(~done):
+            rho = (loss[b] - loss_new[b]) / pred[b] if pred[b] > 0 and np.isfinite(loss_new[b]) else -1.0
+            step = float(np.max(np.abs(dz[b])))
+            if rho > 0:
+                rel = (loss[b] - loss_new[b]) / max(loss[b], 1e-300)
+                z[b], r[b], J[b], loss[b] = z[b] + dz[b], r_new[b], J_new[b], loss_new[b]
+                mu[b] *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                nu[b] = 2.0
+                iters[b] += 1
+                history[b].append(float(loss[b]))
+                se = None
+                if stat_tol is not None:
+                    live = np.abs(J[b]).max(axis=0) > 0
+                    s2 = float(r[b] @ r[b]) / max(r.shape[1] - z.shape[1], 1)
+                    se = np.sqrt(np.maximum(np.diag(np.linalg.pinv(J[b][:, live].T @ J[b][:, live])) * s2, 0.0))
+                if step <= xtol:
+                    done[b], reason[b] = True, "step"
+                elif se is not None and np.all(np.abs(dz[b][live]) <= stat_tol * se):
+                    done[b], reason[b] = True, f"step below {stat_tol:g} of the standard errors"
+                elif rel <= ftol:
+                    done[b], reason[b] = True, "loss"
+            else:
+                mu[b] *= nu[b]
+                nu[b] *= 2.0
+                if step <= xtol or mu[b] > 1e20:
+                    done[b], reason[b] = True, "step" if step <= xtol else "no decrease possible"
+    seconds = time.perf_counter() - tic
+    return [FitResult(z[b].copy(), float(loss[b]), reason[b], int(iters[b]), history[b], start[b], r[b], J[b], seconds,
+                      "lm-cohort", converged=reason[b] not in ("max_iter", "no decrease possible")
+                      and np.isfinite(loss[b])) for b in range(B)]

@@ -86,7 +86,7 @@ class FitOptions(_Strict):
     huber: Optional[float] = Field(None, gt=0)
     frames: Optional[list[int]] = None
     frame_weights: Optional[list[float]] = None
-    correlation_length: Optional[float] = Field(None, ge=0)
+    correlated: bool = True
 
 
 class OutputConfig(_Strict):
@@ -96,7 +96,7 @@ class OutputConfig(_Strict):
 
 class FitConfig(_Strict):
     name: str = "identify_heart"
-    description: str = ""
+    description: str = "synthetic patient: default phantom → surfaces → advancing-front mesh → LM fit of λ, μ, φ, ψ"
     study: StudyConfig = Field(default_factory=StudyConfig)
     mesh: MeshConfig = Field(default_factory=MeshConfig)
     forward: ForwardConfig = Field(default_factory=ForwardConfig)
@@ -163,29 +163,19 @@ class FitReport(dict):
         return "\n".join(lines)
 
 
-def _inflation(rec, obs, model, length):
-    """Residuals per independent patch: the surface area per residual against π ℓ² (≥ 1)."""
-    if not length:
-        return 1.0
-    area = sum(s.area() for f in rec.frames[:1] for s in (f.endo, f.epi))
-    per_frame = len(model.endo_nodes) + len(model.epi_nodes)
-    return float(max(1.0, per_frame * math.pi * length**2 / area))
-
-
 def run_fit(cfg: FitConfig | None = None, out: str | os.PathLike | None = None, *, folder: Path | None = None,
             progress=None, log=print) -> FitReport:
     """Run the whole job (module docstring); writes ``out/summary.json`` and the other outputs when
     ``out`` is given. ``progress(stage, info)`` is called as stages finish; ``log`` prints lines."""
     import jax
-    import jax.numpy as jnp
 
-    from heartfem.material import Params
     from heartfem.shapes import from_surfaces
 
     from .fit import NAMES, Problem, laplace, multistart, spread_starts
-    from .observe import CycleModel, CycleSpec, Observation, check_gates, heart_frame, residual_function
+    from .observe import (CycleModel, CycleSpec, Observation, check_gates, correlation_inflation, heart_frame,
+                          residual_function)
     from .phantom import make_phantom
-    from .spect import StudyError, read_study
+    from .spect import read_study
     from .surfaces import reconstruct
 
     cfg = FitConfig() if cfg is None else cfg
@@ -211,7 +201,7 @@ def run_fit(cfg: FitConfig | None = None, out: str | os.PathLike | None = None, 
         if not p.is_absolute() and folder is not None:
             p = folder / p
         study = read_study(p)
-        truth = None
+        truth = study.truth  # a synthetic study file keeps its ground truth; a patient's has none
     else:
         study = make_phantom(_phantom_config(cfg, folder))
         truth = study.truth
@@ -249,11 +239,15 @@ def run_fit(cfg: FitConfig | None = None, out: str | os.PathLike | None = None, 
     best = multistart(problem, starts, cfg.fit.method, progress=report, max_iter=cfg.fit.max_iter)
     stage("fit")
 
-    # 5. uncertainty
-    length = cfg.fit.correlation_length
-    length = rec.sigma if length is None else length
-    infl = _inflation(rec, obs, model, length)
+    # 5. uncertainty: Laplace, with the covariance inflated for the residuals' measured correlation
+    if cfg.fit.correlated:
+        infl, corr_info = correlation_inflation(best.r, model, len(obs.frames))
+    else:
+        infl, corr_info = 1.0, {}
     unc = laplace(best.z, best.r, best.J, inflation=infl)
+    unc.statements.append(
+        f"The intervals are statistical: the residuals' measured correlation widens them ×{math.sqrt(infl):.2g}; "
+        "they do not include the bias of the model itself (mesh resolution, time step, reconstructed surfaces).")
     seconds = time.perf_counter() - tic0
     est = dict(zip(NAMES, np.exp(best.z).tolist()))
     summary = FitReport(
@@ -262,7 +256,7 @@ def run_fit(cfg: FitConfig | None = None, out: str | os.PathLike | None = None, 
         seconds=seconds, n_frames=int(F), loss=float(best.loss), method=best.method, reason=best.reason,
         iterations=int(best.iterations), converged=bool(best.converged), sigma_mm=unc.sigma,
         n_residuals=int(best.r.size), statements=unc.statements, uncertainty=unc.as_dict(),
-        stages=stages, evaluations=problem.evaluations, mesh={"tets": mesh.n_tets, "nodes": mesh.n_nodes},
+        stages=stages, evaluations=problem.evaluations, residual_correlation=corr_info, mesh={"tets": mesh.n_tets, "nodes": mesh.n_nodes},
         starts=[{"initial": dict(zip(NAMES, np.exp(r.start).tolist())), "estimate": dict(zip(NAMES, r.theta.tolist())),
                  "loss": r.loss, "reason": r.reason, "iterations": r.iterations} for r in best.runs],
         loss_history=[float(v) for v in best.history], runs_history=[[float(v) for v in r.history] for r in best.runs],

@@ -48,7 +48,7 @@ from .phantom import _WAVE_PHASE, _WAVE_VALUE
 from .spect import StudyError
 from .surfaces import LVAxis, Reconstruction, closest_on_triangles
 
-__all__ = ["CycleSpec", "CycleModel", "Observation", "signed_distance", "residuals", "residual_function", "check_gates", "heart_frame"]
+__all__ = ["CycleSpec", "CycleModel", "Observation", "signed_distance", "residuals", "residual_function", "correlation_inflation", "check_gates", "heart_frame"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -316,3 +316,54 @@ def residuals(x_frames, model: CycleModel, obs: Observation, huber: float | None
         rho = jnp.where(a <= huber, 0.5 * r**2, huber * a - 0.5 * huber**2)
         r = jnp.sign(r) * jnp.sqrt(2.0 * rho)
     return r.reshape(-1)
+
+
+def correlation_inflation(r, model: CycleModel, n_frames: int, max_distance: float = 40.0, bin_width: float = 2.5):
+    """Variance inflation of least-squares estimates for spatially and temporally correlated residuals.
+
+    ``r`` (G · P,) residuals at the estimate in the layout of :func:`residuals` (G frames of the
+    P = ENDO + EPI surface nodes). The correlation of two residuals of one surface in one frame is
+    estimated as a function of the nodes' rest distance (bins of ``bin_width`` mm, up to the first
+    bin where it is no longer positive or ``max_distance``), and that of one node's residuals
+    between frames as a function of the frame lag (likewise). Assuming the two factorise, the
+    covariance of a least-squares estimate grows by ``f = (1 + Σ_d ρ_s(d) n(d)) · (1 + 2 Σ_k
+    ρ_t(k) (1 − k/G))`` over the independent-residual formula, with n(d) the mean number of
+    neighbours at distance d. Returns (f, details).
+    """
+    r = np.asarray(r, np.float64).reshape(n_frames, -1)
+    X = np.asarray(model.mesh.points)
+    groups = [np.arange(len(model.endo_nodes)), len(model.endo_nodes) + np.arange(len(model.epi_nodes))]
+    nodes = [model.endo_nodes, model.epi_nodes]
+    r = r - r.mean(axis=1, keepdims=True)
+    var = float(np.mean(r**2))
+    if var == 0.0:
+        return 1.0, {"spatial": 1.0, "temporal": 1.0}
+    edges = np.arange(0.0, max_distance + bin_width, bin_width)
+    num = np.zeros(len(edges) - 1)
+    cnt = np.zeros(len(edges) - 1)
+    n_pts = 0
+    for g, nd in zip(groups, nodes):
+        d = np.linalg.norm(X[nd][:, None] - X[nd][None], axis=-1)
+        iu = np.triu_indices(len(nd), 1)
+        b = np.digitize(d[iu], edges) - 1
+        ok = b < len(cnt)
+        rr = r[:, g]
+        prod = (rr[:, iu[0]] * rr[:, iu[1]]).mean(axis=0)
+        np.add.at(num, b[ok], prod[ok])
+        np.add.at(cnt, b[ok], 1.0)
+        n_pts += len(nd)
+    rho_s = np.where(cnt > 0, num / np.maximum(cnt, 1) / var, 0.0)
+    stop = np.flatnonzero((rho_s <= 0) & (cnt > 0))  # empty bins (closer than any two nodes) skipped
+    keep = np.arange(len(rho_s)) < (stop[0] if stop.size else len(rho_s))
+    spatial = 1.0 + float(np.sum(rho_s[keep] * 2.0 * cnt[keep] / n_pts))
+    G = n_frames
+    rho_t = []
+    for k in range(1, G):
+        c = float(np.mean(r[:-k] * r[k:])) / var
+        if c <= 0:
+            break
+        rho_t.append(c)
+    temporal = 1.0 + 2.0 * sum(c * (1 - (k + 1) / G) for k, c in enumerate(rho_t))
+    f = max(1.0, spatial * temporal)
+    return f, {"spatial": spatial, "temporal": temporal, "rho_space": rho_s[keep].tolist(),
+               "bin_mm": bin_width, "rho_time": rho_t}

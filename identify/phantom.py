@@ -17,17 +17,15 @@ contract. The phantom's systole is driven by an *effective* transmural load stan
 active fibre stress: a negative (suction) follower pressure on ENDO, ``p(t) = −p_sys · w(t)``,
 whose normalised waveform ``w(t)`` ∈ [0, 1] has the shape of a clinical LV volume curve (0 at
 end-diastole, 1 at end-systole at ~35 % of R–R, rapid filling, diastasis, atrial kick back to 0).
-Each gate is a quasi-static equilibrium (:func:`heartfem.static.solve_static` at the gate time):
-a gated study averages hundreds of beats and the wall's own inertia plays no role in it. The base
-is held in z only (it slides in its plane, FixedNodes("BASE", components=(2,))); the apex nodes
-are held in x and y and one base node in y, which removes the in-plane rigid modes (translation
-and rotation about the axis) without constraining the axisymmetric deformation. With θ of the
-paper's heart (Table 1: λ = 0.04, μ = 1.6e-3, ν = 0.48) and ``p_sys`` = 5e-4 the cavity loses
-≈ 45 % of its volume at end-systole (105.6 → 58.3 mL on the default mesh; the equilibrium path
-has a limit point near p = −7e-4, where the compressed wall gives way). Known differences from a
-real beat: the wall thickens by only ~6 % at mid-ventricle (real hearts: 30–50 %) because the
-nearly incompressible (ν = 0.48) wall loses ~7 % of its volume instead, and the apex moves ~4 mm
-away from the base (real ventricles shorten, the base descending towards the apex).
+The beat is simulated — damper and inertia included — by :class:`identify.observe.CycleModel`,
+the very model :mod:`identify.fit` identifies (here on the phantom's own finer, structured mesh),
+and sampled at the gates; the base (valve plane) is clamped by default. Units: mm, s, MPa and
+t/mm³. With the default θ (λ = 0.01, μ = 1.6e-3, φ = 1e-3, ψ = 1e-4: a 1.6 kPa shear modulus,
+ν = 0.43) and ``p_sys`` = 5e-4 MPa the cavity goes 105.6 → 69.2 mL (EF 34.5 %), end-systole
+falls one gate after the load's peak (the damper's lag), the mid-ventricular wall thickens by
+~13 % and loses ~5 % of its volume. Known differences from a real beat: EF and thickening are
+low (real: 55–65 %, 30–50 %), and the apex, not the base, moves along the axis.
+``cycle.dynamics = "quasistatic"`` gives an equilibrium per step instead (φ, ψ then play no role).
 """
 
 from __future__ import annotations

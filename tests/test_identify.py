@@ -11,7 +11,7 @@ import pytest
 import heartfem as hf
 from identify.fit import NAMES, Problem, adam, laplace, lbfgs, levenberg_marquardt
 from identify.job import FitConfig, FitConfigError, load_fit_config, run_fit
-from identify.observe import CycleModel, CycleSpec, Observation, check_gates, residual_function
+from identify.observe import CycleModel, CycleSpec, Observation, check_gates, correlation_inflation, residual_function
 from identify.phantom import lv_mesh
 from identify.spect import Grid, Study, StudyError, write_study
 
@@ -201,3 +201,72 @@ def test_identify_fit_end_to_end_small(tmp_path):
     rec = hf.read_hdf5(out / "fitted.h5")
     assert rec.traj.x.shape == (8, rec.mesh.n_nodes, 3)
     assert rec.attrs["estimate"] == pytest.approx(s["estimate"])
+
+
+def test_correlation_inflation_sees_smooth_residuals(small):
+    model, _, x = small
+    G = len(range(1, SPEC.frames))
+    P = len(model.endo_nodes) + len(model.epi_nodes)
+    rng = np.random.default_rng(5)
+    f_iid, _ = correlation_inflation(rng.normal(size=G * P), model, G)
+    assert f_iid < 1.5
+    X = model.mesh.points[np.r_[model.endo_nodes, model.epi_nodes]]
+    smooth = np.sin(X[:, 2] / 15.0) + 0.3 * np.cos(X[:, 0] / 10.0)  # one smooth field, every frame
+    f_smooth, info = correlation_inflation(np.tile(smooth, G) + 0.05 * rng.normal(size=G * P), model, G)
+    assert f_smooth > 10 * f_iid and info["temporal"] > 3
+
+
+def test_shipped_config_is_the_built_in_default():
+    cfg, _ = load_fit_config("configs/identify_heart.toml")
+    assert cfg == FitConfig()
+
+
+def test_cohort_fit_by_vmap_matches_one_by_one(small):
+    from identify.fit import fit_cohort
+
+    model, fn, x = small
+    datas = [_noisy(model, x, 0.05, seed=s) for s in (11, 12, 13)]
+    z0 = np.log(TRUTH * [1.3, 0.8, 1.5, 0.7])
+    cohort = fit_cohort(fn, datas, z0, max_iter=40, stat_tol=None, ftol=1e-13)
+    for d, c in zip(datas, cohort):
+        one = levenberg_marquardt(Problem(fn, d), z0, max_iter=40, stat_tol=None, ftol=1e-13)
+        assert c.converged and one.converged
+        assert np.abs(c.z - one.z).max() < 1e-6, (c.z - one.z, c.reason, one.reason)
+    assert len({tuple(np.round(c.z, 4)) for c in cohort}) == 3  # three studies, three answers
+
+
+_SHARDED_COHORT = r"""
+import jax, numpy as np
+jax.config.update("jax_enable_x64", True)
+assert len(jax.devices()) == 4
+import heartfem as hf
+from identify.fit import fit_cohort
+from identify.observe import CycleModel, CycleSpec, Observation, residual_function
+from identify.phantom import lv_mesh
+truth = np.array([0.01, 1.6e-3, 1.0e-3, 1.0e-4])
+model = CycleModel(lv_mesh(n_circ=8, n_long=4, n_trans=1), CycleSpec(frames=4, substeps=2, p_sys=1.5e-4, tol=1e-10))
+x = np.asarray(model.positions(hf.Params(*truth)))
+obs = Observation.from_positions(model, x)
+rng = np.random.default_rng(0)
+datas = [Observation(obs.frames, obs.endo + rng.normal(0, 0.05, obs.endo.shape), obs.epi + rng.normal(0, 0.05, obs.epi.shape),
+                     obs.weights) for _ in range(5)]
+fn = residual_function(model)
+z0 = np.log(truth * 1.2)
+mesh = jax.sharding.Mesh(np.array(jax.devices()), ("batch",))
+a = fit_cohort(fn, datas, z0, max_iter=25, stat_tol=None, ftol=1e-13)
+b = fit_cohort(fn, datas, z0, max_iter=25, stat_tol=None, ftol=1e-13, mesh=mesh)
+err = max(float(np.abs(p.z - q.z).max()) for p, q in zip(a, b))
+assert err < 1e-9, err
+assert all(p.converged for p in b)
+print("SHARDED_OK", err)
+"""
+
+
+def test_sharded_cohort_equals_unsharded_on_4_cpu_devices():
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
+    out = subprocess.run([sys.executable, "-c", _SHARDED_COHORT], env=env, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0 and "SHARDED_OK" in out.stdout, out.stdout + out.stderr[-4000:]
