@@ -124,14 +124,18 @@ def run(cfg: Config, ctx) -> dict:
     ctx.table("summary", summary)
     ctx.save("truth", truth)
     with ctx.figure("coverage", 1, 4, figsize=(14, 3.8)) as (fig, axes):
-        for j, (k, a) in enumerate(zip(NAMES, axes)):
-            for i, r in enumerate(rows):
-                colour = {"noisy": "tab:blue", "true surfaces": "tab:green", "noise-free images": "tab:orange"}[r["kind"]]
-                a.errorbar(i, r[k] / truth[j], yerr=[[r[k] / truth[j] - r[f"{k}_lo"] / truth[j]],
-                                                       [r[f"{k}_hi"] / truth[j] - r[k] / truth[j]]],
-                           fmt="o", color=colour, ms=4, capsize=2)
-            a.axhline(1.0, color="k", lw=1)
-            a.set_yscale("log")
-            a.set_title(f"{k}: estimate / truth", fontsize=10)
-            a.set_xlabel("fit (green: true surfaces, orange: noise-free, blue: noisy seeds)", fontsize=7)
+        coverage_axes(axes.ravel(), rows, truth)
     return {"summary": summary}
+
+
+def coverage_axes(axes, rows, truth) -> None:
+    """Estimate / truth with its 95 % interval for every fit, one panel per parameter (log scale)."""
+    colours = {"noisy": "tab:blue", "true surfaces": "tab:green", "noise-free images": "tab:orange"}
+    for j, (k, a) in enumerate(zip(NAMES, axes)):
+        for i, r in enumerate(rows):
+            est, lo, hi = (float(r[c]) / truth[j] for c in (k, f"{k}_lo", f"{k}_hi"))
+            a.errorbar(i, est, yerr=[[est - lo], [hi - est]], fmt="o", color=colours[r["kind"]], ms=4, capsize=2)
+        a.axhline(1.0, color="k", lw=1)
+        a.set_yscale("log")
+        a.set_title(f"{k}: estimate / truth, 95 % interval", fontsize=10)
+        a.set_xlabel("fit (green: true surfaces, orange: noise-free, blue: noise seeds)", fontsize=7)

@@ -401,7 +401,9 @@ def _batched_rj(fn, mesh):
     from jax.sharding import PartitionSpec as P
 
     spec = P(mesh.axis_names[0])
-    return jax.jit(jax.shard_map(batched, mesh=mesh, in_specs=(spec, spec), out_specs=(spec, spec)))
+    # check_vma off: the chord matrix carried through the Newton loop starts replicated (a NaN
+    # placeholder) and becomes per-shard, which the varying-axis type check would refuse
+    return jax.jit(jax.shard_map(batched, mesh=mesh, in_specs=(spec, spec), out_specs=(spec, spec), check_vma=False))
 
 
 def fit_cohort(fn: Callable, datas, z0, *, max_iter: int = 30, xtol: float = 1e-6, ftol: float = 1e-10,

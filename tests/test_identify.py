@@ -221,16 +221,18 @@ def test_shipped_config_is_the_built_in_default():
     assert cfg == FitConfig()
 
 
-def test_cohort_fit_by_vmap_matches_one_by_one(small):
+def test_cohort_fit_by_vmap_matches_one_by_one():
     from identify.fit import fit_cohort
 
-    model, fn, x = small
+    model = CycleModel(lv_mesh(n_circ=8, n_long=4, n_trans=1), CycleSpec(frames=4, substeps=2, p_sys=1.5e-4, tol=1e-10))
+    x = np.asarray(model.positions(hf.Params(*TRUTH)))
+    fn = residual_function(model)
     datas = [_noisy(model, x, 0.05, seed=s) for s in (11, 12, 13)]
     z0 = np.log(TRUTH * [1.3, 0.8, 1.5, 0.7])
-    cohort = fit_cohort(fn, datas, z0, max_iter=40, stat_tol=None, ftol=1e-13)
+    cohort = fit_cohort(fn, datas, z0, max_iter=40)
     for d, c in zip(datas, cohort):
-        one = levenberg_marquardt(Problem(fn, d), z0, max_iter=40, stat_tol=None, ftol=1e-13)
-        assert c.converged and one.converged
+        one = levenberg_marquardt(Problem(fn, d), z0, max_iter=40)  # the same rules, one at a time
+        assert c.converged and one.converged, (c.reason, c.iterations, one.reason, one.iterations)
         assert np.abs(c.z - one.z).max() < 1e-6, (c.z - one.z, c.reason, one.reason)
     assert len({tuple(np.round(c.z, 4)) for c in cohort}) == 3  # three studies, three answers
 
@@ -253,8 +255,8 @@ datas = [Observation(obs.frames, obs.endo + rng.normal(0, 0.05, obs.endo.shape),
 fn = residual_function(model)
 z0 = np.log(truth * 1.2)
 mesh = jax.sharding.Mesh(np.array(jax.devices()), ("batch",))
-a = fit_cohort(fn, datas, z0, max_iter=25, stat_tol=None, ftol=1e-13)
-b = fit_cohort(fn, datas, z0, max_iter=25, stat_tol=None, ftol=1e-13, mesh=mesh)
+a = fit_cohort(fn, datas, z0, max_iter=25)
+b = fit_cohort(fn, datas, z0, max_iter=25, mesh=mesh)
 err = max(float(np.abs(p.z - q.z).max()) for p, q in zip(a, b))
 assert err < 1e-9, err
 assert all(p.converged for p in b)
