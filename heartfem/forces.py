@@ -160,12 +160,15 @@ def internal_force(
     """Internal (elastic + viscous) nodal forces ``(N, 3)`` of all groups of ``disc`` (eq 8).
 
     ``x``: (N,3) world positions; ``v``: (N,3) velocities (ignored when ``damping`` is False).
+    ``params``: scalars, or arrays of one value per quadrature point of group 0 (regional θ: a
+    single-group discretization, e.g. FE tets).
     """
     if damping and v is None:
         raise ValueError("damping=True needs velocities v")
     total = None
     groups = list(zip(disc.supports, disc.grads, disc.weights))
-    if disc.native is not None and use_native() and x.dtype in (jnp.float32, jnp.float64):
+    scalar = all(jnp.ndim(q) == 0 for q in params)  # per-element θ (arrays over group 0) take the XLA path
+    if disc.native is not None and use_native() and x.dtype in (jnp.float32, jnp.float64) and scalar:
         p = jnp.stack([jnp.asarray(q, x.dtype) for q in params])
         total = _native_force(x, v if damping else x, p, disc.native, damping)
         groups = groups[1:]

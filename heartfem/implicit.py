@@ -176,19 +176,23 @@ class Implicit:
         order: 2 (BDF2, first step backward Euler) or 1 (backward Euler throughout).
         tol: Newton stops when the largest increment is below ``tol`` × the mesh size.
         max_iter: Newton iterations per step.
+        exact_tangent: factorise ∂R/∂x at x* for the derivative solves (else refine with the chord).
+        reverse: allow reverse mode (the transposed solve is traced).
+        checkpoint: ``jax.checkpoint`` each saved block, so reverse-mode memory grows with the
+            saved frames, not the steps.
 
     The integrator is hashable by identity; :meth:`run` is jitted with θ, Δt and the initial
     state traced, so new values never recompile.
     """
 
     def __init__(self, model: Model, *, inertia: bool = True, order: int = 2, tol: float | None = None,
-                 max_iter: int = 12, exact_tangent: bool = True, reverse: bool = True):
+                 max_iter: int = 12, exact_tangent: bool = True, reverse: bool = True, checkpoint: bool = False):
         if model.patch is not None:
             raise ValueError("Implicit integrates FE scenes only (this scene has an EFG refinement)")
         if order not in (1, 2):
             raise ValueError(f"order must be 1 (backward Euler) or 2 (BDF2), got {order}")
         self.model, self.inertia, self.order, self.max_iter = model, bool(inertia), int(order), int(max_iter)
-        self.exact_tangent, self.reverse = bool(exact_tangent), bool(reverse)
+        self.exact_tangent, self.reverse, self.checkpoint = bool(exact_tangent), bool(reverse), bool(checkpoint)
         dtype = model.dtype
         if tol is None:
             tol = 1e-9 if dtype == jnp.float64 else 2e-5
@@ -245,10 +249,17 @@ class Implicit:
         disc = m.disc
         sup, grad, w = disc.supports[0], disc.grads[0], disc.weights[0]
 
-        def elem(xe, he, g, we):
-            return point_forces(xe, (alpha * xe + he) / dt, g, we, p, m.damping)
+        if all(jnp.ndim(q) == 0 for q in p):
+            def elem(xe, he, g, we):
+                return point_forces(xe, (alpha * xe + he) / dt, g, we, p, m.damping)
 
-        blocks = [-local_jacobians(elem, x[sup], hx[sup], grad, w).reshape(-1)]
+            blocks = [-local_jacobians(elem, x[sup], hx[sup], grad, w).reshape(-1)]
+        else:  # regional θ: one value per element, mapped with it
+            def elem(xe, he, g, we, pe):
+                return point_forces(xe, (alpha * xe + he) / dt, g, we, pe, m.damping)
+
+            pq = Params(*(jnp.broadcast_to(q, w.shape) for q in p))
+            blocks = [-local_jacobians(elem, x[sup], hx[sup], grad, w, pq).reshape(-1)]
         for s, fn in self.terms:
             blocks.append(-local_jacobians(lambda xl: fn(xl, t), x[jnp.asarray(s)]).reshape(-1))
         if self.inertia:
@@ -398,6 +409,8 @@ def _run(integ: Implicit, p, dt, x0, v0, t0, n_steps, save_every):
         return (x, xp, v, vp, mat), (x, v, itmax, jmin)
 
     n_blocks = n_steps // save_every
+    if integ.checkpoint:  # reverse mode keeps one state per saved frame and recomputes the steps between
+        block = jax.checkpoint(block)
     _, (xs, vs, its, js) = jax.lax.scan(block, (x0, x0, v0, v0, mat0), jnp.arange(n_blocks))
     ts = t0 + dt * save_every * jnp.arange(1, n_blocks + 1)
     return ImplicitResult(xs, vs, ts, its, js)

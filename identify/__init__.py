@@ -10,6 +10,7 @@ Depends on heartfem, never the reverse (DESIGN.md). The public surface is listed
   surface-distance residuals;
 - :mod:`identify.fit`: Levenberg–Marquardt, optax L-BFGS and Adam, multi-start, Laplace uncertainty;
 - :mod:`identify.job`: the main job ``identify fit`` (:func:`run_fit`, :class:`FitConfig`);
+- :mod:`identify.regional`: per-region θ fields fitted by reverse mode;
 - :mod:`identify.figures`: the per-study and per-fit figures;
 - the advancing-front mesher is :func:`heartfem.shapes.from_surfaces`.
 """

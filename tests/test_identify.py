@@ -221,22 +221,6 @@ def test_shipped_config_is_the_built_in_default():
     assert cfg == FitConfig()
 
 
-def test_cohort_fit_by_vmap_matches_one_by_one():
-    from identify.fit import fit_cohort
-
-    model = CycleModel(lv_mesh(n_circ=8, n_long=4, n_trans=1), CycleSpec(frames=4, substeps=2, p_sys=1.5e-4, tol=1e-10))
-    x = np.asarray(model.positions(hf.Params(*TRUTH)))
-    fn = residual_function(model)
-    datas = [_noisy(model, x, 0.05, seed=s) for s in (11, 12, 13)]
-    z0 = np.log(TRUTH * [1.3, 0.8, 1.5, 0.7])
-    cohort = fit_cohort(fn, datas, z0, max_iter=40)
-    for d, c in zip(datas, cohort):
-        one = levenberg_marquardt(Problem(fn, d), z0, max_iter=40)  # the same rules, one at a time
-        assert c.converged and one.converged, (c.reason, c.iterations, one.reason, one.iterations)
-        assert np.abs(c.z - one.z).max() < 1e-6, (c.z - one.z, c.reason, one.reason)
-    assert len({tuple(np.round(c.z, 4)) for c in cohort}) == 3  # three studies, three answers
-
-
 _SHARDED_COHORT = r"""
 import jax, numpy as np
 jax.config.update("jax_enable_x64", True)
@@ -255,16 +239,23 @@ datas = [Observation(obs.frames, obs.endo + rng.normal(0, 0.05, obs.endo.shape),
 fn = residual_function(model)
 z0 = np.log(truth * 1.2)
 mesh = jax.sharding.Mesh(np.array(jax.devices()), ("batch",))
-a = fit_cohort(fn, datas, z0, max_iter=25)
-b = fit_cohort(fn, datas, z0, max_iter=25, mesh=mesh)
+# a fixed number of iterations: every path is deterministic, so all must agree step by step
+a = fit_cohort(fn, datas, z0, max_iter=6)
+b = fit_cohort(fn, datas, z0, max_iter=6, mesh=mesh)
 err = max(float(np.abs(p.z - q.z).max()) for p, q in zip(a, b))
 assert err < 1e-9, err
-assert all(p.converged for p in b)
+from identify.fit import Problem, levenberg_marquardt
+for d, p in zip(datas[:2], a):  # the cohort is the one-at-a-time method, batched
+    one = levenberg_marquardt(Problem(fn, d), z0, max_iter=p.iterations)
+    assert np.abs(one.z - p.z).max() < 1e-7, (one.z - p.z, one.reason, p.reason)
+assert len({tuple(np.round(p.z, 5)) for p in a}) == len(datas)  # five studies, five answers
 print("SHARDED_OK", err)
 """
 
 
-def test_sharded_cohort_equals_unsharded_on_4_cpu_devices():
+def test_cohort_fit_vmap_sharded_and_one_by_one_agree_on_4_cpu_devices():
+    """fit_cohort by vmap, by shard_map over 4 forced host devices, and levenberg_marquardt one study
+    at a time give the same iterates (a fresh interpreter: XLA_FLAGS must precede JAX's start)."""
     import os
     import subprocess
     import sys
@@ -272,3 +263,36 @@ def test_sharded_cohort_equals_unsharded_on_4_cpu_devices():
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
     out = subprocess.run([sys.executable, "-c", _SHARDED_COHORT], env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0 and "SHARDED_OK" in out.stdout, out.stdout + out.stderr[-4000:]
+
+
+def test_regional_stiffness_gradient_by_reverse_mode():
+    """A stiffer region (μ × 3 in the tets of a sector) observed through the surfaces: the
+    reverse-mode gradient through the checkpointed implicit steps is right and points to it.
+    (identify.regional.fit_regional recovers the ratio from a homogeneous guess; that fit takes
+    ~2 min here, so it is not part of the suite.)"""
+    from heartfem.implicit import Implicit
+    from identify.phantom import DefectConfig, defect_uptake
+    from identify.regional import region_map, regional_loss, regional_params
+
+    mesh = lv_mesh(n_circ=8, n_long=4, n_trans=1)
+    model = CycleModel(mesh, CycleSpec(frames=4, substeps=2, p_sys=1.5e-4, tol=1e-10))
+    model.integrator = Implicit(model.model, tol=1e-10, checkpoint=True)
+    regions = region_map(mesh, [defect_uptake(mesh, DefectConfig(factor=0.5, angle=0.0, width=120.0,
+                                                                   z=(-60.0, 10.0))) < 1.0])
+    assert 0 < (regions == 1).sum() < mesh.n_tets // 2
+    z_true = np.r_[np.log(TRUTH), np.log(3.0)]
+    x = np.asarray(model.positions(regional_params(jnp.asarray(z_true), regions)))
+    obs = Observation.from_positions(model, x)
+    loss = jax.jit(regional_loss(model, regions, obs, alpha=1e-6))
+    vg = jax.jit(jax.value_and_grad(regional_loss(model, regions, obs, alpha=1e-6)))
+    z1 = jnp.asarray(z_true + 0.05)
+    g = np.asarray(vg(z1)[1])
+    h = 1e-5
+    e = np.zeros(5)
+    e[4] = h
+    fd = (float(loss(z1 + e)) - float(loss(z1 - e))) / (2 * h)
+    assert abs(g[4] - fd) < 1e-4 * abs(fd)  # the reverse-mode gradient of the regional field
+    # and the stiffer region is what the data point to: the gradient at the homogeneous guess
+    # pushes s (the defect's log stiffness ratio) up, towards log 3
+    g0 = np.asarray(vg(jnp.asarray(np.r_[np.log(TRUTH), 0.0]))[1])
+    assert g0[4] < 0
