@@ -18,14 +18,13 @@ import json
 import math
 import os
 import time
-import tomllib
 from pathlib import Path
 from typing import Literal, Optional
 
 import numpy as np
-from pydantic import Field, ValidationError, model_validator
+from pydantic import Field, model_validator
 
-from .phantom import PhantomConfig, _format_errors, _Strict
+from .phantom import PhantomConfig, _read_toml, _Strict, _validated
 
 __all__ = ["FitConfig", "FitConfigError", "load_fit_config", "run_fit", "FitReport"]
 
@@ -105,24 +104,14 @@ class FitConfig(_Strict):
 
     @classmethod
     def from_dict(cls, data: dict, source: str = "<config>") -> "FitConfig":
-        try:
-            return cls.model_validate(data)
-        except ValidationError as exc:
-            raise FitConfigError(_format_errors(exc, source, root=cls)) from None
+        return _validated(cls, data, source, FitConfigError)
 
 
 def load_fit_config(path=None) -> tuple[FitConfig, Path | None]:
     """Read and validate a fit TOML (None: every default); returns (config, its folder)."""
     if path is None:
         return FitConfig(), None
-    path = Path(os.fspath(path))
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such config file")
-    try:
-        with open(path, "rb") as f:
-            data = tomllib.load(f)
-    except tomllib.TOMLDecodeError as exc:
-        raise FitConfigError(f"{path}: invalid TOML: {exc}") from None
+    path, data = _read_toml(path, FitConfigError)
     return FitConfig.from_dict(data, source=str(path)), path.parent
 
 

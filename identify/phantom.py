@@ -354,10 +354,7 @@ class PhantomConfig(_Strict):
 
     @classmethod
     def from_dict(cls, data: dict, source: str = "<config>") -> "PhantomConfig":
-        try:
-            return cls.model_validate(data)
-        except ValidationError as exc:
-            raise PhantomConfigError(_format_errors(exc, source)) from None
+        return _validated(cls, data, source, PhantomConfigError)
 
     def replace(self, **sections) -> "PhantomConfig":
         """A copy with some keys changed: ``cfg.replace(scanner={"voxel": 2.0}, seed=3)``."""
@@ -405,15 +402,28 @@ def load_phantom_config(path=None) -> PhantomConfig:
     """
     if path is None:
         return PhantomConfig()
+    path, data = _read_toml(path, PhantomConfigError)
+    return PhantomConfig.from_dict(data, source=str(path))
+
+
+def _read_toml(path, error: type) -> tuple[Path, dict]:
+    """(path, table) of a TOML file; FileNotFoundError when missing, ``error`` for invalid TOML."""
     path = Path(os.fspath(path))
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such config file")
     try:
         with open(path, "rb") as f:
-            data = tomllib.load(f)
+            return path, tomllib.load(f)
     except tomllib.TOMLDecodeError as exc:
-        raise PhantomConfigError(f"{path}: invalid TOML: {exc}") from None
-    return PhantomConfig.from_dict(data, source=str(path))
+        raise error(f"{path}: invalid TOML: {exc}") from None
+
+
+def _validated(cls, data: dict, source: str, error: type):
+    """``cls.model_validate(data)``, its errors re-raised as one ``error`` naming source and keys."""
+    try:
+        return cls.model_validate(data)
+    except ValidationError as exc:
+        raise error(_format_errors(exc, source, root=cls)) from None
 
 
 # --------------------------------------------------------------------------------------------
