@@ -78,7 +78,9 @@ def mls_shape(x, xi, di, valid, *, scale, center=None, b=None, db=None, kind: st
     ``valid (K,)`` bool (padding slots False); ``scale`` the basis length; ``center`` the basis
     shift (default: x itself, held constant); ``b (4,)``, ``db (4,3)`` the right-hand side and
     its gradient in that basis (default: plain MLS, ``b = p(x)``).
-    Returns ``phi (K,)``, ``dphi (K,3)``, and the smallest eigenvalue of the moment matrix A.
+    Returns ``phi (K,)``, ``dphi (K,3)`` and the moment matrix ``A (4,4)`` (its conditioning is
+    checked on the host: a batched LAPACK eigensolver inside XLA's two-thread CPU pool can
+    deadlock against another parallel kernel).
     """
     center = jax.lax.stop_gradient(x) if center is None else center
     d = x[None, :] - xi  # (K,3)
@@ -99,15 +101,21 @@ def mls_shape(x, xi, di, valid, *, scale, center=None, b=None, db=None, kind: st
     pg = P @ gamma  # (K,)
     phi = w * pg
     dphi = dw * pg[:, None] + w[:, None] * (P @ dgamma)
-    return phi, dphi, jnp.linalg.eigvalsh(A)[0]
+    return phi, dphi, A
 
 
-@functools.partial(jax.jit, static_argnames=("kind",))
 def mls_shapes(points, particles, radii, nbr, *, scale, kind="cubic", b=None, db=None):
     """:func:`mls_shape` vmapped over M points with neighbour lists ``nbr (M,K)`` (−1 = padding).
 
-    Returns ``phi (M,K)``, ``dphi (M,K,3)``, ``min_eig (M,)``.
+    Returns ``phi (M,K)``, ``dphi (M,K,3)``, ``min_eig (M,)`` (numpy: the smallest eigenvalue of
+    each moment matrix, computed on the host).
     """
+    phi, dphi, A = _mls_shapes(points, particles, radii, nbr, scale=scale, kind=kind, b=b, db=db)
+    return phi, dphi, np.linalg.eigvalsh(np.asarray(A))[:, 0]
+
+
+@functools.partial(jax.jit, static_argnames=("kind",))
+def _mls_shapes(points, particles, radii, nbr, *, scale, kind="cubic", b=None, db=None):
     valid = nbr >= 0
     idx = jnp.maximum(nbr, 0)
     xi, di = particles[idx], radii[idx]
