@@ -113,16 +113,6 @@ def _solve3_filter(Minv, v):
     return jnp.stack([sum(Minv[:, i, j] * v[:, j] for j in range(3)) for i in range(3)], axis=-1)
 
 
-def _inv3(A):
-    """Inverse of (..., 3, 3) by cofactors: elementwise, no LAPACK call (a batched LAPACK kernel
-    can deadlock against another parallel kernel in XLA's two-thread CPU pool)."""
-    c = [[A[..., (i + 1) % 3, (j + 1) % 3] * A[..., (i + 2) % 3, (j + 2) % 3]
-          - A[..., (i + 1) % 3, (j + 2) % 3] * A[..., (i + 2) % 3, (j + 1) % 3] for j in range(3)] for i in range(3)]
-    det = A[..., 0, 0] * c[0][0] + A[..., 0, 1] * c[0][1] + A[..., 0, 2] * c[0][2]
-    # inverse = adjugate / det, adjugate = cofactor matrix transposed
-    return jnp.stack([jnp.stack([c[j][i] / det for j in range(3)], axis=-1) for i in range(3)], axis=-2)
-
-
 @dataclasses.dataclass(frozen=True)
 class SemiImplicit(Integrator):
     name: str = "semi_implicit"
@@ -135,7 +125,7 @@ class SemiImplicit(Integrator):
         A = jnp.eye(3, dtype=J.dtype)[None] - (dt * dt / m) * J
         if self.damping_jacobian and model.damping:
             A = A - (dt / m) * model.rest_blocks(params, wrt="v")
-        return _inv3(A)
+        return jnp.linalg.inv(A)
 
     def step(self, model, state, params, dt, t, aux):
         if aux is None or (isinstance(aux, tuple) and not aux):

@@ -31,14 +31,6 @@ from .material import Params
 __all__ = ["Scene", "Model", "Trajectory", "simulate", "StabilityError"]
 
 
-def _det3(F):
-    """det of (..., 3, 3) by the rule of Sarrus: elementwise, no LAPACK call (a batched LAPACK
-    kernel can deadlock against another parallel kernel in XLA's two-thread CPU pool)."""
-    return (F[..., 0, 0] * (F[..., 1, 1] * F[..., 2, 2] - F[..., 1, 2] * F[..., 2, 1])
-            - F[..., 0, 1] * (F[..., 1, 0] * F[..., 2, 2] - F[..., 1, 2] * F[..., 2, 0])
-            + F[..., 0, 2] * (F[..., 1, 0] * F[..., 2, 1] - F[..., 1, 1] * F[..., 2, 0]))
-
-
 class StabilityError(ValueError):
     """Δt beyond a scheme's stability bound, or a state that blew up."""
 
@@ -211,7 +203,7 @@ class Model:
         or ``n_tets + point`` for an EFG point (for inversion)."""
         Js = []
         for sup, grad, w in zip(self.disc.supports, self.disc.grads, self.disc.weights):
-            J = _det3(jnp.einsum("qki,qkj->qij", x[sup], grad))
+            J = jnp.linalg.det(jnp.einsum("qki,qkj->qij", x[sup], grad))
             Js.append(J if self.patch is None else jnp.where(w > 0, J, jnp.inf))
         J = jnp.concatenate(Js) if len(Js) > 1 else Js[0]
         k = jnp.argmin(J)
