@@ -41,7 +41,7 @@ NAMES = ("lam", "mu", "phi", "psi")
 SYMBOLS = {"lam": "λ", "mu": "μ", "phi": "φ", "psi": "ψ"}
 
 __all__ = ["NAMES", "Problem", "FitResult", "Uncertainty", "levenberg_marquardt", "lbfgs", "adam", "multistart",
-           "laplace", "spread_starts", "fit_cohort", "stack_data"]
+           "laplace", "spread_starts", "fit_cohort", "stack_data", "optax_minimize"]
 
 
 class Problem:
@@ -192,31 +192,36 @@ def levenberg_marquardt(problem: Problem, z0, *, max_iter: int = 30, gtol: float
                      converged=converged)
 
 
-def _optax_loop(problem: Problem, z0, opt, max_iter, gtol, use_linesearch, name, progress):
+def optax_minimize(loss: Callable, z0, opt, *, max_iter: int, gtol: float, linesearch: bool,
+                   ftol: float | None = None, progress=None):
+    """Minimise a scalar ``loss(z)`` with an optax transformation (``linesearch``: it takes the
+    value, gradient and ``value_fn`` — optax's zoom line search); gradients by ``jax.grad``.
+
+    Stops on ``max |∇L| ≤ gtol · L`` ("gradient"), a relative change of L ≤ ``ftol`` ("loss"), a
+    non-finite trial ("the simulation failed at a trial point") or ``max_iter``. Returns
+    ``(z, loss, iterations, reason, converged, history)``; ``z`` is None when L(z0) is not finite.
+    """
     import optax
 
-    tic = time.perf_counter()
     z = jnp.asarray(z0, jnp.float64)
     state = opt.init(z)
-    vg = jax.jit(jax.value_and_grad(problem.loss))
+    vg = jax.jit(jax.value_and_grad(loss))
 
     @jax.jit
     def update(z, state, value, grad):
-        if use_linesearch:
-            upd, state = opt.update(grad, state, z, value=value, grad=grad, value_fn=problem.loss)
+        if linesearch:
+            upd, state = opt.update(grad, state, z, value=value, grad=grad, value_fn=loss)
         else:
             upd, state = opt.update(grad, state, z)
         return optax.apply_updates(z, upd), state
 
     value, grad = vg(z)
+    if not np.isfinite(float(value)):
+        return None, math.inf, 0, "the simulation fails at the initial guess", False, []
     history = [float(value)]
     reason, converged, it = "max_iter", False, 0
-    if not np.isfinite(float(value)):
-        return FitResult(np.asarray(z0), math.inf, "the simulation fails at the initial guess", 0, [], np.asarray(z0),
-                         None, None, time.perf_counter() - tic, name, converged=False)
     for it in range(1, max_iter + 1):
-        g = np.asarray(grad)
-        if np.max(np.abs(g)) <= gtol * max(float(value), 1e-300):
+        if np.max(np.abs(np.asarray(grad))) <= gtol * max(float(value), 1e-300):
             reason, converged = "gradient", True
             break
         z_new, state = update(z, state, value, grad)
@@ -224,13 +229,27 @@ def _optax_loop(problem: Problem, z0, opt, max_iter, gtol, use_linesearch, name,
         if not np.isfinite(float(v_new)):
             reason = "the simulation failed at a trial point"
             break
+        small = ftol is not None and abs(float(value) - float(v_new)) <= ftol * max(float(value), 1e-300)
         z, value, grad = z_new, v_new, g_new
         history.append(float(value))
         if progress is not None:
             progress(it, float(value), np.asarray(z))
-    r, J = problem.rj(np.asarray(z))
-    return FitResult(np.asarray(z, np.float64), float(value), reason, it, history, np.asarray(z0, np.float64), r, J,
-                     time.perf_counter() - tic, name, converged=converged)
+        if small:
+            reason, converged = "loss", True
+            break
+    return np.asarray(z, np.float64), float(value), it, reason, converged, history
+
+
+def _optax_loop(problem, z0, opt, max_iter, gtol, use_linesearch, name, progress):
+    tic = time.perf_counter()
+    z, value, it, reason, converged, history = optax_minimize(problem.loss, z0, opt, max_iter=max_iter, gtol=gtol,
+                                                              linesearch=use_linesearch, progress=progress)
+    if z is None:
+        return FitResult(np.asarray(z0), math.inf, reason, 0, [], np.asarray(z0), None, None,
+                         time.perf_counter() - tic, name, converged=False)
+    r, J = problem.rj(z)
+    return FitResult(z, value, reason, it, history, np.asarray(z0, np.float64), r, J, time.perf_counter() - tic, name,
+                     converged=converged)
 
 
 def lbfgs(problem: Problem, z0, *, max_iter: int = 60, gtol: float = 1e-7, memory: int = 10, progress=None) -> FitResult:

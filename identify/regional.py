@@ -13,7 +13,6 @@ per-element) fields affordable.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -59,34 +58,10 @@ def fit_regional(model: CycleModel, regions, obs, z0, *, alpha: float = 1.0, fie
     gradients; returns (z, loss, iterations, reason)."""
     import optax
 
+    from .fit import optax_minimize
+
     loss = regional_loss(model, regions, obs, alpha, field)
-    vg = jax.jit(jax.value_and_grad(loss))
     opt = optax.lbfgs(linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=20))
-
-    @jax.jit
-    def update(z, state, value, grad):
-        upd, state = opt.update(grad, state, z, value=value, grad=grad, value_fn=loss)
-        return optax.apply_updates(z, upd), state
-
-    z = jnp.asarray(z0, jnp.float64)
-    state = opt.init(z)
-    value, grad = vg(z)
-    reason = "max_iter"
-    it = 0
-    for it in range(1, max_iter + 1):
-        if float(jnp.max(jnp.abs(grad))) <= gtol * max(float(value), 1e-300):
-            reason = "gradient"
-            break
-        z_new, state = update(z, state, value, grad)
-        v_new, g_new = vg(z_new)
-        if not np.isfinite(float(v_new)):
-            reason = "the simulation failed at a trial point"
-            break
-        if abs(float(value) - float(v_new)) <= 1e-12 * max(float(value), 1e-300):
-            z, value, grad = z_new, v_new, g_new
-            reason = "loss"
-            break
-        z, value, grad = z_new, v_new, g_new
-        if progress is not None:
-            progress(it, float(value), np.asarray(z))
-    return np.asarray(z), float(value), it, reason
+    z, value, it, reason, _, _ = optax_minimize(loss, z0, opt, max_iter=max_iter, gtol=gtol, linesearch=True,
+                                                ftol=1e-12, progress=progress)
+    return (np.asarray(z0) if z is None else z), value, it, reason
