@@ -115,13 +115,22 @@ class _Factors:
     """A small memo of SuperLU factorisations keyed by random projections of the matrix values
     (so the solve stays a pure function of its inputs, safe behind ``jax.pure_callback``): the
     chord iterations, the refinement of the tangent solves and the transposed solves of reverse
-    mode reuse one factorisation instead of repeating it."""
+    mode reuse one factorisation instead of repeating it.
+
+    Every factorisation is made, used and freed on one worker thread: SciPy's SuperLU keeps its
+    allocations in a per-thread list, and a factorisation freed on another thread than the one
+    that made it is never released (measured: 550 kB lost per factorisation of a 366-dof tangent
+    when XLA's callback threads evicted them — gigabytes over an L-BFGS fit).
+    """
 
     def __init__(self, size: int = 16):
+        from concurrent.futures import ThreadPoolExecutor
+
         self.size = size
         self.store: dict = {}
+        self._worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="heartfem-superlu")
 
-    def get(self, pattern: _Pattern, data: np.ndarray, key: np.ndarray):
+    def _get(self, pattern: _Pattern, data: np.ndarray, key: np.ndarray):
         key = (id(pattern), np.ascontiguousarray(key).tobytes())
         lu = self.store.pop(key, None)
         if lu is None:
@@ -136,6 +145,16 @@ class _Factors:
         while len(self.store) > self.size:
             self.store.pop(next(iter(self.store)))
         return lu
+
+    def solve(self, pattern: _Pattern, data, key, rhs: np.ndarray, trans: bool):
+        """``A⁻¹ rhs`` (or ``A⁻ᵀ``; ``rhs`` (n, k)) with A the CSR (pattern, data), or None when A
+        is singular or not finite — on the worker thread."""
+
+        def work():
+            lu = self._get(pattern, data, key)
+            return None if lu is False else lu.solve(rhs, trans="N" if trans else "T")
+
+        return self._worker.submit(work).result()
 
 
 _FACTORS = _Factors()
@@ -160,9 +179,9 @@ def _host_solve(pattern: _Pattern, trans: bool, vals, key, b):
         [(V[k], Kk[k], slice(k, k + 1)) for k in range(V.shape[0])]
     out = np.full_like(B, np.nan)
     for data, k, rows in groups:
-        lu = _FACTORS.get(pattern, data, k)
-        if lu is not False:
-            out[rows] = lu.solve(np.ascontiguousarray(B[rows].T), trans="N" if trans else "T").T
+        y = _FACTORS.solve(pattern, data, k, np.ascontiguousarray(B[rows].T), trans)
+        if y is not None:
+            out[rows] = y.T
     return out.reshape(batch + b.shape[-1:]).astype(out_dtype)
 
 

@@ -323,10 +323,13 @@ class Uncertainty:
     inflation: float
     identifiable: dict
     statements: list
+    names: tuple = NAMES
 
     def as_dict(self) -> dict:
-        return {"se_log": dict(zip(NAMES, self.se.tolist())), "ci95": {k: list(v) for k, v in self.ci95.items()},
-                "corr": self.corr.tolist(), "cond": self.cond, "weakest_direction": dict(zip(NAMES, self.weakest.tolist())),
+        names = self.names
+        return {"names": list(names), "se_log": dict(zip(names, self.se.tolist())),
+                "ci95": {k: list(v) for k, v in self.ci95.items()}, "corr": self.corr.tolist(), "cond": self.cond,
+                "weakest_direction": dict(zip(names, self.weakest.tolist())),
                 "sigma_mm": self.sigma, "inflation": self.inflation, "identifiable": self.identifiable,
                 "statements": self.statements}
 
@@ -394,8 +397,9 @@ def laplace(z, r, J, *, names: Sequence[str] = NAMES, inflation: float = 1.0, ma
     statements.append(f"Condition number of the scaled information matrix: {cond:.3g}; the least determined "
                       f"combination is {' '.join(main)}.")
     if all(ident.values()):
-        statements.append("All four parameters are identified (95 % intervals within a factor 10).")
-    return Uncertainty(se, ci, corr, cond, weakest, s, float(inflation), ident, statements)
+        count = "All four" if p == 4 else f"All {p}"
+        statements.append(f"{count} parameters are identified (95 % intervals within a factor 10).")
+    return Uncertainty(se, ci, corr, cond, weakest, s, float(inflation), ident, statements, tuple(names))
 
 
 # --------------------------------------------------------------------------------------------

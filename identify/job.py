@@ -76,6 +76,22 @@ class ForwardConfig(_Strict):
         return self
 
 
+class RegionsConfig(_Strict):
+    """A regional refinement after the homogeneous fit (identify.regional.fit_defect): the tets whose
+    relative wall uptake lies below ``threshold`` form a defect whose ``field`` is exp(s) × the
+    healthy tissue's; s has a Gaussian prior of standard deviation ``prior_sd`` (log units); fitted
+    by ``method`` — "lbfgs" (reverse-mode gradients, checkpointed) or "lm" (jacfwd, 5 tangents).
+    ``source = "truth"`` takes a synthetic study's true defect instead of the images' (a reference
+    that separates the segmentation's error from the fit's)."""
+
+    source: Literal["uptake", "truth"] = "uptake"
+    threshold: float = Field(0.8, gt=0, lt=1)
+    field: Literal["lam", "mu", "phi", "psi"] = "mu"
+    prior_sd: float = Field(1.0, gt=0)
+    method: Literal["lbfgs", "lm"] = "lbfgs"
+    max_iter: int = Field(60, ge=1)
+
+
 class FitOptions(_Strict):
     method: Literal["lm", "lbfgs", "adam"] = "lm"
     starts: int = Field(3, ge=1, le=16)
@@ -86,6 +102,7 @@ class FitOptions(_Strict):
     frames: Optional[list[int]] = None
     frame_weights: Optional[list[float]] = None
     correlated: bool = True
+    regions: Optional[RegionsConfig] = None
 
 
 class OutputConfig(_Strict):
@@ -149,6 +166,21 @@ class FitReport(dict):
                      f"{self['method']} stopped on '{self['reason']}' after {self['iterations']} iterations; "
                      f"{self['seconds']:.1f} s in all")
         lines.extend("  " + s for s in self["statements"])
+        reg = self.get("regional")
+        if reg and "estimate" in reg:
+            name = f"{reg['field']}_ratio"
+            lines.append(f"regional fit ({reg['method']}, {reg['tets']['defect']} defect tets, "
+                         f"{reg['iterations']} iterations, {reg['seconds']:.1f} s):")
+            names = list(NAMES) + [name]
+            for k in names:
+                t = reg.get("true_ratio") if k == name else (true[k] if true else None)
+                t = f"{t:11.4g}" if t is not None else f"{'—':>11}"
+                lo, hi = reg["ci95"][k]
+                ci = f"[{lo:.4g}, {hi:.4g}]" if np.isfinite(lo) else "not identified"
+                label = f"{SYMBOLS[reg['field']]}d/{SYMBOLS[reg['field']]}" if k == name else SYMBOLS[k]
+                lines.append(f"{label:6}{t}{reg['estimate'][k]:12.4g}{ci:>27}")
+        if reg:
+            lines.extend("  " + s for s in reg["statements"][:1])
         return "\n".join(lines)
 
 
@@ -194,6 +226,9 @@ def run_fit(cfg: FitConfig | None = None, out: str | os.PathLike | None = None, 
     else:
         study = make_phantom(_phantom_config(cfg, folder))
         truth = study.truth
+    if cfg.fit.regions is not None and cfg.fit.regions.source == "truth" and truth is None:
+        raise FitConfigError(f"fit.regions.source = 'truth' needs a synthetic study with ground truth; "
+                             f"{study.source} has none")
     rr = cfg.study.rr or (study.meta or {}).get("rr_s")
     F, rr = check_gates(study.frame_times, rr, study.source)
     stage("study")
@@ -237,6 +272,22 @@ def run_fit(cfg: FitConfig | None = None, out: str | os.PathLike | None = None, 
     unc.statements.append(
         f"The intervals are statistical: the residuals' measured correlation widens them ×{math.sqrt(infl):.2g}; "
         "they do not include the bias of the model itself (mesh resolution, time step, reconstructed surfaces).")
+    regional = None
+    if cfg.fit.regions is not None:
+        from .regional import fit_defect, true_regions
+
+        rc = cfg.fit.regions
+        given = true_regions(truth, axis, mesh, rc.field)[0].astype(np.int32) if rc.source == "truth" else None
+        model_r = CycleModel(mesh, spec, checkpoint=True) if rc.method == "lbfgs" else model
+
+        def report_r(it, loss, z):
+            say(f"    regional: iteration {it}: loss {loss:.5g}, θ = " + ", ".join(f"{v:.4g}" for v in np.exp(z)))
+
+        regional = fit_defect(model_r, rec, axis, obs, best.z, sigma=unc.sigma, inflation=infl,
+                              threshold=rc.threshold, field=rc.field, prior_sd=rc.prior_sd, method=rc.method,
+                              huber=cfg.fit.huber, max_iter=rc.max_iter, truth=truth, regions=given,
+                              progress=report_r)
+        stage("regional")
     seconds = time.perf_counter() - tic0
     est = dict(zip(NAMES, np.exp(best.z).tolist()))
     summary = FitReport(
@@ -251,6 +302,8 @@ def run_fit(cfg: FitConfig | None = None, out: str | os.PathLike | None = None, 
         loss_history=[float(v) for v in best.history], runs_history=[[float(v) for v in r.history] for r in best.runs],
         study=study.source, config=cfg.model_dump(mode="json"),
     )
+    if regional is not None:
+        summary["regional"] = regional
     if out is not None:
         _write_outputs(Path(out), summary, cfg, model, axis, best, rec, obs)
         summary["seconds"] = time.perf_counter() - tic0
@@ -279,8 +332,18 @@ def _write_outputs(out: Path, summary, cfg, model, axis, best, rec, obs) -> None
     from heartfem.mesh import TetMesh
     from heartfem.scene import Trajectory
 
+    from .fit import NAMES
+
     out.mkdir(parents=True, exist_ok=True)
-    x = np.asarray(model.positions(Params(*jnp.exp(jnp.asarray(best.z))), nan_if_failed=False))
+    reg = summary.get("regional")
+    if reg and "estimate" in reg:  # the regional model is the better one: its trajectory is written
+        from .regional import regional_params
+
+        z = np.log([reg["estimate"][k] for k in (*NAMES, f"{reg['field']}_ratio")])
+        theta = regional_params(jnp.asarray(z), np.asarray(reg["regions"], np.int32), reg["field"])
+    else:
+        theta = Params(*jnp.exp(jnp.asarray(best.z)))
+    x = np.asarray(model.positions(theta, nan_if_failed=False))
     t = model.spec.gate_times
     xw = axis.to_world(x)
     m = model.mesh
@@ -289,7 +352,11 @@ def _write_outputs(out: Path, summary, cfg, model, axis, best, rec, obs) -> None
     v = np.gradient(xw, dt, axis=0)
     traj = Trajectory(t, xw, v, np.int32(-1))
     if cfg.output.trajectory:
-        write_hdf5(out / "fitted.h5", world, traj, attrs={"estimate": summary["estimate"], "ci95": summary["ci95"]})
+        attrs = {"estimate": summary["estimate"], "ci95": summary["ci95"]}
+        if reg and "estimate" in reg:
+            attrs["regional"] = {"estimate": reg["estimate"], "ci95": reg["ci95"], "field": reg["field"],
+                                 "regions": reg["regions"]}
+        write_hdf5(out / "fitted.h5", world, traj, attrs=attrs)
         write_xdmf(out / "fitted.xdmf", world, traj)
     if cfg.output.figures:
         from .figures import fit_figure, loss_figure

@@ -107,10 +107,12 @@ def _constraints(mesh: TetMesh, base: str):
 class CycleModel:
     """The patient's LV through one cycle (module docstring); ``mesh`` in the heart frame.
 
-    ``positions(θ)`` → (F, N, 3) at the gates, traced in θ (``jax.jacfwd``/``jax.grad``/``vmap``).
+    ``positions(θ)`` → (F, N, 3) at the gates, traced in θ (``jax.jacfwd``/``jax.grad``/``vmap``);
+    θ may be per element ((E,) leaves). ``checkpoint``: reverse mode keeps one state per gate
+    (heartfem.implicit.Implicit), so ``jax.grad``'s memory does not grow with the substeps.
     """
 
-    def __init__(self, mesh: TetMesh, spec: CycleSpec = CycleSpec(), dtype: str = "float64"):
+    def __init__(self, mesh: TetMesh, spec: CycleSpec = CycleSpec(), dtype: str = "float64", checkpoint: bool = False):
         for name in ("ENDO", "EPI", "BASE"):
             if name not in mesh.face_sets and name not in mesh.node_sets:
                 raise StudyError(f"the heart mesh has no {name} set (sets: {sorted(mesh.face_sets)})")
@@ -121,7 +123,7 @@ class CycleModel:
         self.model = Scene(mesh, (load,) + _constraints(mesh, spec.base), density=spec.density, damping=damping,
                            dtype=dtype).compile("symplectic")
         self.integrator = Implicit(self.model, inertia=spec.dynamics != "quasistatic", tol=spec.tol,
-                                   max_iter=spec.max_iter)
+                                   max_iter=spec.max_iter, checkpoint=checkpoint)
         self.endo_nodes = np.unique(mesh.face_set("ENDO"))
         self.epi_nodes = np.unique(mesh.face_set("EPI"))
 

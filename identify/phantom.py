@@ -188,7 +188,7 @@ def gated_cycle(mesh: TetMesh, params, *, n_frames: int = 16, rr: float = 1.0, p
 
     Args:
         mesh: the rest (end-diastolic) LV with sets ENDO, EPI, BASE (and APEX).
-        params: θ = heartfem.Params.
+        params: θ = heartfem.Params (scalars, or (E,) arrays: one value per tet of ``mesh``).
         n_frames: gates per cycle (8 or 16 clinically).
         rr: R–R interval [s].
         p_sys: end-systolic suction on ENDO [MPa] (p = −p_sys · w(t)).
@@ -310,9 +310,12 @@ class PlacementConfig(_Strict):
 
 class DefectConfig(_Strict):
     """Reduced uptake (``factor``) in the tets whose rest centroid lies within ``width`` degrees
-    around ``angle`` (about the long axis, from the heart frame's +x) and between ``z`` [mm]."""
+    around ``angle`` (about the long axis, from the heart frame's +x) and between ``z`` [mm].
+    ``stiffness`` multiplies the defect's shear modulus μ (a fibrotic scar is stiffer than the
+    healthy wall; 1 = a perfusion defect with normal mechanics)."""
 
     factor: float = Field(0.4, ge=0, le=1)
+    stiffness: float = Field(1.0, gt=0)
     angle: float = 90.0
     width: float = Field(70.0, gt=0, le=360)
     z: Pair = (-55.0, -5.0)
@@ -431,29 +434,46 @@ def _validated(cls, data: dict, source: str, error: type):
 # --------------------------------------------------------------------------------------------
 
 
-def defect_uptake(mesh: TetMesh, defect: DefectConfig | None) -> np.ndarray:
-    """(E,) relative uptake: ``defect.factor`` in the defect sector (heart-frame rest centroids), else 1."""
-    u = np.ones(mesh.n_tets)
+def defect_mask(mesh: TetMesh, defect: DefectConfig | None) -> np.ndarray:
+    """(E,) bool: the tets of the defect sector (heart-frame rest centroids; none without a defect)."""
     if defect is None:
-        return u
+        return np.zeros(mesh.n_tets, bool)
     c = mesh.points[mesh.tets].mean(axis=1)
     ang = np.degrees(np.arctan2(c[:, 1], c[:, 0]))
     d = (ang - defect.angle + 180.0) % 360.0 - 180.0
-    inside = (np.abs(d) <= defect.width / 2) & (c[:, 2] >= min(defect.z)) & (c[:, 2] <= max(defect.z))
-    u[inside] = defect.factor
+    return (np.abs(d) <= defect.width / 2) & (c[:, 2] >= min(defect.z)) & (c[:, 2] <= max(defect.z))
+
+
+def defect_uptake(mesh: TetMesh, defect: DefectConfig | None) -> np.ndarray:
+    """(E,) relative uptake: ``defect.factor`` in the defect sector (heart-frame rest centroids), else 1."""
+    u = np.ones(mesh.n_tets)
+    if defect is not None:
+        u[defect_mask(mesh, defect)] = defect.factor
     return u
 
 
-def phantom_motion(config: PhantomConfig):
-    """The rest mesh and the quasi-static cycle of ``config`` (heart frame), cached.
+def element_params(mesh: TetMesh, material: MaterialConfig, defect: DefectConfig | None) -> np.ndarray | None:
+    """(E, 4) θ per tet when the defect's ``stiffness`` ≠ 1 (μ × stiffness in the defect), else None."""
+    if defect is None or defect.stiffness == 1.0:
+        return None
+    theta = np.tile([material.lam, material.mu, material.phi, material.psi], (mesh.n_tets, 1))
+    theta[defect_mask(mesh, defect), 1] *= defect.stiffness
+    return theta
 
-    The motion depends only on the geometry, material and cycle sections (and on JAX's x64 mode),
-    so studies that differ in placement, uptake or scanner share it; the cache keeps the last 8.
+
+def phantom_motion(config: PhantomConfig):
+    """The rest mesh and the simulated cycle of ``config`` (heart frame), cached.
+
+    The motion depends only on the geometry, material and cycle sections, on a defect's stiffness
+    (when it is not 1) and on JAX's x64 mode, so studies that differ in placement, uptake or
+    scanner share it; the cache keeps the last 8.
     """
     import jax
 
+    d = config.uptake.defect
+    mech = d.model_dump(mode="json", exclude={"factor"}) if d is not None and d.stiffness != 1.0 else None
     key = json.dumps([config.geometry.model_dump(mode="json"), config.material.model_dump(mode="json"),
-                      config.cycle.model_dump(mode="json"), bool(jax.config.jax_enable_x64)], sort_keys=True)
+                      config.cycle.model_dump(mode="json"), mech, bool(jax.config.jax_enable_x64)], sort_keys=True)
     return _motion(key)
 
 
@@ -461,12 +481,14 @@ def phantom_motion(config: PhantomConfig):
 def _motion(key: str):
     from heartfem.material import Params
 
-    geometry, material, cycle, _ = json.loads(key)
+    geometry, material, cycle, mech, _ = json.loads(key)
     g = GeometryConfig(**geometry)
     m = MaterialConfig(**material)
     c = CycleConfig(**cycle)
     mesh = lv_mesh(g.endo, g.epi, g.base_z, g.n_circ, g.n_long, g.n_trans)
-    cyc = gated_cycle(mesh, Params(m.lam, m.mu, m.phi, m.psi), n_frames=c.frames, rr=c.rr, p_sys=c.p_sys,
+    ep = element_params(mesh, m, None if mech is None else DefectConfig(**mech))
+    theta = Params(m.lam, m.mu, m.phi, m.psi) if ep is None else Params(*(np.asarray(c_) for c_ in ep.T))
+    cyc = gated_cycle(mesh, theta, n_frames=c.frames, rr=c.rr, p_sys=c.p_sys,
                       dynamics=c.dynamics, substeps=c.substeps, density=c.density, base=c.base)
     cyc.x.setflags(write=False)
     return mesh, cyc
@@ -529,7 +551,7 @@ def make_phantom(config: PhantomConfig | None = None, *, progress=None, keep_exp
         faces={k: np.asarray(v) for k, v in mesh.face_sets.items()}, x=xw,
         params=np.asarray(theta, dtype=np.float64), uptake=uptake,
         expected=expected.astype(np.float32) if keep_expected else None, heart_to_world=H,
-        pressure=cycle.pressure,
+        pressure=cycle.pressure, element_params=element_params(mesh, cfg.material, cfg.uptake.defect),
         info={"config": cfg.model_dump(mode="json"), "seed": cfg.seed, "heartfem": heartfem.__version__,
               "newton_iterations": cycle.iterations,
               "x64": bool(__import__("jax").config.jax_enable_x64)},

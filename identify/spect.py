@@ -48,7 +48,8 @@ HDF5 (:func:`write_study` / :func:`read_study`, ``.h5``/``.hdf5``)::
     truth/       optional ground truth (:class:`GroundTruth`): points (N, 3) rest [mm, world],
                  tets (E, 4), faces/ENDO|EPI|BASE (M, 3), x (F, N, 3) positions per frame,
                  params (4,) θ = (λ, μ, φ, ψ), uptake (E,), expected (F, X, Y, Z) noise-free
-                 counts, heart_to_world (4, 4), pressure (F,); attrs: JSON description
+                 counts, heart_to_world (4, 4), pressure (F,), element_params (E, 4) θ per tet
+                 (only for a regional ground truth); attrs: JSON description
 
 NIfTI (``.nii``/``.nii.gz``, read and write): a 4-D image (X, Y, Z, F) whose affine gives
 spacing, direction and origin, and a JSON sidecar ``<name>.json`` holding
@@ -444,7 +445,9 @@ class GroundTruth:
     (ENDO, EPI, BASE); ``x`` (F, N, 3) positions per frame; ``params`` (4,) θ = (λ, μ, φ, ψ);
     ``uptake`` (E,) relative uptake; ``expected`` (F, X, Y, Z) noise-free counts or None;
     ``heart_to_world`` (4, 4) placement of the simulation frame; ``pressure`` (F,) ENDO pressure
-    per frame; ``info`` JSON-able description (config, seed, versions).
+    per frame; ``element_params`` (E, 4) θ per tet when the tissue is not homogeneous (e.g. a
+    stiffer defect; ``params`` is then the healthy tissue's), else None; ``info`` JSON-able
+    description (config, seed, versions).
     """
 
     points: np.ndarray
@@ -457,6 +460,7 @@ class GroundTruth:
     heart_to_world: np.ndarray = dataclasses.field(default_factory=lambda: np.eye(4))
     pressure: np.ndarray | None = None
     info: Mapping = dataclasses.field(default_factory=dict)
+    element_params: np.ndarray | None = None
 
     def check(self, n_frames: int, shape, source: str) -> None:
         """Raise :class:`StudyError` unless the truth matches ``n_frames`` frames of ``shape``."""
@@ -488,6 +492,13 @@ class GroundTruth:
                              f"images have {(n_frames,) + tuple(shape)}")
         if self.pressure is not None and np.asarray(self.pressure).shape != (n_frames,):
             raise StudyError(f"{source}: truth/pressure must have one value per frame ({n_frames})")
+        if self.element_params is not None:
+            ep = np.asarray(self.element_params)
+            if ep.shape != (len(tets), 4):
+                raise StudyError(f"{source}: truth/element_params must be (E, 4) = ({len(tets)}, 4), got {ep.shape}")
+            _finite_check(ep, "truth/element_params", source)
+            if (ep < 0).any() or (ep[:, :2] <= 0).any():
+                raise StudyError(f"{source}: truth/element_params must be positive (λ, μ > 0; φ, ψ ≥ 0)")
 
     def mesh(self):
         """The rest :class:`heartfem.TetMesh` with face sets ENDO, EPI (and BASE) in world mm."""
@@ -642,6 +653,9 @@ def write_hdf5(path, study: Study) -> None:
                                  compression="gzip", compression_opts=4, chunks=(1,) + tuple(g.shape))
             if tr.pressure is not None:
                 t["pressure"] = np.asarray(tr.pressure, dtype=np.float64)
+            if tr.element_params is not None:
+                t["element_params"] = np.asarray(tr.element_params, dtype=np.float64)
+                t["element_params"].attrs["names"] = "lam,mu,phi,psi"
             t.attrs["info"] = json.dumps(_jsonable(dict(tr.info)))
 
 
@@ -725,6 +739,8 @@ def read_hdf5(path) -> Study:
                 if "heart_to_world" in t else np.eye(4),
                 pressure=_dataset(t, "pressure", path + ": truth", ndim=1) if "pressure" in t else None,
                 info=_json_attr(t.attrs, "info", path + ": truth"),
+                element_params=_dataset(t, "element_params", path + ": truth", ndim=2)
+                if "element_params" in t else None,
             )
     return Study(images, grid, times, truth, meta, source=path)
 

@@ -187,7 +187,9 @@ def test_identify_fit_end_to_end_small(tmp_path):
     cfg.write_text(
         'name = "small"\n[study.phantom]\nname = "small"\n[study.phantom.geometry]\nn_circ = 12\nn_long = 6\n'
         'n_trans = 1\n[study.phantom.cycle]\nframes = 8\nsubsteps = 2\n[study.phantom.scanner]\nmatrix = 28\n'
-        '[mesh]\nelements = 400\n[forward]\nsubsteps = 2\n[fit]\nstarts = 1\nmax_iter = 4\n')
+        '[study.phantom.uptake.defect]\nstiffness = 3.0\n'
+        '[mesh]\nelements = 400\n[forward]\nsubsteps = 2\n[fit]\nstarts = 1\nmax_iter = 4\n'
+        'regions = { method = "lm", max_iter = 2 }\n')
     out = tmp_path / "out"
     assert main(["fit", str(cfg), "--out", str(out), "--quiet"]) == 0
     s = json.loads((out / "summary.json").read_text())
@@ -201,6 +203,11 @@ def test_identify_fit_end_to_end_small(tmp_path):
     rec = hf.read_hdf5(out / "fitted.h5")
     assert rec.traj.x.shape == (8, rec.mesh.n_nodes, 3)
     assert rec.attrs["estimate"] == pytest.approx(s["estimate"])
+    reg = s["regional"]  # the stiff defect: segmented from the images, its ratio fitted with an interval
+    assert reg["true_ratio"] == pytest.approx(3.0) and 0 < reg["tets"]["defect"] < reg["tets"]["total"] // 2
+    assert reg["dice"] > 0.5 and reg["uptake"]["defect_mean"] < 0.8 < reg["uptake"]["healthy_mean"]
+    lo, hi = reg["ci95"]["mu_ratio"]
+    assert 0 < lo < reg["estimate"]["mu_ratio"] < hi
 
 
 def test_correlation_inflation_sees_smooth_residuals(small):
@@ -296,3 +303,31 @@ def test_regional_stiffness_gradient_by_reverse_mode():
     # pushes s (the defect's log stiffness ratio) up, towards log 3
     g0 = np.asarray(vg(jnp.asarray(np.r_[np.log(TRUTH), 0.0]))[1])
     assert g0[4] < 0
+
+
+def test_defect_stiffness_recovered_and_the_prior_acts_as_a_prior():
+    """fit_defect on the model's own motion of a coarse LV whose sector is 3× stiffer: from the
+    homogeneous truth and s = 0 the ratio and θ come back within 1 % (noise-free); with noise and a
+    prior of sd 0.01 in log the ratio stays at 1 and its interval is the prior's."""
+    from identify.phantom import DefectConfig, defect_mask
+    from identify.regional import fit_defect, regional_params
+
+    mesh = lv_mesh(n_circ=8, n_long=4, n_trans=1)
+    model = CycleModel(mesh, CycleSpec(frames=4, substeps=2, p_sys=1.5e-4, tol=1e-10))
+    regions = defect_mask(mesh, DefectConfig(angle=0.0, width=120.0, z=(-60.0, 10.0))).astype(np.int32)
+    assert 0 < regions.sum() < mesh.n_tets // 2
+    z_true = np.r_[np.log(TRUTH), np.log(3.0)]
+    x = np.asarray(model.positions(regional_params(jnp.asarray(z_true), regions)))
+    out = fit_defect(model, None, None, Observation.from_positions(model, x), np.log(TRUTH), sigma=1e-3,
+                     method="lm", regions=regions, max_iter=30)
+    est = np.array([out["estimate"][k] for k in (*NAMES, "mu_ratio")])
+    assert np.all(np.abs(est / np.exp(z_true) - 1) < 0.01), (est, out["reason"])
+    sd = 0.01
+    out = fit_defect(model, None, None, _noisy(model, x, 0.02, 3), np.log(TRUTH), sigma=0.02, method="lm",
+                     regions=regions, prior_sd=sd, max_iter=30)
+    lo, hi = out["ci95"]["mu_ratio"]
+    assert abs(out["estimate"]["mu_ratio"] - 1) < 0.03
+    assert math.exp(-3 * sd) < lo < 1 < hi < math.exp(3 * sd)  # the prior's ±1.96 sd, about the estimate
+    with pytest.raises(ValueError, match="regions must be"):
+        fit_defect(model, None, None, Observation.from_positions(model, x), np.log(TRUTH), sigma=0.02,
+                   regions=regions[:-1])

@@ -15,6 +15,7 @@ Bounds and why:
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 
@@ -224,6 +225,28 @@ def test_hdf5_round_trip_with_truth(study, tmp_path):
         assert np.allclose(getattr(back.truth, k), getattr(study.truth, k)), k
     assert back.truth.info["config"]["name"] == "test_small"
     assert np.allclose(back.truth.cavity_volumes(), study.truth.cavity_volumes())
+
+
+def test_stiff_defect_truth_is_per_element_and_round_trips(study, tmp_path):
+    """A defect with ``stiffness`` 3: θ per tet in the truth (μ × 3 exactly in the defect), its
+    motion differs from the same patient with normal mechanics, HDF5 keeps it, a bad one is refused."""
+    with _x64():
+        stiff = make_phantom(SMALL.replace(uptake={"defect": {"factor": 0.5, "stiffness": 3.0}}))
+        plain = make_phantom(SMALL.replace(uptake={"defect": {"factor": 0.5}}))
+    tr = stiff.truth
+    assert plain.truth.element_params is None and np.array_equal(plain.truth.x, study.truth.x)
+    d = tr.uptake < 1
+    assert 0 < d.sum() < d.size // 2
+    assert np.allclose(tr.element_params[d, 1], 3 * tr.params[1]) and np.allclose(tr.element_params[~d, 1], tr.params[1])
+    assert np.allclose(tr.element_params[:, [0, 2, 3]], tr.params[[0, 2, 3]])
+    moved = np.linalg.norm(tr.x - plain.truth.x, axis=-1).max(axis=1)
+    assert moved[0] == 0 and moved.max() > 0.5  # mm: the stiff sector moves less
+    p = tmp_path / "stiff.h5"
+    write_study(p, stiff)
+    assert np.array_equal(read_study(p).truth.element_params, tr.element_params)
+    bad = dataclasses.replace(tr, element_params=tr.element_params[:-1])
+    with pytest.raises(StudyError, match=r"truth/element_params must be \(E, 4\)"):
+        bad.check(stiff.n_frames, stiff.grid.shape, "s")
 
 
 def test_nifti_and_dicom_round_trips(study, tmp_path):

@@ -129,12 +129,29 @@ def test_surfaces_are_oriented_like_mesh_face_sets(fine):
     assert surface_distance(fs.endo, fs.endo)["max"] < 1e-9
 
 
-def test_perfusion_defect_keeps_the_wall(clinical):
+def test_perfusion_defect_keeps_the_wall_and_is_segmented_from_uptake(clinical):
+    """A defect (40 % uptake, and 2× stiffer) keeps the surfaces accurate; the wall uptake the
+    profile fits measure, carried to an advancing-front mesh, finds the defect's tets."""
+    from heartfem.shapes import from_surfaces
+    from identify.observe import heart_frame
+    from identify.regional import element_uptake, true_regions, uptake_regions
+
     with _x64():
-        st = make_phantom(CLINICAL.replace(uptake={"defect": {"factor": 0.4}}))
+        st = make_phantom(CLINICAL.replace(uptake={"defect": {"factor": 0.4, "stiffness": 2.0}}))
     rec = reconstruct(st, frames=[0, 3])
     m = compare_to_truth(rec, st)
     assert m["mean_distance_voxels"] < 0.15
+    axis = heart_frame(rec)
+    f0 = rec.frames[0]
+    mesh = from_surfaces((axis.to_local(f0.endo.vertices), f0.endo.triangles),
+                         (axis.to_local(f0.epi.vertices), f0.epi.triangles), n_elements=600)
+    u = element_uptake(rec, axis, mesh)
+    seg = uptake_regions(u) == 1
+    true, ratio = true_regions(st.truth, axis, mesh)
+    assert ratio == pytest.approx(2.0) and 0.05 < true.mean() < 0.3
+    dice = 2 * (seg & true).sum() / (seg.sum() + true.sum())
+    assert dice > 0.7, dice
+    assert u[true].mean() < 0.75 and abs(np.median(u[~true]) - 1) < 0.05
 
 
 def test_no_visible_ventricle_is_refused():
