@@ -33,6 +33,7 @@ __all__ = [
     "discretize",
     "from_mesh",
     "NativeTets",
+    "NativeGroup",
 ]
 
 
@@ -117,6 +118,43 @@ def _slot_incidence(support: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.n
     return ptr, rows[order].astype(np.int32)
 
 
+def _point_incidence(support: np.ndarray, grad: np.ndarray, weight: np.ndarray,
+                     n_nodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """CSR incidence of a K-slot group in the point-major numbering ``q*K + k`` of the group kernel.
+
+    Only slots that can carry force are listed: a point with zero weight (capacity padding) or a
+    slot with a zero gradient (support padding, removed FE nodes) has exactly zero slot force, so
+    leaving it out changes no sum — and keeps the padding's node 0 from collecting thousands of
+    zeros.  ``idx`` always has length ``Q*K`` (fixed shapes for a moved patch): entries past
+    ``ptr[N]`` point at the kernel's zero pad entry ``Q*K`` and are never read.
+    """
+    Q, K = support.shape
+    live = (weight[:, None] != 0) & np.any(grad != 0, axis=-1)  # (Q,K)
+    slots = np.flatnonzero(live.reshape(-1))
+    nodes = support.reshape(-1)[slots]
+    order = np.argsort(nodes, kind="stable")
+    counts = np.bincount(nodes, minlength=n_nodes)
+    ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+    idx = np.full(Q * K, Q * K, np.int32)
+    idx[: slots.size] = slots[order]
+    return ptr, idx
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class NativeGroup:
+    """A K-slot group (e.g. EFG points) in the native group kernel's point-major layout:
+    ``support (Q,K)`` int32, ``grad (Q,3,K)`` with ``grad[q,j,k]`` = ∂N_k/∂X_j, ``weight (Q,)``,
+    CSR incidence over the live slots ``inc_ptr (N+1,)``, ``inc_idx (Q·K,)`` (see
+    :func:`_point_incidence`)."""
+
+    support: jax.Array
+    grad: jax.Array
+    weight: jax.Array
+    inc_ptr: jax.Array
+    inc_idx: jax.Array
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class NativeTets:
@@ -138,7 +176,8 @@ class Discretization:
 
     ``supports[g] (Q_g, K_g)`` int32, ``grads[g] (Q_g, K_g, 3)``, ``weights[g] (Q_g,)``;
     ``mass (N,)`` lumped nodal masses; ``native``: group 0 again in the native CPU kernel's layout
-    when it is a linear-tet group (else None).  ``n_nodes`` is static.
+    when it is a linear-tet group (else None); ``native_groups``: one entry per further group, its
+    :class:`NativeGroup` layout for the K-slot kernel.  ``n_nodes`` is static.
 
     Scenes with an EFG patch (:mod:`heartfem.efg`) also carry ``active (N,1)`` — 1 for nodes that
     move, 0 for FE nodes under the patch and unused particle slots, which are frozen — and
@@ -153,6 +192,7 @@ class Discretization:
     n_nodes: int = dataclasses.field(metadata=dict(static=True))
     active: jax.Array | None = None
     rest: jax.Array | None = None
+    native_groups: tuple = ()
 
     @property
     def dtype(self):
@@ -163,12 +203,15 @@ class Discretization:
         if nat is not None:
             nat = dataclasses.replace(nat, grad=nat.grad.astype(dtype), weight=nat.weight.astype(dtype))
         cast = lambda a: None if a is None else a.astype(dtype)  # noqa: E731
+        ngs = tuple(dataclasses.replace(g, grad=g.grad.astype(dtype), weight=g.weight.astype(dtype))
+                    for g in self.native_groups)
         return dataclasses.replace(
             self,
             grads=tuple(g.astype(dtype) for g in self.grads),
             weights=tuple(w.astype(dtype) for w in self.weights),
             mass=self.mass.astype(dtype),
             native=nat,
+            native_groups=ngs,
             active=cast(self.active),
             rest=cast(self.rest),
         )
@@ -200,6 +243,17 @@ def discretize(groups: Sequence[QuadratureGroup], mass: np.ndarray, dtype=jnp.fl
             inc_ptr=jnp.asarray(ptr),
             inc_idx=jnp.asarray(idx),
         )
+    native_groups = []
+    for g in groups[1:]:
+        sup = np.maximum(g.support, 0)
+        ptr, idx = _point_incidence(sup, g.grad, g.weight, n_nodes)
+        native_groups.append(NativeGroup(
+            support=jnp.asarray(sup, jnp.int32),
+            grad=jnp.asarray(np.swapaxes(g.grad, 1, 2), dtype),
+            weight=jnp.asarray(g.weight, dtype),
+            inc_ptr=jnp.asarray(ptr),
+            inc_idx=jnp.asarray(idx),
+        ))
     return Discretization(
         supports=tuple(jnp.asarray(np.maximum(g.support, 0), jnp.int32) for g in groups),
         grads=tuple(jnp.asarray(g.grad, dtype) for g in groups),
@@ -209,6 +263,7 @@ def discretize(groups: Sequence[QuadratureGroup], mass: np.ndarray, dtype=jnp.fl
         n_nodes=n_nodes,
         active=None if active is None else jnp.asarray(np.asarray(active, np.float64)[:, None], dtype),
         rest=None if rest is None else jnp.asarray(rest, dtype),
+        native_groups=tuple(native_groups),
     )
 
 

@@ -11,9 +11,9 @@ Two implementations of the same formula:
 * :func:`point_forces` — pure JAX, written component by component so XLA fuses the point
   computation into one loop; it is the reference, works for any group and any backend, and is
   what every derivative (``jax.grad``, ``jax.jacfwd``) goes through.
-* the native CPU kernel (:mod:`heartfem._native`) for the linear-tet group, used for the primal
-  value on CPU; its ``custom_jvp`` rule differentiates the JAX reference, so derivatives are
-  exactly those of :func:`point_forces`.
+* the native CPU kernels (:mod:`heartfem._native`) for the linear-tet group and for K-slot groups
+  (EFG points), used for the primal value on CPU; their ``custom_jvp`` rules differentiate the
+  JAX reference, so derivatives are exactly those of :func:`point_forces`.
 
 ``damping`` is a static switch: without it the viscous stress is never traced (DESIGN.md
 decision 3).
@@ -28,7 +28,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from . import _native
-from .discretize import Discretization, NativeTets
+from .discretize import Discretization, NativeGroup, NativeTets
 from .material import Params, energy_density
 
 __all__ = ["point_forces", "internal_force", "elastic_energy", "use_native"]
@@ -140,6 +140,36 @@ def _native_force_jvp(damping, primals, tangents):
     return out, dout
 
 
+def _group_primal(x, v, p, nat: NativeGroup, damping: bool):
+    name = _native.GROUP_TARGETS[jnp.dtype(x.dtype).name]
+    call = jax.ffi.ffi_call(name, jax.ShapeDtypeStruct(x.shape, x.dtype), vmap_method="sequential")
+    return call(x, v, nat.support, nat.grad, nat.weight, p, nat.inc_ptr, nat.inc_idx, damping=damping,
+                min_parallel=_NATIVE_MIN_PARALLEL)
+
+
+def _group_reference(x, v, p, nat: NativeGroup, damping: bool):
+    """The XLA formula on the K-slot layout (for derivatives and non-CPU backends)."""
+    grad = jnp.swapaxes(nat.grad, 1, 2)
+    return _group_force_xla(x, v, Params(*p), nat.support, grad, nat.weight, x.shape[0], damping)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
+def _group_force(x, v, p, nat, damping):
+    return jax.lax.platform_dependent(
+        x, v, p, nat, damping,
+        cpu=lambda *a: _group_primal(*a[:4], damping),
+        default=lambda *a: _group_reference(*a[:4], damping),
+    )
+
+
+@_group_force.defjvp
+def _group_force_jvp(damping, primals, tangents):
+    out = _group_force(*primals, damping)
+    ref = lambda x, v, p, nat: _group_reference(x, v, p, nat, damping)  # noqa: E731
+    _, dout = jax.jvp(ref, primals, tangents)
+    return out, dout
+
+
 _use_native = [True]
 
 
@@ -171,7 +201,9 @@ def internal_force(
     if disc.native is not None and use_native() and x.dtype in (jnp.float32, jnp.float64) and scalar:
         p = jnp.stack([jnp.asarray(q, x.dtype) for q in params])
         total = _native_force(x, v if damping else x, p, disc.native, damping)
-        groups = groups[1:]
+        for nat in disc.native_groups:  # K-slot groups (EFG points) on the group kernel
+            total = total + _group_force(x, v if damping else x, p, nat, damping)
+        groups = groups[1 + len(disc.native_groups):]
     for sup, grad, w in groups:
         f = _group_force_xla(x, v, params, sup, grad, w, disc.n_nodes, damping)
         total = f if total is None else total + f

@@ -183,3 +183,35 @@ def test_coupled_jacobian_semi_implicit_and_param_gradients(x64):
 def test_scene_without_refinement_has_no_efg_group():
     model = hf.Scene(hf.shapes.column(1), (hf.FixedNodes("bottom"),)).compile()
     assert model.patch is None and len(model.disc.supports) == 1 and model.disc.active is None
+
+
+@pytest.mark.parametrize("damping", [True, False])
+def test_native_k_slot_kernel_equals_jax_primal_and_jvp(x64, rng, damping):
+    """The EFG group (4 FE + padded MLS slots) on the native group kernel equals the pure-JAX
+    formula to 1e-12, value and JVP (the JVP goes through the JAX reference by construction)."""
+    from heartfem import forces
+
+    if not forces.use_native():
+        pytest.skip("native kernel unavailable (no C++ compiler)")
+    mesh, p = _cube_patch()
+    d = p.disc
+    assert len(d.native_groups) == 1 and d.native_groups[0].support.shape[1] > 8
+    X = np.asarray(d.rest)
+    x = jnp.asarray(X + 0.05 * rng.normal(size=X.shape))
+    v = jnp.asarray(rng.normal(size=X.shape))
+    dx, dv = jnp.asarray(rng.normal(size=X.shape)), jnp.asarray(rng.normal(size=X.shape))
+    th = hf.Params(2.0, 1.0, 0.3, 0.2)
+    out = {}
+    for native in (True, False):  # not jitted: use_native is read at trace time
+        forces.use_native(native)
+        try:
+            f = lambda x, v: hf.internal_force(x, v, th, d, damping=damping)  # noqa: E731
+            out[native] = jax.jvp(f, (x, v), (dx, dv))
+        finally:
+            forces.use_native(True)
+    for a, b in zip(out[True], out[False]):
+        a, b = np.asarray(a), np.asarray(b)
+        assert np.abs(b).max() > 0
+        assert np.abs(a - b).max() <= 1e-12 * np.abs(b).max()
+    # the particles' rows really come from the group kernel: non-zero, and the padded slots add nothing
+    assert np.abs(np.asarray(out[True][0])[mesh.n_nodes:mesh.n_nodes + p.n_particles]).max() > 0

@@ -1,4 +1,5 @@
-"""Native (C++) XLA FFI kernel for linear-tet internal forces on the CPU backend.
+"""Native (C++) XLA FFI kernels for internal forces on the CPU backend: linear tets (K = 4,
+slot-major) and K-slot groups (EFG points, point-major).
 
 XLA's CPU backend gathers and scatters element by element (≈1–2 ns per value here) and re-emits a
 fused expression once per output of a concatenation, so the pure-JAX kernel costs 60–170 ns per
@@ -23,11 +24,14 @@ import tempfile
 import warnings
 from pathlib import Path
 
-__all__ = ["available", "load", "TARGETS"]
+__all__ = ["available", "load", "TARGETS", "GROUP_TARGETS"]
 
 _SRC = Path(__file__).with_name("tet_forces.cc")
-_FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-ffp-contract=fast", "-std=c++17", "-shared", "-fPIC"]
+_FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-ffp-contract=fast", "-fopenmp-simd", "-std=c++17", "-shared",
+          "-fPIC"]
 TARGETS = {"float32": "heartfem_tet_forces_f32", "float64": "heartfem_tet_forces_f64"}
+#: the K-slot (EFG) group kernel, same formula, point-major layout
+GROUP_TARGETS = {"float32": "heartfem_group_forces_f32", "float64": "heartfem_group_forces_f64"}
 
 
 def _cache_dir() -> Path:
@@ -66,7 +70,7 @@ def load() -> bool:
 
     try:
         lib = ctypes.cdll.LoadLibrary(str(_build()))
-        for name in TARGETS.values():
+        for name in (*TARGETS.values(), *GROUP_TARGETS.values()):
             jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, name)), platform="cpu")
     except Exception as exc:  # no compiler, old jaxlib headers...: fall back, loudly
         warnings.warn(f"heartfem native CPU kernel unavailable, using the pure-JAX kernel: {exc}", stacklevel=2)

@@ -8,6 +8,9 @@
 // Pass 2, per node a: f_a = sum over its incidence list (CSR: ptr, idx) of slot forces (a
 // gather, no scatter conflicts, so node ranges split across threads).
 // Both passes split over XLA's intra-op thread pool when the mesh is large enough.
+//
+// A second entry point, group_forces, runs the same formula on a group with K slots per point
+// (EFG points: padded MLS supports, zero gradients in the padding), point-major, see point_pass.
 #include <algorithm>
 #include <atomic>
 #include <cstdint>
@@ -77,9 +80,9 @@ void element_pass(int64_t e0, int64_t e1, int64_t Q, const T* __restrict x, cons
 }
 
 template <typename T>
-void node_pass(int64_t n0, int64_t n1, int64_t Q, const int32_t* __restrict ptr, const int32_t* __restrict idx,
+void node_pass(int64_t n0, int64_t n1, int64_t plane, const int32_t* __restrict ptr, const int32_t* __restrict idx,
                const T* __restrict fe, T* __restrict f) {
-  const int64_t plane = 4 * Q + 1;  // slot forces of one component, plus a zero pad entry
+  // plane: slot forces of one component (K*Q entries) plus a zero pad entry
   const T* f0 = fe;
   const T* f1 = fe + plane;
   const T* f2 = fe + 2 * plane;
@@ -94,6 +97,89 @@ void node_pass(int64_t n0, int64_t n1, int64_t Q, const int32_t* __restrict ptr,
     f[3 * n] = s0;
     f[3 * n + 1] = s1;
     f[3 * n + 2] = s2;
+  }
+}
+
+// K-slot groups (EFG points: 4 FE slots + a padded MLS support), point-major layout so the
+// per-point sums over the support are contiguous SIMD reductions:
+//   sup (Q,K) node indices, g (Q,3,K) with g[(q*3 + j)*K + k] = dN_k/dX_j, w (Q,).
+// Points with w = 0 (capacity padding) are skipped: the incidence never reads their slots.
+// Slot forces go to fe[c*(K*Q+1) + q*K + k].
+template <typename T, bool DAMP>
+void point_pass(int64_t q0, int64_t q1, int64_t K, int64_t Q, const T* __restrict x, const T* __restrict v,
+                const int32_t* __restrict sup, const T* __restrict g, const T* __restrict w,
+                T lam, T mu, T phi, T psi, T* __restrict fe) {
+  std::vector<T> buf(6 * K);
+  T* __restrict xs = buf.data();  // gathered positions, component-major: xs[i*K + k]
+  T* __restrict vs = buf.data() + 3 * K;
+  const int64_t plane = K * Q + 1;
+  for (int64_t q = q0; q < q1; ++q) {
+    if (w[q] == T(0)) continue;
+    const int32_t* s = sup + q * K;
+    const T* g0 = g + (3 * q) * K;
+    const T* g1 = g0 + K;
+    const T* g2 = g1 + K;
+    for (int64_t k = 0; k < K; ++k) {
+      const int64_t a = 3 * int64_t(s[k]);
+      xs[k] = x[a];
+      xs[K + k] = x[a + 1];
+      xs[2 * K + k] = x[a + 2];
+      if (DAMP) {
+        vs[k] = v[a];
+        vs[K + k] = v[a + 1];
+        vs[2 * K + k] = v[a + 2];
+      }
+    }
+    T F[3][3], Fd[3][3];
+    for (int i = 0; i < 3; ++i) {
+      const T* xi = xs + i * K;
+      T s0 = 0, s1 = 0, s2 = 0;
+#pragma omp simd reduction(+ : s0, s1, s2)
+      for (int64_t k = 0; k < K; ++k) {
+        s0 += xi[k] * g0[k];
+        s1 += xi[k] * g1[k];
+        s2 += xi[k] * g2[k];
+      }
+      F[i][0] = s0, F[i][1] = s1, F[i][2] = s2;
+      if (DAMP) {
+        const T* vi = vs + i * K;
+        T d0 = 0, d1 = 0, d2 = 0;
+#pragma omp simd reduction(+ : d0, d1, d2)
+        for (int64_t k = 0; k < K; ++k) {
+          d0 += vi[k] * g0[k];
+          d1 += vi[k] * g1[k];
+          d2 += vi[k] * g2[k];
+        }
+        Fd[i][0] = d0, Fd[i][1] = d1, Fd[i][2] = d2;
+      }
+    }
+    T S[3][3];
+    {
+      T C[3][3];
+      for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) C[i][j] = F[0][i] * F[0][j] + F[1][i] * F[1][j] + F[2][i] * F[2][j];
+      const T tr = C[0][0] + C[1][1] + C[2][2] - T(3);
+      for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) S[i][j] = T(2) * mu * (C[i][j] - (i == j ? T(1) : T(0))) + (i == j ? lam * tr : T(0));
+    }
+    if (DAMP) {
+      T A[3][3];
+      for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) A[i][j] = F[0][i] * Fd[0][j] + F[1][i] * Fd[1][j] + F[2][i] * Fd[2][j];
+      const T trn = T(2) * (A[0][0] + A[1][1] + A[2][2]);
+      for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) S[i][j] += T(2) * psi * (A[i][j] + A[j][i]) + (i == j ? phi * trn : T(0));
+    }
+    const T h = T(-0.5) * w[q];
+    T P[3][3];
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j) P[i][j] = h * (F[i][0] * S[0][j] + F[i][1] * S[1][j] + F[i][2] * S[2][j]);
+    for (int i = 0; i < 3; ++i) {
+      T* out = fe + i * plane + q * K;
+      const T p0 = P[i][0], p1 = P[i][1], p2 = P[i][2];
+#pragma omp simd
+      for (int64_t k = 0; k < K; ++k) out[k] = p0 * g0[k] + p1 * g1[k] + p2 * g2[k];
+    }
   }
 }
 
@@ -147,7 +233,44 @@ ffi::Error TetForcesImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
                              weight.typed_data(), lam, mu, phi, psi, fe);
   };
   parallel_for(pool, Q, parts, epass);
-  auto npass = [&](int64_t lo, int64_t hi) { node_pass<T>(lo, hi, Q, inc_ptr.typed_data(), inc_idx.typed_data(), fe, out->typed_data()); };
+  auto npass = [&](int64_t lo, int64_t hi) { node_pass<T>(lo, hi, 4 * Q + 1, inc_ptr.typed_data(), inc_idx.typed_data(), fe, out->typed_data()); };
+  parallel_for(pool, N, parts, npass);
+  return ffi::Error::Success();
+}
+
+template <typename T, ffi::DataType DT>
+ffi::Error GroupForcesImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<ffi::S32> sup,
+                           ffi::Buffer<DT> grad, ffi::Buffer<DT> weight, ffi::Buffer<DT> params,
+                           ffi::Buffer<ffi::S32> inc_ptr, ffi::Buffer<ffi::S32> inc_idx, ffi::ResultBuffer<DT> out,
+                           bool damping, int64_t min_parallel) {
+  const int64_t N = x.dimensions()[0];
+  const int64_t Q = weight.dimensions()[0];
+  if (sup.dimensions().size() != 2 || sup.dimensions()[0] != Q)
+    return ffi::Error::InvalidArgument("group_forces: support must be (Q, K)");
+  const int64_t K = sup.dimensions()[1];
+  if (grad.element_count() != 3 * K * Q || inc_ptr.element_count() != N + 1 || inc_idx.element_count() != K * Q)
+    return ffi::Error::InvalidArgument("group_forces: inconsistent shapes");
+  const T* p = params.typed_data();
+  const T lam = p[0], mu = p[1], phi = p[2], psi = p[3];
+  const int64_t plane = K * Q + 1;
+  thread_local std::vector<T> buf;
+  if (buf.size() < size_t(3 * plane)) buf.resize(3 * plane);
+  T* fe = buf.data();
+  for (int c = 0; c < 3; ++c) fe[c * plane + K * Q] = T(0);
+  const int64_t threads = std::max<int64_t>(1, pool.num_threads());
+  const int64_t parts = (K * Q >= 4 * min_parallel) ? std::min<int64_t>(threads, 8) : 1;
+  auto ppass = [&](int64_t lo, int64_t hi) {
+    if (damping)
+      point_pass<T, true>(lo, hi, K, Q, x.typed_data(), v.typed_data(), sup.typed_data(), grad.typed_data(),
+                          weight.typed_data(), lam, mu, phi, psi, fe);
+    else
+      point_pass<T, false>(lo, hi, K, Q, x.typed_data(), v.typed_data(), sup.typed_data(), grad.typed_data(),
+                           weight.typed_data(), lam, mu, phi, psi, fe);
+  };
+  parallel_for(pool, Q, parts, ppass);
+  auto npass = [&](int64_t lo, int64_t hi) {
+    node_pass<T>(lo, hi, plane, inc_ptr.typed_data(), inc_idx.typed_data(), fe, out->typed_data());
+  };
   parallel_for(pool, N, parts, npass);
   return ffi::Error::Success();
 }
@@ -171,3 +294,5 @@ ffi::Error TetForcesImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(heartfem_tet_forces_f32, (TetForcesImpl<float, ffi::F32>), HEARTFEM_BIND(ffi::F32));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(heartfem_tet_forces_f64, (TetForcesImpl<double, ffi::F64>), HEARTFEM_BIND(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(heartfem_group_forces_f32, (GroupForcesImpl<float, ffi::F32>), HEARTFEM_BIND(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(heartfem_group_forces_f64, (GroupForcesImpl<double, ffi::F64>), HEARTFEM_BIND(ffi::F64));
