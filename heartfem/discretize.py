@@ -34,6 +34,7 @@ __all__ = [
     "from_mesh",
     "NativeTets",
     "NativeGroup",
+    "SurfacePoints",
 ]
 
 
@@ -157,6 +158,49 @@ class NativeGroup:
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
+class SurfacePoints:
+    """Contact evaluation points of a refined surface (an EFG patch), padded to a capacity S.
+
+    The world position of point s is the coupled FE–MLS interpolation at its rest position,
+    ``x_s = Σ_k fe_value[s,k] x[fe_nodes[s,k]] + Σ_I phi[s,I] x[n_fe + I]`` (kept FE nodes of its
+    cell, then every particle slot I), and a force ``f_s`` on it acts on the nodes with the same
+    weights (virtual work; the weights sum to 1, so the total is ``f_s``).  The particle part is a
+    dense ``(S, P)`` matrix: one small matrix product instead of an XLA gather/scatter of S × K
+    entries, which costs milliseconds per step inside a scan on the CPU.
+
+    ``fe_nodes (S,4)`` int32, ``fe_value (S,4)``, ``phi (S,P)``, ``valid (S,1)`` 1/0 (padding).
+    """
+
+    fe_nodes: jax.Array
+    fe_value: jax.Array
+    phi: jax.Array
+    valid: jax.Array
+
+    def positions(self, x):
+        """``(S,3)`` world positions of the points for nodal positions ``x (N,3)``."""
+        n_fe = x.shape[0] - self.phi.shape[1]
+        fe = sum(self.fe_value[:, k:k + 1] * x[self.fe_nodes[:, k]] for k in range(self.fe_nodes.shape[1]))
+        return fe + self.phi @ x[n_fe:]
+
+    def spread(self, fs, n_nodes: int):
+        """Nodal forces ``(n_nodes,3)`` of point forces ``fs (S,3)`` (padding points dropped)."""
+        fs = fs * self.valid
+        n_fe = n_nodes - self.phi.shape[1]
+        f = jnp.zeros((n_fe, 3), fs.dtype).at[self.fe_nodes].add(self.fe_value[..., None] * fs[:, None, :])
+        return jnp.concatenate([f, self.phi.T @ fs])
+
+    def dense(self, n_nodes: int) -> np.ndarray:
+        """Host ``(S, n_nodes)`` interpolation matrix (padding rows zero)."""
+        S, P = self.phi.shape
+        B = np.zeros((S, n_nodes))
+        np.add.at(B, (np.repeat(np.arange(S), self.fe_nodes.shape[1]), np.asarray(self.fe_nodes).reshape(-1)),
+                  np.asarray(self.fe_value).reshape(-1))
+        B[:, n_nodes - P:] += np.asarray(self.phi)
+        return B * np.asarray(self.valid)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
 class NativeTets:
     """The first tet group in the native kernel's layout: ``tets (4,Q)``, ``grad (12,Q)`` with row
     ``3k+j`` = ∂N_k/∂u_j, ``weight (Q,)``, slot-major CSR incidence ``inc_ptr (N+1,)``,
@@ -181,7 +225,9 @@ class Discretization:
 
     Scenes with an EFG patch (:mod:`heartfem.efg`) also carry ``active (N,1)`` — 1 for nodes that
     move, 0 for FE nodes under the patch and unused particle slots, which are frozen — and
-    ``rest (N,3)``, the rest positions of all nodes including particles.  Both are None otherwise.
+    ``rest (N,3)``, the rest positions of all nodes including particles, and ``surface``, the
+    patch's contact points (:class:`SurfacePoints`).  All are None otherwise.  Because they live
+    in the (traced) discretization, a moved patch brings its own.
     """
 
     supports: tuple
@@ -193,6 +239,7 @@ class Discretization:
     active: jax.Array | None = None
     rest: jax.Array | None = None
     native_groups: tuple = ()
+    surface: SurfacePoints | None = None
 
     @property
     def dtype(self):
@@ -212,16 +259,20 @@ class Discretization:
             mass=self.mass.astype(dtype),
             native=nat,
             native_groups=ngs,
+            surface=None if self.surface is None else dataclasses.replace(
+                self.surface, fe_value=self.surface.fe_value.astype(dtype), phi=self.surface.phi.astype(dtype),
+                valid=self.surface.valid.astype(dtype)),
             active=cast(self.active),
             rest=cast(self.rest),
         )
 
 
 def discretize(groups: Sequence[QuadratureGroup], mass: np.ndarray, dtype=jnp.float32, *, active=None,
-               rest=None) -> Discretization:
+               rest=None, surface=None) -> Discretization:
     """Stack host groups and masses into a :class:`Discretization` of ``dtype``.
 
-    ``active (N,)`` and ``rest (N,3)``: optional, for scenes with an EFG patch (see the class)."""
+    ``active (N,)``, ``rest (N,3)`` and ``surface`` (host ``(fe_nodes (S,4), fe_value (S,4),
+    phi (S,P), valid (S,))``, see :class:`SurfacePoints`): optional, for scenes with an EFG patch."""
     mass = np.asarray(mass, dtype=np.float64)
     n_nodes = int(len(mass))
     for g in groups:
@@ -264,6 +315,9 @@ def discretize(groups: Sequence[QuadratureGroup], mass: np.ndarray, dtype=jnp.fl
         active=None if active is None else jnp.asarray(np.asarray(active, np.float64)[:, None], dtype),
         rest=None if rest is None else jnp.asarray(rest, dtype),
         native_groups=tuple(native_groups),
+        surface=None if surface is None else SurfacePoints(
+            fe_nodes=jnp.asarray(surface[0], jnp.int32), fe_value=jnp.asarray(surface[1], dtype),
+            phi=jnp.asarray(surface[2], dtype), valid=jnp.asarray(np.asarray(surface[3], np.float64)[:, None], dtype)),
     )
 
 

@@ -192,7 +192,17 @@ class Refinement:
     particles negative row-sum masses); ``min_neighbours``: supports are widened so that every
     quadrature point sees at least this many particles; ``lumping``: "row_sum" (MODEL.md §6;
     corrected MLS functions can make a row sum non-positive, which is refused) or "hrz" (the
-    consistent mass's diagonal scaled to the zone's mass: positive by construction).
+    consistent mass's diagonal scaled to the zone's mass: positive by construction) or "shepard"
+    (kept FE nodes their barycentric row sums, particles the removed nodes' share ``Σ_removed N_j``
+    split by Shepard functions ``w_I/Σ w``: positive, total mass exact, and no near-zero masses
+    for particles whose ``Σ φ_I²`` is small — those set the penalty-contact Δt under HRZ);
+    ``node_support``: support radius of the particles placed at removed FE nodes, ``node_support ·
+    h`` (None: ``d_max · H``, H the node's longest FE edge — supports that span the whole zone and
+    make every point's support, hence the kernel's K, large); quadrature and surface points are
+    covered either way by the ``min_neighbours`` widening.  ``surface_capacity``: contact points
+    of the patch surface (see :func:`build_patch`).  ``lattice_offset``: the particle lattice
+    starts this many spacings inside the EFG cells' bounding box (0.5: off its faces; 0: on them,
+    so a box-shaped body's surface near the tool carries particles at spacing h).
     """
 
     radius: float
@@ -204,16 +214,21 @@ class Refinement:
     particle_capacity: int | None = None
     cell_capacity: int | None = None
     support_capacity: int | None = None
+    surface_capacity: int | None = None
     min_removed_share: float = 0.5
     min_neighbours: int = 8
     lumping: str = "row_sum"
+    node_support: float | None = None
+    lattice_offset: float = 0.5
 
-    def with_capacities(self, n_particles: int, n_cells: int, support: int, slack: float = 1.5) -> "Refinement":
+    def with_capacities(self, n_particles: int, n_cells: int, support: int, n_surface: int = 0,
+                        slack: float = 1.5) -> "Refinement":
         return dataclasses.replace(
             self,
             particle_capacity=self.particle_capacity or int(np.ceil(slack * n_particles)),
             cell_capacity=self.cell_capacity or int(np.ceil(slack * n_cells)),
             support_capacity=self.support_capacity or int(np.ceil(1.25 * support)),
+            surface_capacity=self.surface_capacity or max(1, int(np.ceil(slack * n_surface))),
         )
 
 
@@ -240,15 +255,18 @@ class Patch:
     release_nbr: jax.Array
     release_phi: jax.Array
     refinement: Refinement
-    surface: jax.Array = None  # (P,1) 1 for particles placed at removed boundary FE nodes (contact)
+    surface: object = None  # heartfem.discretize.SurfacePoints: the contact points (also disc.surface)
 
 
-def _lattice_in_cells(X, tets, cells, h):
-    """Points of the lattice of spacing h inside the union of the given tets, with their host tet
-    and barycentric coordinates."""
+def _lattice_in_cells(X, tets, cells, h, offset=0.5):
+    """Points of the lattice of spacing h inside the union of the given tets (closed: points on
+    their faces count), with their host tet and barycentric coordinates.  The lattice starts
+    ``offset · h`` inside the cells' bounding box: 0.5 keeps particles off the box faces, 0 puts
+    them on the body's surface where that is a box face."""
     P = X[tets[cells]]  # (C,4,3)
     lo, hi = P.min(axis=(0, 1)), P.max(axis=(0, 1))
-    axes = [np.arange(lo[d] + 0.5 * h * 0.999, hi[d], h) for d in range(3)]
+    start = offset * h * 0.999 if offset > 0 else 0.0
+    axes = [np.arange(lo[d] + start, hi[d] + 1e-9 * h, h) for d in range(3)]
     if any(a.size == 0 for a in axes):
         return np.zeros((0, 3)), np.zeros(0, int), np.zeros((0, 4))
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
@@ -264,6 +282,37 @@ def _lattice_in_cells(X, tets, cells, h):
             if l4.min() >= -1e-12:
                 pts.append(grid[gi]), host.append(cells[c]), bary.append(l4)
                 break
+    return np.asarray(pts).reshape(-1, 3), np.asarray(host, int), np.asarray(bary).reshape(-1, 4)
+
+
+def _surface_lattice(mesh, X, cells, removed_mask, h):
+    """Contact points of the refined zone: a barycentric lattice of spacing ≈ h on every boundary
+    face owned by an EFG cell (``n = round(shortest edge / h)`` divisions per face, so on the
+    column's faces it is the surface node set of the uniform mesh of spacing h).
+
+    Points at kept FE nodes are left out (the FE contact already acts there).  Returns points
+    (S,3), host cell (S,), barycentric coordinates in the host (S,4).
+    """
+    faces, owner = mesh.boundary_faces(), mesh.boundary_face_tets()
+    in_zone = np.isin(owner, cells)
+    tets = np.asarray(mesh.tets)
+    pts, host, bary, seen = [], [], [], set()
+    for f, t in zip(faces[in_zone], owner[in_zone]):
+        L = np.linalg.norm(X[f] - X[np.roll(f, 1)], axis=1).min()
+        n = max(1, int(round(L / h)))
+        slot = [int(np.flatnonzero(tets[t] == a)[0]) for a in f]
+        for i in range(n + 1):
+            for j in range(n + 1 - i):
+                lam3 = np.array([i, j, n - i - j], np.float64) / n
+                y = lam3 @ X[f]
+                key = tuple(np.round(y / h * 1e6).astype(np.int64))
+                corner = int(np.argmax(lam3))
+                if key in seen or (lam3[corner] == 1.0 and not removed_mask[f[corner]]):
+                    continue
+                seen.add(key)
+                l4 = np.zeros(4)
+                l4[slot] = lam3
+                pts.append(y), host.append(t), bary.append(l4)
     return np.asarray(pts).reshape(-1, 3), np.asarray(host, int), np.asarray(bary).reshape(-1, 4)
 
 
@@ -305,7 +354,7 @@ def build_patch(mesh, refinement: Refinement, centre, *, density: float = 1.0, d
         raise EFGError(f"refinement zone at {c.tolist()} with radius {ref.radius} contains no (free) FE node")
     cells = np.flatnonzero(removed_mask[tets].any(axis=1))
     # particles: the removed nodes' positions plus the lattice inside the EFG cells
-    lat, lat_host, lat_bary = _lattice_in_cells(X, tets, cells, h)
+    lat, lat_host, lat_bary = _lattice_in_cells(X, tets, cells, h, ref.lattice_offset)
     far = cKDTree(X[removed]).query(lat)[0] > 0.4 * h if len(lat) else np.zeros(0, bool)
     # only where the removed nodes dominate the FE interpolation: particles deep in the transition
     # (Σ_removed N_j small) get negative row-sum masses from the corrected MLS
@@ -325,7 +374,8 @@ def build_patch(mesh, refinement: Refinement, centre, *, density: float = 1.0, d
     H = np.zeros(N)
     np.maximum.at(H, edges[:, 0], elen)
     np.maximum.at(H, edges[:, 1], elen)
-    radii = np.concatenate([ref.d_max * np.maximum(H[removed], h), np.full(len(lat), ref.d_max * h)])
+    r_nodes = ref.d_max * np.maximum(H[removed], h) if ref.node_support is None else np.full(removed.size, ref.node_support * h)
+    radii = np.concatenate([r_nodes, np.full(len(lat), ref.d_max * h)])
     lam_ref, w_ref = _reference_rule(ref.subdivisions, ref.gauss)
     M = len(w_ref)
     grad_fe, vol = tet_gradients(X, tets)
@@ -333,18 +383,27 @@ def build_patch(mesh, refinement: Refinement, centre, *, density: float = 1.0, d
     qw = (w_ref[None, :] * vol[cells, None]).reshape(-1)
     qlam = np.broadcast_to(lam_ref, (len(cells), M, 4)).reshape(-1, 4)
     qcell = np.repeat(cells, M)
-    # every quadrature point must see its k nearest particles: widen their supports where needed
+    # contact points on the patch surface; those with a removed FE node in their cell need particles
+    sx, s_host, s_bary = _surface_lattice(mesh, X, cells, removed_mask, h)
+    s_rem = (s_bary * removed_mask[tets[s_host]]).sum(axis=1) > 0
+    # every quadrature (and such surface) point must see its k nearest particles: widen their supports
     tree = cKDTree(parts)
     k = min(ref.min_neighbours, n_p)
-    dist, near = tree.query(qx, k=k)
-    dist, near = dist.reshape(len(qx), k), near.reshape(len(qx), k)
+    cover = np.concatenate([qx, sx[s_rem]])
+    dist, near = tree.query(cover, k=k)
+    dist, near = dist.reshape(len(cover), k), near.reshape(len(cover), k)
     np.maximum.at(radii, near.reshape(-1), 1.05 * dist.reshape(-1))
     counts = (np.linalg.norm(qx[:, None, :] - parts[None, :, :], axis=2) < radii[None, :]).sum(axis=1)
-    ref = ref.with_capacities(n_p, len(cells), int(counts.max(initial=4)))
+    if s_rem.any():
+        s_counts = (np.linalg.norm(sx[s_rem, None, :] - parts[None], axis=2) < radii[None, :]).sum(axis=1)
+        counts = np.concatenate([counts, s_counts])
+    ref = ref.with_capacities(n_p, len(cells), int(counts.max(initial=4)), len(sx))
     P_cap, C_cap, Kp = ref.particle_capacity, ref.cell_capacity, ref.support_capacity
-    if n_p > P_cap or len(cells) > C_cap:
-        raise EFGError(f"patch at {c.tolist()} needs {n_p} particles and {len(cells)} cells; capacities are "
-                       f"{P_cap} and {C_cap} (raise Refinement.particle_capacity / cell_capacity)")
+    S_cap = ref.surface_capacity
+    if n_p > P_cap or len(cells) > C_cap or len(sx) > S_cap:
+        raise EFGError(f"patch at {c.tolist()} needs {n_p} particles, {len(cells)} cells and {len(sx)} surface "
+                       f"points; capacities are {P_cap}, {C_cap} and {S_cap} (raise Refinement.particle_capacity "
+                       "/ cell_capacity / surface_capacity)")
     nbr = neighbours(qx, parts, radii, Kp)
     # corrected MLS right-hand side b = Σ_removed N_j p(x_j) about x̄ = x_q
     qnodes = tets[qcell]  # (Q,4)
@@ -386,8 +445,16 @@ def build_patch(mesh, refinement: Refinement, centre, *, density: float = 1.0, d
         diag = np.zeros(n_all)
         np.add.at(diag, sup, wq[:, None] * val**2)
         mass += density * wq.sum() * diag / diag.sum()
+    elif ref.lumping == "shepard":  # particle share R = Σ_removed N_j split by Shepard functions
+        wI = np.where(valid, np.asarray(weight_function(np.linalg.norm(qx[:, None, :] - parts[np.maximum(nbr, 0)],
+                                                                       axis=-1) / radii[np.maximum(nbr, 0)],
+                                                        ref.weight)[0]), 0.0)
+        share = (qlam * rem_slot).sum(axis=1)  # (Q,)
+        shep = wI / wI.sum(axis=1, keepdims=True)
+        np.add.at(mass, sup[:Q, :4], density * qw[:, None] * val[:Q, :4])
+        np.add.at(mass, sup[:Q, 4:], density * (qw * share)[:, None] * shep)
     else:
-        raise ValueError(f"unknown lumping {ref.lumping!r}; choose 'row_sum' or 'hrz'")
+        raise ValueError(f"unknown lumping {ref.lumping!r}; choose 'row_sum', 'hrz' or 'shepard'")
     bad = np.flatnonzero(mass[N:N + n_p] <= 1e-3 * density * h**3)
     if bad.size:
         raise EFGError(f"particle {int(bad[0])} at {np.round(parts[bad[0]], 6).tolist()} gets lumped mass "
@@ -400,7 +467,9 @@ def build_patch(mesh, refinement: Refinement, centre, *, density: float = 1.0, d
     active[removed] = 0.0
     active[N + n_p:] = 0.0
     rest = np.concatenate([X, parts, np.broadcast_to(c, (P_cap - n_p, 3))])
-    disc = discretize(groups, mass, dtype, active=active, rest=rest)
+    surface = _surface_interpolation(sx, s_host, s_bary, s_rem, X, tets, removed_mask, grad_fe, parts, radii, h,
+                                     ref, N, P_cap, S_cap)
+    disc = discretize(groups, mass, dtype, active=active, rest=rest, surface=surface)
     # maps: FE → particles (barycentric in the host tet), particles → removed FE nodes (plain MLS)
     interp_nodes = np.zeros((P_cap, 4), np.int64)
     interp_bary = np.zeros((P_cap, 4))
@@ -414,12 +483,48 @@ def build_patch(mesh, refinement: Refinement, centre, *, density: float = 1.0, d
     rp = np.zeros((R_cap, Kp))
     rn[: removed.size] = np.maximum(rnbr, 0)
     rp[: removed.size] = np.where(rnbr >= 0, rphi, 0.0)
-    surf = np.zeros((P_cap, 1))
-    surf[: removed.size, 0] = np.isin(removed, np.unique(mesh.boundary_faces()))
-    return Patch(disc=disc, n_fe=N, centre=c, n_particles=n_p, n_cells=len(cells), surface=jnp.asarray(surf, dtype),
+    return Patch(disc=disc, n_fe=N, centre=c, n_particles=n_p, n_cells=len(cells), surface=disc.surface,
                  interp_nodes=jnp.asarray(interp_nodes, jnp.int32), interp_bary=jnp.asarray(interp_bary, dtype),
                  removed=jnp.asarray(rem_pad, jnp.int32), release_nbr=jnp.asarray(rn, jnp.int32),
                  release_phi=jnp.asarray(rp, dtype), refinement=ref)
+
+
+def _surface_interpolation(sx, host, bary, reach, X, tets, removed_mask, grad_fe, parts, radii, h, ref, N, P_cap,
+                           S_cap):
+    """Host arrays ``(fe_nodes (S_cap,4), fe_value (S_cap,4), phi (S_cap,P_cap), valid (S_cap,))`` of the coupled
+    interpolation at the contact points: kept FE nodes of the host cell with their barycentric
+    weights, particles with the corrected MLS ``φ_I`` (b = Σ_removed N_j p(x_j), as in the EFG
+    group), so ``x_s = Σ_kept N_j x_j + Σ_I φ_I x_I`` reproduces linear fields exactly."""
+    Kp = ref.support_capacity
+    S = len(sx)
+    fe_nodes = np.zeros((S_cap, 4), np.int64)
+    fe_val = np.zeros((S_cap, 4))
+    phi_d = np.zeros((S_cap, P_cap))
+    valid = np.zeros(S_cap)
+    if S == 0:
+        return fe_nodes, fe_val, phi_d, valid
+    nodes = tets[host]
+    rem = removed_mask[nodes]
+    fe_nodes[:S] = np.where(rem, 0, nodes)
+    fe_val[:S] = np.where(rem, 0.0, bary)
+    valid[:S] = 1.0
+    idx = np.flatnonzero(reach)
+    if idx.size:
+        y = sx[idx]
+        nbr = neighbours(y, parts, radii, Kp)
+        pj = np.concatenate([np.ones(nodes[idx].shape + (1,)), (X[nodes[idx]] - y[:, None, :]) / h], axis=-1)
+        lam_rem = np.where(rem[idx], bary[idx], 0.0)
+        b = np.einsum("qj,qja->qa", lam_rem, pj)
+        db = np.einsum("qja,qjc->qac", pj, np.where(rem[idx][..., None], grad_fe[host[idx]], 0.0))
+        phi, _, mineig = _padded_mls(y, parts, radii, nbr, h, ref.weight, P_cap, S_cap, b, db)
+        if np.any(mineig < 1e-10):
+            m = int(np.argmin(mineig))
+            raise EFGError(f"MLS moment matrix at surface point {np.round(y[m], 6).tolist()} is singular: its "
+                           "particles are (nearly) coplanar (increase d_max)")
+        ok = nbr >= 0
+        rows = np.repeat(idx, nbr.shape[1])
+        np.add.at(phi_d, (rows[ok.reshape(-1)], nbr.reshape(-1)[ok.reshape(-1)]), phi.reshape(-1)[ok.reshape(-1)])
+    return fe_nodes, fe_val, phi_d, valid
 
 
 def inactive_patch(mesh, refinement: Refinement, *, density: float = 1.0, dtype=jnp.float32):
@@ -444,7 +549,9 @@ def inactive_patch(mesh, refinement: Refinement, *, density: float = 1.0, dtype=
     np.add.at(mass, tets, density * (vol / 4.0)[:, None] * np.ones((1, 4)))
     active = np.concatenate([np.ones(N), np.zeros(P_cap)])
     rest = np.concatenate([X, np.broadcast_to(X.mean(0), (P_cap, 3))])
-    return discretize(groups, mass, dtype, active=active, rest=rest)
+    S_cap = ref.surface_capacity or 1
+    surface = (np.zeros((S_cap, 4), np.int64), np.zeros((S_cap, 4)), np.zeros((S_cap, P_cap)), np.zeros(S_cap))
+    return discretize(groups, mass, dtype, active=active, rest=rest, surface=surface)
 
 
 def activate(state, patch: Patch):

@@ -117,7 +117,7 @@ class Model:
             self._keep = keep
             self.patch = build_patch(mesh, scene.refinement, scene.refinement_centre, density=scene.density,
                                      dtype=self.dtype, keep=keep)
-            # penalty contact acts on particles too (their positions replace the FE surface)
+            # penalty contact acts on the patch's surface points too (x_s = Σ N x, force spread by N)
             self._particle_forces = [fn for b in self.bound if b.name == "tool" for _, fn in b.terms]
             self._use(self.patch.disc)
         else:
@@ -168,10 +168,13 @@ class Model:
         if self.patch is None or f is None:
             return f
         f = f * self.disc.active[:N]  # nodes under the patch are frozen: no load on them
-        fp = jnp.zeros_like(x[N:])
-        for fn in self._particle_forces:  # only the particles that carry the boundary
-            fp = fp + fn(x[N:, None, :], t)[:, 0, :] * self.patch.surface
-        return jnp.concatenate([f, fp])
+        f = jnp.concatenate([f, jnp.zeros_like(x[N:])])
+        surf = self.disc.surface  # of the discretization in use: a moved patch brings its own
+        if self._particle_forces and surf is not None:
+            xs = surf.positions(x)
+            fs = sum(fn(xs[:, None, :], t)[:, 0, :] for fn in self._particle_forces)
+            f = f + surf.spread(fs, x.shape[0])
+        return f
 
     def force(self, x, v, params, t):
         """Total nodal force (N,3): internal (eq 8) plus every effect's."""
@@ -268,14 +271,16 @@ class Model:
         return self._omega_cache[key]
 
     def penalty_omega(self) -> float:
-        """``max sqrt(k/m_a)`` over the nodes a penalty tool can touch (0 without a tool)."""
+        """``max sqrt(k/m_a)`` over the nodes a penalty tool can touch (0 without a tool).
+
+        With a patch, the surface points add a contact stiffness ``K_c = k Σ_s N_s N_sᵀ`` (N_s the
+        point's interpolation weights); their share is ``sqrt(λ_max(M^-½ K_c M^-½))`` with every
+        point in contact (the worst case)."""
         w = max((b.penalty_omega for b in self.bound if b.penalty_omega), default=0.0)
-        if self.patch is not None and self._particle_forces:  # the tool also touches particles
-            N = self.n_fe
-            m = np.asarray(self.disc.mass)[N:][np.asarray(self.disc.active)[N:, 0] > 0]
+        surf = self.disc.surface
+        if self.patch is not None and self._particle_forces and surf is not None:
             k = max(b.penalty_k for b in self.bound)
-            if m.size:
-                w = max(w, float(np.sqrt(k / m.min())))
+            w = max(w, float(np.sqrt(k * _surface_lambda_max(surf, np.asarray(self.disc.mass, np.float64)))))
         return w
 
     def stable_dt(self, params) -> float:
@@ -312,6 +317,15 @@ class Model:
         _, a = self.constrain(State(x, a), t)  # fixed nodes: zero acceleration
         _, vv = self.constrain(State(x, v), t)
         return (vv, a)
+
+
+def _surface_lambda_max(surf, mass) -> float:
+    """``λ_max(M^-½ (Σ_s N_s N_sᵀ) M^-½)`` of the surface points ``surf`` (per unit stiffness)."""
+    import scipy.sparse as sp
+
+    B = sp.csr_matrix(surf.dense(len(mass))) @ sp.diags(1.0 / np.sqrt(mass))
+    G = (B @ B.T).toarray()  # S×S: the same non-zero spectrum as M^-½ BᵀB M^-½
+    return float(np.linalg.eigvalsh(G).max()) if G.size else 0.0
 
 
 def simulate(model: Model, state0: State, params, dt, n_steps: int, save_every: int = 1, t0=0.0,

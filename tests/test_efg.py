@@ -88,10 +88,10 @@ def test_coupled_patch_test(x64, rng):
 
 def _coupled_model(damping=False, effects=(), integrator="symplectic", **kw):
     mesh = hf.shapes.column(2)
+    centre = kw.pop("centre", (0.5, 0.5, 4.0))
     ref = Refinement(radius=0.6, spacing=0.25, lumping="hrz", particle_capacity=60, cell_capacity=80,
-                     support_capacity=56, **kw)
-    scene = hf.Scene(mesh, effects, damping=damping, dtype="float64", refinement=ref,
-                     refinement_centre=(0.5, 0.5, 4.0))
+                     support_capacity=56, surface_capacity=100, **kw)
+    scene = hf.Scene(mesh, effects, damping=damping, dtype="float64", refinement=ref, refinement_centre=centre)
     return mesh, scene.compile(integrator)
 
 
@@ -215,3 +215,74 @@ def test_native_k_slot_kernel_equals_jax_primal_and_jvp(x64, rng, damping):
         assert np.abs(a - b).max() <= 1e-12 * np.abs(b).max()
     # the particles' rows really come from the group kernel: non-zero, and the padded slots add nothing
     assert np.abs(np.asarray(out[True][0])[mesh.n_nodes:mesh.n_nodes + p.n_particles]).max() > 0
+
+
+def test_surface_point_contact_under_rigid_translation_equals_the_uniform_fe_surface(x64, rng):
+    """The tool acts on the patch's surface points (x_s = Σ N x, force spread back by N): under a
+    rigid translation of body and tool, the patched coarse column feels exactly the contact force
+    of the uniform mesh of the patch spacing (whose surface nodes are those points), and the
+    force on the nodes sums to the force on the points."""
+    t = rng.normal(size=(1, 3)) * 0.3
+    c = np.array([0.5, 0.5, 4.15]) + t[0]
+    tool = hf.SphereTool(radius=0.3, stiffness=1e3, times=(0.0,), centers=(tuple(c),))
+    ref = Refinement(radius=0.6, spacing=0.25, lumping="shepard", gauss=1)
+    coarse = hf.Scene(hf.shapes.column(2), (tool,), dtype="float64", refinement=ref,
+                      refinement_centre=(0.5, 0.5, 4.2)).compile()
+    fine = hf.Scene(hf.shapes.column(4), (tool,), dtype="float64").compile()
+    x = coarse.X + t
+    f = np.asarray(coarse.external_force(x, x * 0, 0.0))
+    xf = fine.X + t
+    f_fine = np.asarray(fine.external_force(xf, xf * 0, 0.0))
+    touched = int((np.linalg.norm(np.asarray(xf) - c, axis=1) < 0.3).sum())
+    assert touched >= 5  # several fine nodes in contact: the coarse FE alone would see one node
+    np.testing.assert_allclose(f.sum(0), f_fine.sum(0), rtol=1e-10, atol=1e-10)
+    surf = coarse.disc.surface
+    xs = np.asarray(surf.positions(x))[np.asarray(surf.valid)[:, 0] > 0]
+    Xs = np.asarray(surf.positions(coarse.X))[np.asarray(surf.valid)[:, 0] > 0]
+    np.testing.assert_allclose(xs, Xs + t, atol=1e-12)  # linear fields are reproduced at the points
+    # the nodes under the patch are frozen and take no load; particles carry it
+    N = coarse.n_fe
+    assert np.abs(f[:N][np.asarray(coarse.disc.active)[:N, 0] == 0]).max() == 0
+    assert np.abs(f[N:]).max() > 0
+
+
+def test_moved_patch_brings_its_own_contact_surface(x64):
+    """After a move the contact acts on the moved patch's surface points (they live in the traced
+    discretization), not on the first placement's: a patch placed away from the tool and moved
+    under it feels the same contact as one placed there from the start, and vice versa."""
+    tool = hf.SphereTool(radius=0.3, stiffness=1e3, times=(0.0,), centers=((0.5, 0.5, 4.15),))
+    effects = (hf.FixedNodes("bottom"), tool)
+    mesh, far = _coupled_model(effects=effects, centre=(0.5, 0.5, 2.0))
+    _, near = _coupled_model(effects=effects)
+    moved = far.place_patch((0.5, 0.5, 4.0))
+    x = near.X
+    f_near = np.asarray(near.external_force(x, x * 0, 0.0))
+    f_moved = np.asarray(far.with_disc(moved.disc).external_force(x, x * 0, 0.0))
+    assert np.abs(f_near[mesh.n_nodes:]).max() > 0  # particles carry contact load
+    np.testing.assert_allclose(f_moved, f_near, atol=1e-12)
+    back = np.asarray(near.with_disc(far.patch.disc).external_force(far.X, far.X * 0, 0.0))
+    plain = hf.Scene(mesh, effects, dtype="float64").compile()
+    np.testing.assert_allclose(back[: mesh.n_nodes], np.asarray(plain.external_force(plain.X, plain.X * 0, 0.0)),
+                               atol=1e-12)
+    np.testing.assert_allclose(back[mesh.n_nodes:], 0.0, atol=1e-12)
+    # inside simulate the disc argument decides too: one step on the moved patch equals its view
+    s0 = hf.State(x, x * 0)
+    th = far.params(hf.Params(250.0, 100.0, 0.0, 0.0))
+    a = np.asarray(hf.simulate(far, s0, th, 1e-4, 1, 1, disc=moved.disc, monitor=False).x[-1])
+    b = np.asarray(near(s0, th, 1e-4, 0.0).x)
+    np.testing.assert_allclose(a, b, atol=1e-12)
+
+
+def test_shepard_masses_are_positive_and_exact_in_total(x64):
+    """'shepard' lumping: every active node positive, the total the body's mass, and no
+    near-zero particle masses (smallest ≥ 1/10 of ρh³·share, unlike HRZ)."""
+    mesh = hf.shapes.column(2)
+    out = {}
+    for lump in ("hrz", "shepard"):
+        ref = Refinement(radius=0.6, spacing=1 / 6, lumping=lump, gauss=1)
+        p = build_patch(mesh, ref, (0.5, 0.5, 4.2), density=2.0, dtype=jnp.float64)
+        m, act = np.asarray(p.disc.mass), np.asarray(p.disc.active)[:, 0] > 0
+        assert np.all(m[act] > 0)
+        np.testing.assert_allclose(m[act].sum(), 2.0 * 4.0, rtol=1e-10)
+        out[lump] = m[mesh.n_nodes:mesh.n_nodes + p.n_particles].min()
+    assert out["shepard"] > 3 * out["hrz"], out
