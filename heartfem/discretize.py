@@ -180,14 +180,16 @@ class SurfacePoints:
         """``(S,3)`` world positions of the points for nodal positions ``x (N,3)``."""
         n_fe = x.shape[0] - self.phi.shape[1]
         fe = sum(self.fe_value[:, k:k + 1] * x[self.fe_nodes[:, k]] for k in range(self.fe_nodes.shape[1]))
-        return fe + self.phi @ x[n_fe:]
+        xp = x[n_fe:]
+        # three matrix-vector products: XLA's CPU dot of an (S,P)@(P,3) is 2-3× slower
+        return fe + jnp.stack([self.phi @ xp[:, d] for d in range(3)], axis=-1)
 
     def spread(self, fs, n_nodes: int):
         """Nodal forces ``(n_nodes,3)`` of point forces ``fs (S,3)`` (padding points dropped)."""
         fs = fs * self.valid
         n_fe = n_nodes - self.phi.shape[1]
         f = jnp.zeros((n_fe, 3), fs.dtype).at[self.fe_nodes].add(self.fe_value[..., None] * fs[:, None, :])
-        return jnp.concatenate([f, self.phi.T @ fs])
+        return jnp.concatenate([f, jnp.stack([fs[:, d] @ self.phi for d in range(3)], axis=-1)])
 
     def dense(self, n_nodes: int) -> np.ndarray:
         """Host ``(S, n_nodes)`` interpolation matrix (padding rows zero)."""

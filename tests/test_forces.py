@@ -92,14 +92,18 @@ def test_native_kernel_matches_reference(x64, rng, dtype, tol, damping):
     disc = from_mesh(mesh, 1.0, dtype)
     x = jnp.asarray(mesh.points * (1 + 0.05 * rng.normal(size=mesh.points.shape)), dtype)
     v = jnp.asarray(rng.normal(size=mesh.points.shape), dtype)
-    f_nat = np.asarray(jax.jit(hf.internal_force, static_argnums=4)(x, v, TH, disc, damping))
+    # a fresh function per jit: use_native is read at trace time, and jitting hf.internal_force
+    # itself twice would reuse the first trace (comparing the native kernel with itself)
+    f_nat = np.asarray(jax.jit(lambda *a: hf.internal_force(*a), static_argnums=4)(x, v, TH, disc, damping))
     forces.use_native(False)
     try:
-        f_ref = np.asarray(jax.jit(hf.internal_force, static_argnums=4)(x, v, TH, disc, damping))
+        f_ref = np.asarray(jax.jit(lambda *a: hf.internal_force(*a), static_argnums=4)(x, v, TH, disc, damping))
     finally:
         forces.use_native(True)
     scale = np.abs(f_ref).max()
     assert np.abs(f_nat - f_ref).max() <= tol * scale
+    if dtype == "float64":  # two implementations: rounding differs somewhere (not the same trace)
+        assert np.abs(f_nat - f_ref).max() > 0
 
 
 def test_native_derivatives_equal_reference(x64, rng):
