@@ -17,7 +17,13 @@ are *removed*; in every element touching a removed node (an "EFG cell") the disp
 A :class:`Refinement` is static (capacities, spacing, weights); :func:`build_patch` places it at
 a centre and returns fixed-shape arrays — a :class:`~heartfem.discretize.Discretization` with
 one more quadrature group — so moving the patch reuses the compiled step.  Masses are row sums
-of the consistent mass (``m_a = ρ Σ_q w_q N_a(x_q)``).
+of the consistent mass (``m_a = ρ Σ_q w_q N_a(x_q)``), or HRZ / Shepard lumps (:class:`Refinement`).
+
+Contact: MLS parameters are not displacements, so a tool does not act on particles but on the
+patch's *surface points* — a lattice of spacing ≈ h on the boundary faces of the EFG cells — at
+their interpolated positions ``x_s = Σ_kept N_j x_j + Σ_I φ_I x_I``, and the penalty force goes
+back to the nodes with the same weights (:class:`~heartfem.discretize.SurfacePoints`, carried by
+the discretization so that a moved patch brings its own).
 """
 
 from __future__ import annotations
