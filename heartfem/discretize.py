@@ -33,6 +33,8 @@ __all__ = [
     "discretize",
     "from_mesh",
     "NativeTets",
+    "NativeGroup",
+    "SurfacePoints",
 ]
 
 
@@ -117,6 +119,88 @@ def _slot_incidence(support: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.n
     return ptr, rows[order].astype(np.int32)
 
 
+def _point_incidence(support: np.ndarray, grad: np.ndarray, weight: np.ndarray,
+                     n_nodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """CSR incidence of a K-slot group in the point-major numbering ``q*K + k`` of the group kernel.
+
+    Only slots that can carry force are listed: a point with zero weight (capacity padding) or a
+    slot with a zero gradient (support padding, removed FE nodes) has exactly zero slot force, so
+    leaving it out changes no sum — and keeps the padding's node 0 from collecting thousands of
+    zeros.  ``idx`` always has length ``Q*K`` (fixed shapes for a moved patch): entries past
+    ``ptr[N]`` point at the kernel's zero pad entry ``Q*K`` and are never read.
+    """
+    Q, K = support.shape
+    live = (weight[:, None] != 0) & np.any(grad != 0, axis=-1)  # (Q,K)
+    slots = np.flatnonzero(live.reshape(-1))
+    nodes = support.reshape(-1)[slots]
+    order = np.argsort(nodes, kind="stable")
+    counts = np.bincount(nodes, minlength=n_nodes)
+    ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
+    idx = np.full(Q * K, Q * K, np.int32)
+    idx[: slots.size] = slots[order]
+    return ptr, idx
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class NativeGroup:
+    """A K-slot group (e.g. EFG points) in the native group kernel's point-major layout:
+    ``support (Q,K)`` int32, ``grad (Q,3,K)`` with ``grad[q,j,k]`` = ∂N_k/∂X_j, ``weight (Q,)``,
+    CSR incidence over the live slots ``inc_ptr (N+1,)``, ``inc_idx (Q·K,)`` (see
+    :func:`_point_incidence`)."""
+
+    support: jax.Array
+    grad: jax.Array
+    weight: jax.Array
+    inc_ptr: jax.Array
+    inc_idx: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SurfacePoints:
+    """Contact evaluation points of a refined surface (an EFG patch), padded to a capacity S.
+
+    The world position of point s is the coupled FE–MLS interpolation at its rest position,
+    ``x_s = Σ_k fe_value[s,k] x[fe_nodes[s,k]] + Σ_I phi[s,I] x[n_fe + I]`` (kept FE nodes of its
+    cell, then every particle slot I), and a force ``f_s`` on it acts on the nodes with the same
+    weights (virtual work; the weights sum to 1, so the total is ``f_s``).  The particle part is a
+    dense ``(S, P)`` matrix: one small matrix product instead of an XLA gather/scatter of S × K
+    entries, which costs milliseconds per step inside a scan on the CPU.
+
+    ``fe_nodes (S,4)`` int32, ``fe_value (S,4)``, ``phi (S,P)``, ``valid (S,1)`` 1/0 (padding).
+    """
+
+    fe_nodes: jax.Array
+    fe_value: jax.Array
+    phi: jax.Array
+    valid: jax.Array
+
+    def positions(self, x):
+        """``(S,3)`` world positions of the points for nodal positions ``x (N,3)``."""
+        n_fe = x.shape[0] - self.phi.shape[1]
+        fe = sum(self.fe_value[:, k:k + 1] * x[self.fe_nodes[:, k]] for k in range(self.fe_nodes.shape[1]))
+        xp = x[n_fe:]
+        # three matrix-vector products: XLA's CPU dot of an (S,P)@(P,3) is 2-3× slower
+        return fe + jnp.stack([self.phi @ xp[:, d] for d in range(3)], axis=-1)
+
+    def spread(self, fs, n_nodes: int):
+        """Nodal forces ``(n_nodes,3)`` of point forces ``fs (S,3)`` (padding points dropped)."""
+        fs = fs * self.valid
+        n_fe = n_nodes - self.phi.shape[1]
+        f = jnp.zeros((n_fe, 3), fs.dtype).at[self.fe_nodes].add(self.fe_value[..., None] * fs[:, None, :])
+        return jnp.concatenate([f, jnp.stack([fs[:, d] @ self.phi for d in range(3)], axis=-1)])
+
+    def dense(self, n_nodes: int) -> np.ndarray:
+        """Host ``(S, n_nodes)`` interpolation matrix (padding rows zero)."""
+        S, P = self.phi.shape
+        B = np.zeros((S, n_nodes))
+        np.add.at(B, (np.repeat(np.arange(S), self.fe_nodes.shape[1]), np.asarray(self.fe_nodes).reshape(-1)),
+                  np.asarray(self.fe_value).reshape(-1))
+        B[:, n_nodes - P:] += np.asarray(self.phi)
+        return B * np.asarray(self.valid)
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class NativeTets:
@@ -138,11 +222,14 @@ class Discretization:
 
     ``supports[g] (Q_g, K_g)`` int32, ``grads[g] (Q_g, K_g, 3)``, ``weights[g] (Q_g,)``;
     ``mass (N,)`` lumped nodal masses; ``native``: group 0 again in the native CPU kernel's layout
-    when it is a linear-tet group (else None).  ``n_nodes`` is static.
+    when it is a linear-tet group (else None); ``native_groups``: one entry per further group, its
+    :class:`NativeGroup` layout for the K-slot kernel.  ``n_nodes`` is static.
 
     Scenes with an EFG patch (:mod:`heartfem.efg`) also carry ``active (N,1)`` — 1 for nodes that
     move, 0 for FE nodes under the patch and unused particle slots, which are frozen — and
-    ``rest (N,3)``, the rest positions of all nodes including particles.  Both are None otherwise.
+    ``rest (N,3)``, the rest positions of all nodes including particles, and ``surface``, the
+    patch's contact points (:class:`SurfacePoints`).  All are None otherwise.  Because they live
+    in the (traced) discretization, a moved patch brings its own.
     """
 
     supports: tuple
@@ -153,6 +240,8 @@ class Discretization:
     n_nodes: int = dataclasses.field(metadata=dict(static=True))
     active: jax.Array | None = None
     rest: jax.Array | None = None
+    native_groups: tuple = ()
+    surface: SurfacePoints | None = None
 
     @property
     def dtype(self):
@@ -163,22 +252,29 @@ class Discretization:
         if nat is not None:
             nat = dataclasses.replace(nat, grad=nat.grad.astype(dtype), weight=nat.weight.astype(dtype))
         cast = lambda a: None if a is None else a.astype(dtype)  # noqa: E731
+        ngs = tuple(dataclasses.replace(g, grad=g.grad.astype(dtype), weight=g.weight.astype(dtype))
+                    for g in self.native_groups)
         return dataclasses.replace(
             self,
             grads=tuple(g.astype(dtype) for g in self.grads),
             weights=tuple(w.astype(dtype) for w in self.weights),
             mass=self.mass.astype(dtype),
             native=nat,
+            native_groups=ngs,
+            surface=None if self.surface is None else dataclasses.replace(
+                self.surface, fe_value=self.surface.fe_value.astype(dtype), phi=self.surface.phi.astype(dtype),
+                valid=self.surface.valid.astype(dtype)),
             active=cast(self.active),
             rest=cast(self.rest),
         )
 
 
 def discretize(groups: Sequence[QuadratureGroup], mass: np.ndarray, dtype=jnp.float32, *, active=None,
-               rest=None) -> Discretization:
+               rest=None, surface=None) -> Discretization:
     """Stack host groups and masses into a :class:`Discretization` of ``dtype``.
 
-    ``active (N,)`` and ``rest (N,3)``: optional, for scenes with an EFG patch (see the class)."""
+    ``active (N,)``, ``rest (N,3)`` and ``surface`` (host ``(fe_nodes (S,4), fe_value (S,4),
+    phi (S,P), valid (S,))``, see :class:`SurfacePoints`): optional, for scenes with an EFG patch."""
     mass = np.asarray(mass, dtype=np.float64)
     n_nodes = int(len(mass))
     for g in groups:
@@ -200,6 +296,17 @@ def discretize(groups: Sequence[QuadratureGroup], mass: np.ndarray, dtype=jnp.fl
             inc_ptr=jnp.asarray(ptr),
             inc_idx=jnp.asarray(idx),
         )
+    native_groups = []
+    for g in groups[1:]:
+        sup = np.maximum(g.support, 0)
+        ptr, idx = _point_incidence(sup, g.grad, g.weight, n_nodes)
+        native_groups.append(NativeGroup(
+            support=jnp.asarray(sup, jnp.int32),
+            grad=jnp.asarray(np.swapaxes(g.grad, 1, 2), dtype),
+            weight=jnp.asarray(g.weight, dtype),
+            inc_ptr=jnp.asarray(ptr),
+            inc_idx=jnp.asarray(idx),
+        ))
     return Discretization(
         supports=tuple(jnp.asarray(np.maximum(g.support, 0), jnp.int32) for g in groups),
         grads=tuple(jnp.asarray(g.grad, dtype) for g in groups),
@@ -209,6 +316,10 @@ def discretize(groups: Sequence[QuadratureGroup], mass: np.ndarray, dtype=jnp.fl
         n_nodes=n_nodes,
         active=None if active is None else jnp.asarray(np.asarray(active, np.float64)[:, None], dtype),
         rest=None if rest is None else jnp.asarray(rest, dtype),
+        native_groups=tuple(native_groups),
+        surface=None if surface is None else SurfacePoints(
+            fe_nodes=jnp.asarray(surface[0], jnp.int32), fe_value=jnp.asarray(surface[1], dtype),
+            phi=jnp.asarray(surface[2], dtype), valid=jnp.asarray(np.asarray(surface[3], np.float64)[:, None], dtype)),
     )
 
 
