@@ -23,6 +23,9 @@ crushing to inversion (St Venant–Kirchhoff's collapse: the monitor must stop w
 element), a tool pushed far in, very stiff and very weak damping, tiny and huge densities, Δt at
 0.95× each integrator's limit on the column and the LV, and Δt above the limit.
 :func:`drift` compares float32 with float64 over 10⁵ undamped symplectic steps.
+:func:`inversion_study` runs a case under St Venant–Kirchhoff and under the inversion-safe
+clamped-stretch law (``Scene(law="clamped_svk")``, :mod:`heartfem.invertible`), monitor off, and
+records min det F and the energy per frame.
 
 A case takes extra ``Scene`` keyword arguments (``Case.scene``; the config's
 ``scene_overrides.<case> = {...}``), so a scene option such as an inversion-safe material can be
@@ -153,6 +156,22 @@ class Outcome:
         return d
 
 
+def _impact(v0: float):
+    """Initial state: at rest position, velocity ``−v0 · z/z_max`` along z (a uniform compression
+    rate v0/H of the whole block, fixed bottom: a drop impact)."""
+    def init(model):
+        X = model.mesh.points
+        v = np.zeros_like(X)
+        v[:, 2] = -v0 * X[:, 2] / X[:, 2].max()
+        return model.initial_state(v=v)
+
+    return init
+
+
+def _slab():
+    return hf.shapes.column(2, size=(1.0, 1.0, 0.5))
+
+
 def _lv():
     return hf.shapes.lv_ellipsoid()
 
@@ -195,6 +214,12 @@ def _build_cases() -> list[Case]:
              n_steps=4000, note="ν = 0.499 (λ = 499 μ): Courant Δt 22× smaller"),
         Case("crush_to_inversion", col, COLUMN._replace(psi=1.0), effects=_crush, dt_fraction=0.2, n_steps=4000,
              expect="error", note="top load 400 beyond St Venant–Kirchhoff's limit load: tets invert (reason 2)"),
+        Case("impact_to_inversion", _slab, COLUMN, initial=_impact(12.0), dt_fraction=0.2, n_steps=2000,
+             expect="error", note="a 1 × 1 × 0.5 block hit at compression rate 24 (v0 = 12): St Venant–Kirchhoff's "
+                                  "compressive stress softens to 0 at zero stretch and the block inverts (reason 2)"),
+        Case("impact_to_inversion_clamped", _slab, COLUMN, initial=_impact(12.0), dt_fraction=0.2, n_steps=2000,
+             scene={"law": "clamped_svk"}, expect="stable",
+             note="the same impact with clamped principal stretches (ClampedSVK, c = 0.2): no inversion"),
         Case("tool_far_in", col2, COLUMN._replace(psi=0.5), effects=_tool, dt_fraction=0.8, n_steps=4000,
              save_every=40, energy_bound=1e4, note="a sphere (penalty 2000) pushed 40 % of the height into column(2)"),
         Case("stiff_damping", col, COLUMN._replace(psi=100.0), dt_fraction=0.8, n_steps=2000, save_every=1,
@@ -366,6 +391,35 @@ def drift(n_steps: int = 100_000, save_every: int = 10, fraction: float = 0.5) -
 
 
 # --------------------------------------------------------------------------------------------
+# St Venant–Kirchhoff against the inversion-safe law
+# --------------------------------------------------------------------------------------------
+
+
+def inversion_study(case_name: str = "impact_to_inversion", laws=("svk", "clamped_svk"), n_steps: int | None = None,
+                    dtype: str = "float64") -> dict:
+    """Run one case under each elastic law (``Scene(law=...)``) at the same Δt, with the monitor off
+    so that a run goes on after an element inverts.  Returns ``{law: {"t", "min_det_f",
+    "energy", "first_inverted_step"}}`` per saved frame (energy: kinetic + elastic of that law +
+    effect potentials; NaN once the state is not finite)."""
+    case = get_case(case_name)
+    mesh = case.mesh()
+    n = n_steps or case.n_steps
+    n -= n % case.save_every
+    models = {(law if isinstance(law, str) else law.name): hf.Scene(mesh, case.effects(mesh), **{**case.scene, "dtype": dtype, "law": law})
+              .compile(case.integrator) for law in laws}
+    first = next(iter(models.values()))
+    dt = case.dt if case.dt is not None else case.dt_fraction * first.dt_limit(case.params)[0]
+    out = {}
+    for name, model in models.items():
+        traj = hf.simulate(model, case.initial(model), case.params, dt, n, case.save_every, monitor=False)
+        e, dets = _frames(model, traj.x, traj.v, case.params)
+        bad = np.flatnonzero(~(dets > 0))
+        out[name] = {"t": np.asarray(traj.t, np.float64), "min_det_f": dets, "energy": e, "dt": float(dt),
+                     "first_inverted_step": int(bad[0] * case.save_every) if bad.size else -1}
+    return out
+
+
+# --------------------------------------------------------------------------------------------
 # the experiment
 # --------------------------------------------------------------------------------------------
 
@@ -377,6 +431,23 @@ class Config(ExperimentConfig):
     scene_overrides: dict[str, dict[str, Any]] = Field(default_factory=dict)
     drift_steps: int = Field(100_000, ge=0)
     drift_save_every: int = Field(10, ge=1)
+    inversion_cases: list[str] = Field(default_factory=lambda: ["impact_to_inversion"],
+                                       description="cases run under St Venant–Kirchhoff and the inversion-safe law")
+    inversion_law: dict[str, Any] = Field(default_factory=lambda: {"name": "clamped_svk", "clamp": 0.2})
+
+    @field_validator("inversion_cases")
+    @classmethod
+    def _known_inversion(cls, cases):
+        bad = [c for c in cases if c not in case_names()]
+        if bad:
+            raise ValueError(f"unknown case(s) {bad}; choose from {case_names()}")
+        return cases
+
+    @field_validator("inversion_law")
+    @classmethod
+    def _a_law(cls, law):
+        hf.material.get_law(law)  # raises naming the bad name or option
+        return law
 
     @field_validator("cases")
     @classmethod
@@ -425,6 +496,38 @@ def run(cfg: Config, ctx) -> dict:
     out = {"outcomes": {k: {"status": o.status, "source": o.source, "reason": o.reason, "step": o.step,
                             "element": o.element} for k, o in outcomes.items()},
            "all_stable_or_clear_error": all(o.status in ("stable", "error") for o in outcomes.values())}
+    out["inversion"] = {}
+    for name in cfg.inversion_cases:
+        n = int(round(get_case(name).n_steps * cfg.steps_scale))
+        with ctx.timer(f"inversion/{name}"):
+            res = inversion_study(name, ("svk", hf.material.get_law(cfg.inversion_law)), n, cfg.dtype)
+        summary = {}
+        with ctx.figure(f"inversion_{name}", ncols=2, figsize=(11, 4)) as (fig, axes):
+            for law, r in res.items():
+                for k in ("t", "min_det_f", "energy"):
+                    ctx.save(f"inversion/{name}/{law}/{k}", r[k])
+                e = r["energy"]
+                fin = np.isfinite(e)
+                summary[law] = {"min_det_f": float(np.nanmin(r["min_det_f"])),
+                                "final_min_det_f": float(r["min_det_f"][-1]),
+                                "first_inverted_step": r["first_inverted_step"],
+                                "max_energy_over_initial": float(np.max(e[fin]) / e[0]) if fin.any() else math.inf,
+                                "final_energy_over_initial": float(e[-1] / e[0]), "finite": bool(fin.all())}
+                ctx.log(f"inversion {name} [{law}]: min det F {summary[law]['min_det_f']:.3g} (final "
+                        f"{summary[law]['final_min_det_f']:.3g}), first inverted step {r['first_inverted_step']}, "
+                        f"max E/E0 {summary[law]['max_energy_over_initial']:.3g}, final E/E0 "
+                        f"{summary[law]['final_energy_over_initial']:.3g}")
+                axes[0, 0].plot(r["t"], r["min_det_f"], label=law)
+                axes[0, 1].plot(r["t"], e / e[0], label=law)
+            axes[0, 0].axhline(0.0, color="k", lw=0.5)
+            axes[0, 0].set_xlabel("t")
+            axes[0, 0].set_ylabel("min det F")
+            axes[0, 0].legend(fontsize=7)
+            axes[0, 1].set_xlabel("t")
+            axes[0, 1].set_ylabel("total energy / initial")
+            axes[0, 1].set_yscale("log")
+            fig.suptitle(f"{name}: St Venant–Kirchhoff vs inversion-safe law (monitor off)")
+        out["inversion"][name] = summary
     if cfg.drift_steps:
         with ctx.timer("drift"):
             d = drift(cfg.drift_steps, cfg.drift_save_every)

@@ -8,7 +8,8 @@ from .effects import FixedNodes, Gravity, NodalLoad, Pressure, SphereTool
 from .forces import elastic_energy, internal_force, point_forces
 from .integrators import ForwardEuler, SemiImplicit, State, SymplecticEuler, courant_dt, get_integrator
 from .jacobian import element_jacobians, force_jacobian, nodal_blocks
-from .material import Params, lame_from_young, young_poisson
+from .material import SVK, Params, get_law, lame_from_young, young_poisson
+from .invertible import ClampedSVK
 from .mesh import MeshError, MeshQuality, TetMesh, cavity_volume, read_mesh, write_mesh
 from .scene import Model, Scene, StabilityError, Trajectory, simulate
 from . import shapes
@@ -18,7 +19,7 @@ from .io import read_hdf5, write_hdf5, write_xdmf
 __version__ = "0.1.0"
 
 __all__ = [
-    "Params", "lame_from_young", "young_poisson",
+    "Params", "lame_from_young", "young_poisson", "SVK", "ClampedSVK", "get_law",
     "TetMesh", "MeshError", "MeshQuality", "read_mesh", "write_mesh", "cavity_volume", "shapes",
     "QuadratureGroup", "Discretization", "discretize", "from_mesh", "tet_group", "lumped_masses",
     "point_forces", "internal_force", "elastic_energy",

@@ -17,7 +17,9 @@ Schema (defaults in brackets; units are the mesh's)::
                  options = {..}  keyword arguments of heartfem.shapes.<shape> [{}]; the resolved
                                  config lists every option, defaults filled in
     [material]   lam, mu [stress], required; phi [0], psi [0] [stress·time] ≥ 0;
-                 density [1] > 0; damping [true] (false: the viscous stress is not compiled)
+                 density [1] > 0; damping [true] (false: the viscous stress is not compiled);
+                 law ["svk"] | "clamped_svk" (inversion-safe clamped principal stretches,
+                 heartfem.invertible); clamp [0.2] in (0, 1), the stretch clamp of "clamped_svk"
     [time]       dt > 0, t_end > 0, required; save_every [10] ≥ 1;
                  integrator ["symplectic"] | "forward_euler" | "semi_implicit";
                  dtype ["float64"] | "float32"; check_dt [true] (Model.check_dt before running)
@@ -276,6 +278,14 @@ class MaterialConfig(_Strict):
     psi: float = Field(0.0, ge=0)
     density: float = Field(1.0, gt=0)
     damping: bool = True
+    law: Literal["svk", "clamped_svk"] = "svk"
+    clamp: float = Field(0.2, gt=0, lt=1)
+
+    def elastic_law(self):
+        """The :mod:`heartfem.material` law object of ``law`` (and ``clamp``)."""
+        from .material import get_law
+
+        return get_law(self.law, **({"clamp": self.clamp} if self.law == "clamped_svk" else {}))
 
     @field_validator("mu")
     @classmethod
@@ -636,7 +646,7 @@ class RunConfig(_Strict):
             )
         mesh = self.build_mesh() if mesh is None else mesh
         return Scene(mesh, tuple(self.build_effects(mesh)), density=self.material.density,
-                     damping=self.material.damping, dtype=self.time.dtype)
+                     damping=self.material.damping, dtype=self.time.dtype, law=self.material.elastic_law())
 
 
 # --------------------------------------------------------------------------------------------

@@ -24,6 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .material import SVK
+
 __all__ = [
     "QuadratureGroup",
     "Discretization",
@@ -143,6 +145,10 @@ class Discretization:
     Scenes with an EFG patch (:mod:`heartfem.efg`) also carry ``active (N,1)`` — 1 for nodes that
     move, 0 for FE nodes under the patch and unused particle slots, which are frozen — and
     ``rest (N,3)``, the rest positions of all nodes including particles.  Both are None otherwise.
+
+    ``law`` (static): the elastic law evaluated at every point (:mod:`heartfem.material`; default
+    St Venant–Kirchhoff).  :meth:`with_law` sets it; a law the native kernel does not implement
+    drops ``native``, so the force runs the pure-JAX kernel.
     """
 
     supports: tuple
@@ -153,10 +159,15 @@ class Discretization:
     n_nodes: int = dataclasses.field(metadata=dict(static=True))
     active: jax.Array | None = None
     rest: jax.Array | None = None
+    law: object = dataclasses.field(default=SVK, metadata=dict(static=True))
 
     @property
     def dtype(self):
         return self.mass.dtype
+
+    def with_law(self, law) -> "Discretization":
+        """The same discretization evaluating the elastic ``law`` (an instance, e.g. ``SVK``)."""
+        return dataclasses.replace(self, law=law, native=self.native if law.native else None)
 
     def astype(self, dtype) -> "Discretization":
         nat = self.native

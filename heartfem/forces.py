@@ -29,7 +29,7 @@ from jaxtyping import Array, Float
 
 from . import _native
 from .discretize import Discretization, NativeTets
-from .material import Params, energy_density
+from .material import Params
 
 __all__ = ["point_forces", "internal_force", "elastic_energy", "use_native"]
 
@@ -75,12 +75,15 @@ def point_forces(
     weight: Float[Array, "..."],
     params: Params,
     damping: bool = True,
+    law=None,
 ) -> Float[Array, "... K 3"]:
     """Slot forces ``f_k = −(w/2) F σ ∇N_k`` at quadrature points (eq 8), pure JAX.
 
     ``xg``, ``vg``: gathered world positions / velocities of each point's support [length,
     length/time]; ``grad``: rest gradients [1/length]; ``weight``: rest volumes [length³].
     Leading axes broadcast (a single element is ``(K, 3)``).  Returns forces [force].
+    ``law`` (static): another elastic law than St Venant–Kirchhoff adds its ``piola_correction``
+    ``ΔP`` to SVK's ``½ F σᵉ`` (``f_k −= w ΔP ∇N_k``); None or SVK traces nothing more.
     """
     F = _grad_outer(xg, grad)
     eps = [[sum(F[m][i] * F[m][j] for m in range(3)) - (1.0 if i == j else 0.0) for j in range(3)] for i in range(3)]
@@ -93,6 +96,9 @@ def point_forces(
         sig = [[sig[i][j] + sv[i][j] for j in range(3)] for i in range(3)]
     h = -0.5 * weight
     P = [[h * sum(F[i][m] * sig[m][j] for m in range(3)) for j in range(3)] for i in range(3)]
+    if law is not None and not law.native:  # e.g. clamped stretches (heartfem.invertible)
+        dP = law.piola_correction(jnp.stack([jnp.stack(row, axis=-1) for row in F], axis=-2), params)
+        P = [[P[i][j] - weight * dP[..., i, j] for j in range(3)] for i in range(3)]
     K = grad.shape[-2]
     if K > 8:  # large (EFG) supports: one broadcast contraction instead of 3K unrolled outputs
         Pm = jnp.stack([jnp.stack(row, axis=-1) for row in P], axis=-2)  # (..., 3, 3)
@@ -103,8 +109,8 @@ def point_forces(
     return jnp.stack(flat, axis=-1).reshape(*jnp.shape(weight), K, 3)
 
 
-def _group_force_xla(x, v, params, support, grad, weight, n_nodes, damping):
-    fk = point_forces(x[support], v[support] if damping else None, grad, weight, params, damping)
+def _group_force_xla(x, v, params, support, grad, weight, n_nodes, damping, law=None):
+    fk = point_forces(x[support], v[support] if damping else None, grad, weight, params, damping, law)
     return jnp.zeros((n_nodes, 3), fk.dtype).at[support].add(fk)
 
 
@@ -173,15 +179,16 @@ def internal_force(
         total = _native_force(x, v if damping else x, p, disc.native, damping)
         groups = groups[1:]
     for sup, grad, w in groups:
-        f = _group_force_xla(x, v, params, sup, grad, w, disc.n_nodes, damping)
+        f = _group_force_xla(x, v, params, sup, grad, w, disc.n_nodes, damping, disc.law)
         total = f if total is None else total + f
     return total
 
 
 def elastic_energy(x: Float[Array, "N 3"], params: Params, disc: Discretization) -> Float[Array, ""]:
-    """Total elastic energy ``Σ_q w_q W(F_q)`` [energy] (St Venant–Kirchhoff, MODEL.md §2)."""
+    """Total elastic energy ``Σ_q w_q W(F_q)`` [energy] of ``disc.law`` (default St Venant–Kirchhoff,
+    MODEL.md §2)."""
     total = 0.0
     for sup, grad, w in zip(disc.supports, disc.grads, disc.weights):
         F = jnp.einsum("qki,qkj->qij", x[sup], grad)
-        total = total + jnp.sum(w * energy_density(F, params))
+        total = total + jnp.sum(w * disc.law.energy_density(F, params))
     return total

@@ -251,12 +251,12 @@ class Implicit:
 
         if all(jnp.ndim(q) == 0 for q in p):
             def elem(xe, he, g, we):
-                return point_forces(xe, (alpha * xe + he) / dt, g, we, p, m.damping)
+                return point_forces(xe, (alpha * xe + he) / dt, g, we, p, m.damping, disc.law)
 
             blocks = [-local_jacobians(elem, x[sup], hx[sup], grad, w).reshape(-1)]
         else:  # regional θ: one value per element, mapped with it
             def elem(xe, he, g, we, pe):
-                return point_forces(xe, (alpha * xe + he) / dt, g, we, pe, m.damping)
+                return point_forces(xe, (alpha * xe + he) / dt, g, we, pe, m.damping, disc.law)
 
             pq = Params(*(jnp.broadcast_to(q, w.shape) for q in p))
             blocks = [-local_jacobians(elem, x[sup], hx[sup], grad, w, pq).reshape(-1)]

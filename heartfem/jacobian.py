@@ -59,13 +59,13 @@ def element_jacobians(
     v = jnp.zeros_like(x) if v is None else v
     xg, vg = x[sup], v[sup]
     if wrt == "x":
-        fn = lambda xe, ve, g, we: point_forces(xe, ve, g, we, params, damping)  # noqa: E731
+        fn = lambda xe, ve, g, we: point_forces(xe, ve, g, we, params, damping, disc.law)  # noqa: E731
         return local_jacobians(fn, xg, vg, grad, w)
     if wrt == "v":
         if not damping:
             K = sup.shape[1]
             return jnp.zeros((sup.shape[0], 3 * K, 3 * K), x.dtype)
-        fn = lambda ve, xe, g, we: point_forces(xe, ve, g, we, params, True)  # noqa: E731
+        fn = lambda ve, xe, g, we: point_forces(xe, ve, g, we, params, True, disc.law)  # noqa: E731
         return local_jacobians(fn, vg, xg, grad, w)
     raise ValueError(f"wrt must be 'x' or 'v', got {wrt!r}")
 
@@ -78,25 +78,29 @@ def _diag_blocks(blocks, support, n_nodes):
     return jnp.zeros((n_nodes, 3, 3), blocks.dtype).at[support].add(diag)
 
 
-def _piola(F, Fd, params: Params, damping: bool):
-    """``P = ½ F σ`` (so ``f_k = −w P ∇N_k``, eq 8), σ from :mod:`heartfem.material`."""
+def _piola(F, Fd, params: Params, damping: bool, law=None):
+    """``P = ½ F σ`` (so ``f_k = −w P ∇N_k``, eq 8), σ from :mod:`heartfem.material`, plus the
+    elastic ``law``'s correction to SVK (if any)."""
     from .material import elastic_stress, strain, strain_rate, viscous_stress
 
     sig = elastic_stress(strain(F), params)
     if damping:
         sig = sig + viscous_stress(strain_rate(F, Fd), params)
-    return 0.5 * F @ sig
+    P = 0.5 * F @ sig
+    if law is not None and not law.native:
+        P = P + law.piola_correction(F, params)
+    return P
 
 
-def _diag_blocks_by_tangent(x, v, params, sup, grad, w, n_nodes, damping, wrt):
+def _diag_blocks_by_tangent(x, v, params, sup, grad, w, n_nodes, damping, wrt, law=None):
     """Own-slot blocks ``∂f_k/∂x_k = −w Σ_ab ∂P_ia/∂F_jb g_ka g_kb`` from ``jax.jacfwd`` of P(F)
     (or of P(Ḟ) for ``wrt="v"``): O(K) per point instead of the O(K²) full element Jacobian."""
     F = jnp.einsum("qki,qkj->qij", x[sup], grad)
     Fd = jnp.einsum("qki,qkj->qij", v[sup], grad)
     if wrt == "x":
-        C = jax.vmap(jax.jacfwd(lambda f, fd: _piola(f, fd, params, damping)))(F, Fd)  # (Q,3,3,3,3)
+        C = jax.vmap(jax.jacfwd(lambda f, fd: _piola(f, fd, params, damping, law)))(F, Fd)  # (Q,3,3,3,3)
     else:
-        C = jax.vmap(jax.jacfwd(lambda fd, f: _piola(f, fd, params, damping)))(Fd, F)
+        C = jax.vmap(jax.jacfwd(lambda fd, f: _piola(f, fd, params, damping, law)))(Fd, F)
     blocks = -w[:, None, None, None] * jnp.einsum("qiajb,qka,qkb->qkij", C, grad, grad)
     return jnp.zeros((n_nodes, 3, 3), blocks.dtype).at[sup].add(blocks)
 
@@ -125,7 +129,7 @@ def nodal_blocks(
             continue
         else:
             out = out + _diag_blocks_by_tangent(x, vv, params, disc.supports[g], disc.grads[g], disc.weights[g],
-                                                disc.n_nodes, damping, wrt)
+                                                disc.n_nodes, damping, wrt, disc.law)
     return out
 
 
@@ -172,7 +176,7 @@ def disc_force_jacobian(disc: Discretization, x, params: Params, *, chunk: int =
     d64 = disc.astype(jnp.float64)
     parts = []
     fn = jax.jit(lambda xg, g, w: local_jacobians(
-        lambda xe, ge, we: point_forces(xe, None, ge, we, p, False), xg, g, w))
+        lambda xe, ge, we: point_forces(xe, None, ge, we, p, False, disc.law), xg, g, w))
     for sup, grad, w in zip(d64.supports, d64.grads, d64.weights):
         on = np.flatnonzero(np.asarray(w) > 0)
         sup_h = np.asarray(sup)

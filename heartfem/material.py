@@ -17,6 +17,7 @@ All functions act on the trailing two axes, so they broadcast over leading batch
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple
 
 import jax.numpy as jnp
@@ -31,6 +32,10 @@ __all__ = [
     "energy_density",
     "lame_from_young",
     "young_poisson",
+    "StVenantKirchhoff",
+    "SVK",
+    "LAWS",
+    "get_law",
 ]
 
 Mat3 = Float[Array, "... 3 3"]
@@ -101,3 +106,58 @@ def lame_from_young(E: float, nu: float) -> tuple[float, float]:
 def young_poisson(lam: float, mu: float) -> tuple[float, float]:
     """(E, ν) from Lamé (λ, μ): ``E = μ(3λ+2μ)/(λ+μ)``, ``ν = λ/(2(λ+μ))``."""
     return mu * (3 * lam + 2 * mu) / (lam + mu), lam / (2 * (lam + mu))
+
+
+# --------------------------------------------------------------------------------------------
+# elastic laws: which energy the force kernel evaluates (a static choice of the scene)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class StVenantKirchhoff:
+    """The paper's elastic law (eq 2), the default.  The force kernel writes its stress out
+    (:func:`heartfem.forces.point_forces`) and the native CPU kernel implements it; another law is
+    SVK plus a :meth:`piola_correction` (here None: nothing to add)."""
+
+    name = "svk"
+    native = True
+
+    def energy_density(self, F: Mat3, params: Params) -> Float[Array, "..."]:
+        return energy_density(F, params)
+
+    def piola_correction(self, F: Mat3, params: Params):
+        return None
+
+
+SVK = StVenantKirchhoff()
+
+LAWS = ("svk", "clamped_svk")
+"""Names :func:`get_law` accepts: ``"svk"`` (St Venant–Kirchhoff, eq 2) and ``"clamped_svk"``
+(inversion-safe clamped principal stretches, :class:`heartfem.invertible.ClampedSVK`)."""
+
+
+def get_law(spec=None, **options):
+    """An elastic law from an instance, a name in :data:`LAWS` (``options`` go to its class, e.g.
+    ``get_law("clamped_svk", clamp=0.3)``), a mapping ``{"name": ..., **options}``, or None (SVK)."""
+    from .invertible import ClampedSVK
+
+    if spec is None:
+        spec = "svk"
+    if isinstance(spec, dict):
+        spec = dict(spec)
+        name = spec.pop("name", None)
+        return get_law(name, **{**spec, **options})
+    if isinstance(spec, (StVenantKirchhoff, ClampedSVK)):
+        if options:
+            raise ValueError(f"get_law: options {sorted(options)} given with a law instance {spec!r}")
+        return spec
+    if spec == "svk":
+        if options:
+            raise ValueError(f"the 'svk' law takes no options, got {sorted(options)}")
+        return SVK
+    if spec == "clamped_svk":
+        bad = set(options) - {"clamp"}
+        if bad:
+            raise ValueError(f"the 'clamped_svk' law takes only 'clamp', got {sorted(bad)}")
+        return ClampedSVK(**options)
+    raise ValueError(f"unknown elastic law {spec!r}; choose one of {list(LAWS)}")

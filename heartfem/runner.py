@@ -142,7 +142,7 @@ class SceneSpec(Strict):
         mesh = self.build_mesh() if mesh is None else mesh
         mat = self.material if not material else self.material.model_copy(update=material)
         effects = tuple(e.to_effect(mesh) for e in self.effects)
-        kw = {"density": mat.density, "damping": mat.damping, "dtype": dtype, **scene_kwargs}
+        kw = {"density": mat.density, "damping": mat.damping, "dtype": dtype, "law": mat.elastic_law(), **scene_kwargs}
         return Scene(mesh, effects, **kw), Params(mat.lam, mat.mu, mat.phi, mat.psi)
 
 

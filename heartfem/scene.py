@@ -26,7 +26,7 @@ from .effects import Bound, Effect
 from .forces import elastic_energy, internal_force
 from .integrators import Integrator, State, courant_dt, get_integrator
 from .jacobian import nodal_blocks
-from .material import Params
+from .material import Params, get_law
 
 __all__ = ["Scene", "Model", "Trajectory", "simulate", "StabilityError"]
 
@@ -73,7 +73,12 @@ class Trajectory(NamedTuple):
 @dataclasses.dataclass(frozen=True, eq=False)
 class Scene:
     """What to simulate: ``mesh`` (TetMesh), ``effects``, rest ``density`` [mass/length³],
-    whether the viscous stress is present (``damping``), and the ``dtype`` of the state."""
+    whether the viscous stress is present (``damping``), and the ``dtype`` of the state.
+
+    ``law``: the elastic law — ``"svk"`` (St Venant–Kirchhoff, eq 2, the default; native CPU
+    kernel), ``"clamped_svk"`` (inversion-safe clamped principal stretches), a mapping
+    ``{"name": "clamped_svk", "clamp": 0.3}`` or a law instance (:func:`heartfem.material.get_law`).
+    """
 
     mesh: object
     effects: Sequence[Effect] = ()
@@ -82,6 +87,7 @@ class Scene:
     dtype: str = "float32"
     refinement: object = None  # heartfem.efg.Refinement: an EFG patch (None: plain FE, no EFG code)
     refinement_centre: tuple | None = None
+    law: object = "svk"
 
     def compile(self, integrator="symplectic") -> "Model":
         return Model(self, get_integrator(integrator))
@@ -95,10 +101,11 @@ class Model:
         self.integrator = integrator
         self.dtype = jnp.dtype(scene.dtype)
         self.damping = bool(scene.damping)
+        self.law = get_law(scene.law)
         mesh = scene.mesh
         self.mesh = mesh
         self.n_fe = mesh.n_nodes
-        fe_disc = from_mesh(mesh, scene.density, self.dtype)
+        fe_disc = from_mesh(mesh, scene.density, self.dtype).with_law(self.law)
         mass = np.asarray(fe_disc.mass, np.float64)
         self.bound: list[Bound] = [e.bind(mesh, mass, self.dtype) for e in scene.effects]
         self._forces = [b.force for b in self.bound if b.force is not None]
@@ -115,8 +122,8 @@ class Model:
                 if b.fixed is not None:
                     keep |= b.fixed.any(axis=1)
             self._keep = keep
-            self.patch = build_patch(mesh, scene.refinement, scene.refinement_centre, density=scene.density,
-                                     dtype=self.dtype, keep=keep)
+            self.patch = self._with_law(build_patch(mesh, scene.refinement, scene.refinement_centre,
+                                                    density=scene.density, dtype=self.dtype, keep=keep))
             # penalty contact acts on particles too (their positions replace the FE surface)
             self._particle_forces = [fn for b in self.bound if b.name == "tool" for _, fn in b.terms]
             self._use(self.patch.disc)
@@ -145,8 +152,11 @@ class Model:
 
         if self.patch is None:
             raise ValueError("this scene has no refinement")
-        return build_patch(self.mesh, self.patch.refinement, centre, density=self.scene.density, dtype=self.dtype,
-                           keep=self._keep)
+        return self._with_law(build_patch(self.mesh, self.patch.refinement, centre, density=self.scene.density,
+                                          dtype=self.dtype, keep=self._keep))
+
+    def _with_law(self, patch):
+        return dataclasses.replace(patch, disc=patch.disc.with_law(self.law))
 
     # -------------------------------------------------------------- physics pieces
     def initial_state(self, x=None, v=None) -> State:
@@ -217,7 +227,7 @@ class Model:
         return reason, jnp.where(reason == INVERTED, k, -1).astype(jnp.int32)
 
     def energy(self, state: State, params) -> dict:
-        """Kinetic, elastic (St Venant–Kirchhoff) and gravity energies of a state."""
+        """Kinetic, elastic (the scene's law, default St Venant–Kirchhoff) and effect energies."""
         kin = 0.5 * jnp.sum(self.disc.mass[:, None] * state.v**2)
         out = {"kinetic": kin, "elastic": elastic_energy(state.x, params, self.disc)}
         for b in self.bound:
