@@ -133,7 +133,7 @@ def sweep_scene(spec: SceneSpec, cfg: Config, ctx) -> list[dict]:
         model = scene.compile(integ)
         s0 = perturbed_state(model, sw.perturbation, ctx.rng(spec.name, "perturbation"))
         courant = model.courant_dt(th)
-        limit, _, stable_dt = model.dt_limit(th)
+        limit, _, stable_dt = model.dt_limit(th)[:3]
         mf = {"stable_dt": None, "damped_stable_dt": None}
         if sw.lanczos:
             with ctx.timer(f"{spec.name}/{integ}/lanczos"):

@@ -202,9 +202,9 @@ def _build_cases() -> list[Case]:
              note="flat tets of aspect ratio ≈ 60 (a cube layer squashed to 0.008)"),
         Case("sliver_layer_semi_implicit", sliver_column, COLUMN, integrator="semi_implicit", dt_fraction=0.8,
              n_steps=3000, note="the same with eq 11's filter (limit 2× the explicit one)"),
-        Case("needles", needle_column, COLUMN, dt_fraction=0.8, n_steps=3000, expect="error",
+        Case("needles", needle_column, COLUMN, dt_fraction=0.8, n_steps=3000, expect="stable",
              note="needle tets 0.01 × 0.01 × 1 (aspect ratio ≈ 66) with Table 1 damping: the viscous "
-                  "term's explicit limit (∝ h²) is 3× below 2/ω, which check_dt does not see"),
+                  "term's explicit limit (∝ h²) is 3× below 2/ω; Model.dt_limit's viscous bound now sets the limit (0.8× it is stable)"),
         Case("needles_damped_limit", needle_column, COLUMN, limit="damped", dt_fraction=0.8, n_steps=3000,
              expect="stable", note="the same at 0.8× the damped bound (−c + sqrt(c² + 4ω²))/ω²"),
         Case("needles_undamped", needle_column, undamped, dt_fraction=0.8, n_steps=3000, expect="stable",
@@ -223,14 +223,14 @@ def _build_cases() -> list[Case]:
         Case("tool_far_in", col2, COLUMN._replace(psi=0.5), effects=_tool, dt_fraction=0.8, n_steps=4000,
              save_every=40, energy_bound=1e4, note="a sphere (penalty 2000) pushed 40 % of the height into column(2)"),
         Case("stiff_damping", col, COLUMN._replace(psi=100.0), dt_fraction=0.8, n_steps=2000, save_every=1,
-             expect="error", note="ψ = 100: the viscous term's explicit limit is 70× below 2/ω; check_dt passes"),
+             expect="stable", note="ψ = 100: the viscous term's explicit limit is 30× below 2/ω; Model.dt_limit's viscous bound sets the limit"),
         Case("stiff_damping_damped_limit", col, COLUMN._replace(psi=100.0), limit="damped", dt_fraction=0.8,
              n_steps=2000, expect="stable", note="ψ = 100 at 0.8× the damped bound"),
         Case("weak_damping", col, COLUMN._replace(psi=1e-8), dt_fraction=0.8, n_steps=4000, energy_factor=3.0,
              note="ψ = 1e-8: almost undamped"),
-        Case("tiny_density", col, COLUMN, scene={"density": 1e-6}, dt_fraction=0.8, n_steps=2000, expect="error",
-             note="ρ = 1e-6: 2/ω is 1000× smaller, the viscous limit (∝ ρ) 10⁶× smaller: check_dt passes a Δt "
-                  "the damping cannot take"),
+        Case("tiny_density", col, COLUMN, scene={"density": 1e-6}, dt_fraction=0.8, n_steps=2000, expect="stable",
+             note="ρ = 1e-6: 2/ω is 1000× smaller, the viscous limit (∝ ρ) 10⁶× smaller: Model.dt_limit's viscous "
+                  "bound sets the limit"),
         Case("tiny_density_damped_limit", col, COLUMN, scene={"density": 1e-6}, limit="damped", dt_fraction=0.8,
              n_steps=2000, expect="stable", note="ρ = 1e-6 at 0.8× the damped bound"),
         Case("huge_density", col, COLUMN, scene={"density": 1e6}, dt_fraction=0.8, n_steps=2000,
@@ -244,8 +244,9 @@ def _build_cases() -> list[Case]:
                                   "stiffens St Venant–Kirchhoff and pumps the stiffest mode; the monitor stops it"),
     ]
     for integ in ("forward_euler", "symplectic", "semi_implicit"):
-        expect = "error" if integ == "forward_euler" else "stable"
-        why = "forward Euler grows at any Δt that is not far below the damping's limit" if expect == "error" else ""
+        expect = "stable"
+        why = ("forward Euler's limit is the damping's (exact linear limit, heartfem.integrators)"
+               if integ == "forward_euler" else "")
         cases.append(Case(f"dt_095_column_{integ}", col, COLUMN, integrator=integ, dt_fraction=0.95,
                           n_steps=3000, save_every=10, initial=_random(1e-3), expect=expect,
                           note=f"0.95 × Model.dt_limit, small random perturbation. {why}".strip()))

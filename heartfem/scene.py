@@ -28,11 +28,23 @@ from .integrators import Integrator, State, courant_dt, get_integrator
 from .jacobian import nodal_blocks
 from .material import Params, get_law
 
-__all__ = ["Scene", "Model", "Trajectory", "simulate", "StabilityError"]
+__all__ = ["Scene", "Model", "Trajectory", "simulate", "StabilityError", "DtLimit"]
 
 
 class StabilityError(ValueError):
     """Δt beyond a scheme's stability bound, or a state that blew up."""
+
+
+class DtLimit(NamedTuple):
+    """:meth:`Model.dt_limit`: ``limit`` = min(elastic, damped) [time]; ``courant`` (eq 10) and
+    ``stable`` (2/ω) make up the elastic part; ``damped`` the integrator's viscous bound;
+    ``binding``: "elastic" or "viscous", whichever is smaller."""
+
+    limit: float
+    courant: float
+    stable: float
+    damped: float
+    binding: str
 
 
 OK, NONFINITE, INVERTED = 0, 1, 2
@@ -256,26 +268,75 @@ class Model:
         d = cKDTree(pts).query(pts, k=2)[0][:, 1].min()
         return min(dt, float(d) * float(np.sqrt(self.scene.density / (float(params.lam) + 2 * float(params.mu)))))
 
-    def omega_max(self, params) -> float:
-        """Largest angular frequency ω_max = sqrt(λ_max(M⁻¹K)) at rest over free dofs, K = −∂f/∂x
-        of the internal force (ARPACK on the sparse jacfwd stiffness, float64); cached per (λ, μ)."""
-        from .integrators import omega_max
-
-        key = (float(params.lam), float(params.mu), id(self.disc))
+    def _stiffness(self, lam, mu):
+        """``(K, fixed)``: the sparse ``−∂f/∂x`` of the internal force at rest with Lamé (lam, mu)
+        (float64, jacfwd blocks) and the (n, 3) mask of held or frozen components; cached."""
+        key = ("K", float(lam), float(mu), id(self.disc))
         if key not in self._omega_cache:
+            from .jacobian import disc_force_jacobian, force_jacobian
+
             fixed = np.zeros((self.mesh.n_nodes, 3), bool)
             for b in self.bound:
                 if b.fixed is not None:
                     fixed |= b.fixed
-            K = None
+            th = Params(lam, mu, 0.0, 0.0)
             if self.patch is not None:
-                from .jacobian import disc_force_jacobian
-
-                K = -disc_force_jacobian(self.disc, self.X, Params(params.lam, params.mu, 0.0, 0.0))
+                K = -disc_force_jacobian(self.disc, self.X, th)
                 frozen = np.asarray(self.disc.active)[:, 0] == 0
                 fixed = np.concatenate([fixed, np.zeros((self.disc.n_nodes - self.n_fe, 3), bool)]) | frozen[:, None]
-            self._omega_cache[key] = omega_max(self.mesh, params, np.asarray(self.disc.mass, np.float64), fixed, K=K)
+            else:
+                K = -force_jacobian(self.mesh, th)
+            self._omega_cache[key] = (K, fixed)
         return self._omega_cache[key]
+
+    def _top(self, kind: str, lam, mu) -> float:
+        key = (kind, float(lam), float(mu), id(self.disc))
+        if key not in self._omega_cache:
+            from .integrators import filtered_omega2, omega_max
+
+            K, fixed = self._stiffness(lam, mu)
+            mass = np.asarray(self.disc.mass, np.float64)
+            if kind == "omega":
+                self._omega_cache[key] = omega_max(self.mesh, None, mass, fixed, K=K)
+            else:
+                self._omega_cache[key] = filtered_omega2(K, mass, fixed)
+        return self._omega_cache[key]
+
+    def omega_max(self, params) -> float:
+        """Largest angular frequency ω_max = sqrt(λ_max(M⁻¹K)) at rest over free dofs, K = −∂f/∂x
+        of the internal force (Lanczos from a fixed start on the sparse jacfwd stiffness, float64);
+        cached per (λ, μ)."""
+        return self._top("omega", params.lam, params.mu)
+
+    def damping_rate(self, params) -> float:
+        """c_max = λ_max(M⁻¹C) at rest, C = −∂f/∂v: at rest the viscous tangent is the elastic one
+        with (λ, μ) → (φ, ψ), so c_max = ω_max(φ, ψ)² (0 without damping)."""
+        if not self.damping or (float(params.phi) == 0.0 and float(params.psi) == 0.0):
+            return 0.0
+        return self._top("omega", params.phi, params.psi) ** 2
+
+    def spectrum(self, params):
+        """:class:`~heartfem.integrators.Spectrum` of this scene at rest (what :meth:`dt_limit` uses)."""
+        from .integrators import ForwardEuler, SemiImplicit, Spectrum, damping_ratios
+
+        w = float(np.hypot(self.omega_max(params), self.penalty_omega()))
+        tau = damping_ratios(params) if self.damping else (0.0, 0.0)
+        wf = None
+        if isinstance(self.integrator, SemiImplicit):
+            wf = self._top("filtered", params.lam, params.mu) + self.penalty_omega() ** 2
+        fe = None
+        if isinstance(self.integrator, ForwardEuler):
+            key = ("fe", *(float(q) for q in params), self.damping, id(self.disc))
+            if key not in self._omega_cache:
+                from .integrators import forward_euler_limit
+
+                K, fixed = self._stiffness(params.lam, params.mu)
+                C = self._stiffness(params.phi, params.psi)[0] * (1.0 if self.damping else 0.0)
+                pen = self.penalty_omega()  # a tool adds undamped stiffness: keep the bound's share
+                exact = forward_euler_limit(K, C, np.asarray(self.disc.mass, np.float64), fixed)
+                self._omega_cache[key] = None if exact is None or pen > 0 else exact
+            fe = self._omega_cache[key]
+        return Spectrum(w, self.damping_rate(params), tau[0], tau[1], wf, fe)
 
     def penalty_omega(self) -> float:
         """``max sqrt(k/m_a)`` over the nodes a penalty tool can touch (0 without a tool)."""
@@ -294,24 +355,37 @@ class Model:
         w = np.hypot(self.omega_max(params), self.penalty_omega())
         return 2.0 / w
 
-    def dt_limit(self, params) -> tuple[float, float, float]:
-        """``(limit, courant, stable)``: this scheme's Δt limit ``courant_factor × min(courant,
-        stable)`` with eq 10's Courant Δt and :meth:`stable_dt`."""
+    def dt_limit(self, params) -> DtLimit:
+        """:class:`DtLimit`: ``limit = min(elastic, damped)`` with the elastic part
+        ``courant_factor × min(courant, stable)`` (eq 10's Courant Δt, :meth:`stable_dt`) and the
+        damped part this integrator's :meth:`~heartfem.integrators.Integrator.damped_limit` of
+        :meth:`spectrum` (the viscous limit; heartfem.integrators, "Stability limits")."""
         courant, stable = self.courant_dt(params), self.stable_dt(params)
-        return self.integrator.courant_factor * min(courant, stable), courant, stable
+        elastic = self.integrator.courant_factor * min(courant, stable)
+        damped = float(self.integrator.damped_limit(self.spectrum(params)))
+        binding = "viscous" if damped < elastic else "elastic"
+        return DtLimit(min(elastic, damped), courant, stable, damped, binding)
 
     def check_dt(self, dt: float, params) -> None:
-        """Raise :class:`StabilityError` if Δt exceeds :meth:`dt_limit`.
+        """Raise :class:`StabilityError` if Δt exceeds :meth:`dt_limit`, naming the bound that bites.
 
         Eq 10 with the shortest edge can overestimate the stable step of tets (by 1.6× on the
-        column), hence the minimum with ``2/ω``.
+        column), hence the minimum with ``2/ω``; a stiff or light damper (large ψ, small ρ, needle
+        elements) caps Δt further through the viscous bound.
         """
-        limit, courant, stable = self.dt_limit(params)
-        if float(dt) > limit:
+        lim = self.dt_limit(params)
+        if float(dt) > lim.limit:
+            it = self.integrator
+            spec = self.spectrum(params)
+            elastic = (f"elastic bound {it.courant_factor:g} × min(Courant Δt {lim.courant:.4g} (eq 10), "
+                       f"2/ω {lim.stable:.4g})")
+            viscous = (f"viscous bound {lim.damped:.4g} = {it.damped_formula} with c_max = {spec.damping_rate:.4g}, "
+                       f"ω = {spec.omega:.4g}, τ_min = {spec.tau_min:.3g}")
+            first, second = (viscous, elastic) if lim.binding == "viscous" else (elastic, viscous)
             raise StabilityError(
-                f"Δt = {float(dt):.4g} exceeds the {self.integrator.name} limit {limit:.4g} "
-                f"({self.integrator.courant_factor:g} × min(Courant Δt {courant:.4g} (eq 10), 2/ω {stable:.4g}); "
-                f"λ={float(params.lam):g}, μ={float(params.mu):g}, ρ={self.scene.density:g}); use a smaller Δt"
+                f"Δt = {float(dt):.4g} exceeds the {it.name} limit {lim.limit:.4g}, set by the {first}; "
+                f"(the {second}); λ={float(params.lam):g}, μ={float(params.mu):g}, φ={float(params.phi):g}, "
+                f"ψ={float(params.psi):g}, ρ={self.scene.density:g}; use a smaller Δt"
             )
 
     def rhs(self, t, y, params):

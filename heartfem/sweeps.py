@@ -43,7 +43,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .integrators import State
+from .integrators import State, top_eigenvalue
 from .material import Params
 from .scene import Model, simulate
 
@@ -313,10 +313,7 @@ def omega_max_matrix_free(model: Model, params, *, tol: float = 1e-10, t: float 
     def top(fn) -> float:
         A = spla.LinearOperator((n, n), dtype=np.float64,
                                 matvec=lambda u: s * np.asarray(fn(full(s * np.ravel(u))), np.float64).reshape(-1)[free])
-        if n <= 3:
-            dense = np.stack([A.matvec(e) for e in np.eye(n)], axis=1)
-            return float(np.linalg.eigvalsh(0.5 * (dense + dense.T))[-1])
-        return float(spla.eigsh(A, k=1, which="LA", tol=tol, v0=np.ones(n), return_eigenvectors=False)[0])
+        return top_eigenvalue(A, tol)
 
     omega = math.sqrt(max(top(kx), 0.0))
     c = max(top(cv), 0.0) if model.damping else 0.0

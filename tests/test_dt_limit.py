@@ -1,0 +1,76 @@
+"""Model.dt_limit with the viscous bound (heartfem.integrators, "Stability limits"): stiff or
+light dampers are refused before stepping, 0.95× the limit stays stable, forward Euler's
+predicted limit matches a Δt sweep, and the Lanczos start is deterministic."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import heartfem as hf
+from heartfem import sweeps
+from experiments import hard_cases as hc
+
+DAMPED = ["needles", "stiff_damping", "tiny_density"]  # ψ = 0.1 needles, ψ = 100, ρ = 1e-6
+
+
+def _model(case, integrator=None):
+    mesh = case.mesh()
+    return hf.Scene(mesh, case.effects(mesh), dtype="float64", **case.scene).compile(integrator or case.integrator)
+
+
+@pytest.mark.parametrize("name", DAMPED)
+def test_stiff_or_light_damping_is_refused_before_stepping(x64, name):
+    case = hc.get_case(name)
+    model = _model(case)
+    lim = model.dt_limit(case.params)
+    assert lim.binding == "viscous" and lim.damped < 0.5 * min(lim.courant, lim.stable)
+    dt = 0.8 * min(lim.courant, lim.stable)  # what the old, elastic-only check let through
+    with pytest.raises(hf.StabilityError, match=r"exceeds the symplectic limit .* set by the viscous bound "
+                                                r".*c_max = .*Courant Δt"):
+        model.check_dt(dt, case.params)
+
+
+@pytest.mark.parametrize("name", DAMPED)
+def test_095_of_the_limit_is_stable(x64, name):
+    case = dataclasses.replace(hc.get_case(name), dt_fraction=0.95, n_steps=600, save_every=10, expect="stable")
+    o = hc.run_case(case)
+    assert o.status == "stable", hc.describe(o)
+    assert o.max_energy_ratio <= 1.0 + 1e-9  # damped, unforced: the energy never rises
+
+
+@pytest.mark.parametrize("name", DAMPED + ["dt_095_column_symplectic"])
+def test_symplectic_limit_matches_linear_theory(x64, name):
+    """The corner bound (ω_max, c_max) against the exact small-amplitude limit (spectral radius of
+    the jacfwd step map): conservative and within 1 %."""
+    case = hc.get_case(name)
+    model = _model(case)
+    lim = model.dt_limit(case.params).limit
+    exact = sweeps.linear_stability_limit(model, case.params, 0.5 * lim, 2.0 * lim, rtol=1e-4)
+    assert lim <= exact * (1 + 1e-3) and exact <= 1.01 * lim
+
+
+def test_forward_euler_limit_matches_a_dt_sweep(x64):
+    """Undamped forward Euler has no stable Δt (limit 0); damped, the predicted limit (about 1 %
+    of symplectic Euler's on the column) brackets the empirical one of dt_sweep within 10 %."""
+    case = hc.get_case("dt_095_column_forward_euler")
+    model = _model(case)
+    undamped = _model(dataclasses.replace(case, scene={"damping": False}))
+    assert undamped.dt_limit(case.params).limit == 0.0
+    with pytest.raises(hf.StabilityError, match="forward_euler limit 0"):
+        undamped.check_dt(1e-9, case.params)
+    pred = model.dt_limit(case.params).limit
+    assert pred < 0.02 * model.stable_dt(case.params)
+    dts = pred * np.array([0.9, 0.95, 1.05, 1.1])
+    s0 = hc._random(1e-3)(model)
+    res = sweeps.dt_sweep(model, s0, case.params, dts, n_steps=20000, save_every=500)
+    lo, hi = sweeps.stability_bracket(dts, sweeps.stable_mask(res))
+    assert lo is not None and hi is not None and lo >= 0.9 * pred and hi <= 1.1 * pred, (lo, hi, pred)
+
+
+def test_stable_dt_is_deterministic(x64):
+    """Two fresh models (no cache) give bitwise equal Lanczos results."""
+    case = hc.get_case("dt_095_lv_symplectic")
+    a, b = _model(case), _model(case)
+    assert a.stable_dt(case.params) == b.stable_dt(case.params)
+    assert a.damping_rate(case.params) == b.damping_rate(case.params)
