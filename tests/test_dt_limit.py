@@ -52,7 +52,8 @@ def test_symplectic_limit_matches_linear_theory(x64, name):
 
 def test_forward_euler_limit_matches_a_dt_sweep(x64):
     """Undamped forward Euler has no stable Δt (limit 0); damped, the predicted limit (about 1 %
-    of symplectic Euler's on the column) brackets the empirical one of dt_sweep within 10 %."""
+    of symplectic Euler's on the column) equals the step map's spectral-radius limit to 0.1 %, and
+    a dt_sweep is stable below it and unstable by 1.5× (the old courant_factor 1 allowed 90×)."""
     case = hc.get_case("dt_095_column_forward_euler")
     model = _model(case)
     undamped = _model(dataclasses.replace(case, scene={"damping": False}))
@@ -61,11 +62,15 @@ def test_forward_euler_limit_matches_a_dt_sweep(x64):
         undamped.check_dt(1e-9, case.params)
     pred = model.dt_limit(case.params).limit
     assert pred < 0.02 * model.stable_dt(case.params)
-    dts = pred * np.array([0.9, 0.95, 1.05, 1.1])
+    dts = pred * np.array([0.9, 0.95, 1.05, 1.1, 1.2, 1.5])
     s0 = hc._random(1e-3)(model)
     res = sweeps.dt_sweep(model, s0, case.params, dts, n_steps=20000, save_every=500)
     lo, hi = sweeps.stability_bracket(dts, sweeps.stable_mask(res))
-    assert lo is not None and hi is not None and lo >= 0.9 * pred and hi <= 1.1 * pred, (lo, hi, pred)
+    # every Δt ≤ 0.95× is stable; the energy test sees the growth by 1.5× within 2·10⁴ steps (just
+    # above the limit the critical mode grows by ~1e-6 per step: measured lo = 1.2×, hi = 1.5×)
+    assert lo is not None and hi is not None and lo >= 0.95 * pred and hi <= 1.5 * pred, (lo, hi, pred)
+    exact = sweeps.linear_stability_limit(model, case.params, 0.5 * pred, 2.0 * pred, rtol=1e-4)
+    assert exact == pytest.approx(pred, rel=1e-3)  # the step map's spectral radius agrees
 
 
 def test_stable_dt_is_deterministic(x64):
