@@ -218,7 +218,8 @@ def _run(cfg: RunConfig, args) -> int:
     tc = cfg.time
     if tc.check_dt:
         model.check_dt(tc.dt, params)
-    limit, courant, stable = model.dt_limit(params)
+    lim = model.dt_limit(params)
+    limit, courant, stable = lim.limit, lim.courant, lim.stable
     resolved = cfg.resolved()
     chash = cfg.hash()
     out = Path(args.out) if args.out else Path("results") / f"{cfg.name}-{chash}"
@@ -254,6 +255,8 @@ def _run(cfg: RunConfig, args) -> int:
         "courant_dt": courant,
         "stable_dt": stable,
         "dt_limit": limit,
+        "damped_dt": lim.damped,
+        "dt_limit_binding": lim.binding,
         "n_steps": tc.n_steps,
         "save_every": tc.save_every,
         "n_frames": tc.n_saves + 1,
@@ -290,7 +293,7 @@ def _run(cfg: RunConfig, args) -> int:
         print(f"{cfg.name}: {mesh.n_nodes} nodes, {mesh.n_tets} tets; {tc.integrator}, {tc.dtype}, "
               f"Δt = {tc.dt:g} (Courant Δt {courant:.4g}"
               + (f", 2/ω_max {stable:.4g}" if stable is not None else "")
-              + f", {model.integrator.name} limit {limit:.4g})")
+              + f", {model.integrator.name} limit {limit:.4g}, {lim.binding} bound)")
         print(f"  {info['steps_run']} steps to t = {float(t[-1]):g} in {info['simulate_seconds']:.3g} s "
               f"({rate}; compile {info['compile_seconds']:.3g} s, {info['chunks']} chunks) on "
               f"{jax.devices()[0].platform}")

@@ -135,12 +135,20 @@ def test_courant_dt_and_stability_check(x64):
     mesh, model = _column_model("symplectic", damping=True)
     assert hf.courant_dt(mesh, TH, 1.0) == pytest.approx(1.0 * np.sqrt(1.0 / 450.0))
     assert hf.courant_dt(mesh, TH, 4.0) == pytest.approx(2.0 * np.sqrt(1.0 / 450.0))
-    # the column's true explicit limit 2/ω_max is below eq 10's bound; the check uses the smaller
-    limit = min(model.courant_dt(TH), model.stable_dt(TH))
+    # the column's true explicit limit 2/ω_max is below eq 10's bound; the elastic part uses the
+    # smaller.  With ψ = 0.1 the viscous bound (−c + sqrt(c² + 4ω²))/ω² is 1.5 % below 2/ω and
+    # binds (tests/test_dt_limit.py: within 1 % of the exact linear limit), so the check uses it
+    elastic = min(model.courant_dt(TH), model.stable_dt(TH))
     assert model.stable_dt(TH) < model.courant_dt(TH)
-    model.check_dt(0.99 * limit, TH)
-    with pytest.raises(hf.StabilityError, match="exceeds the symplectic limit"):
-        model.check_dt(1.01 * limit, TH)
+    lim = model.dt_limit(TH)
+    assert (lim.courant, lim.stable) == (model.courant_dt(TH), model.stable_dt(TH))
+    assert lim.binding == "viscous" and lim.limit == lim.damped
+    assert 0.98 * elastic < lim.limit < elastic
+    model.check_dt(0.99 * lim.limit, TH)
+    with pytest.raises(hf.StabilityError, match="exceeds the symplectic limit .* set by the viscous bound"):
+        model.check_dt(1.01 * lim.limit, TH)
+    _, undamped = _column_model("symplectic", damping=False)
+    assert undamped.dt_limit(TH).limit == pytest.approx(undamped.stable_dt(TH), rel=1e-12)
 
 
 def test_simulate_reports_blow_up_frame(x64):

@@ -27,7 +27,8 @@ def test_hard_case_is_stable_or_a_clear_error(x64, case):
         assert np.all(np.isfinite(o.energy)) and o.min_det_f > 0
         return
     if o.source == "check_dt":
-        assert re.search(rf"Δt = [0-9.e+-]+ exceeds the {case.integrator} limit [0-9.e+-]+ .*Courant Δt", o.message)
+        assert re.search(rf"Δt = [0-9.e+-]+ exceeds the {case.integrator} limit [0-9.e+-]+, "
+                         rf"set by the (elastic|viscous) bound .*Courant Δt", o.message)
         return
     # the monitor: the message names the frame, the time and step, the element of an inversion, the reason
     assert o.source == "monitor" and o.frame >= 1 and o.step >= 1
@@ -64,12 +65,19 @@ def test_bad_elements_really_are_bad():
 
 def test_a_case_takes_scene_options(x64):
     """The harness passes Scene keyword arguments through (how an inversion-safe option will be
-    run on every case): here ρ = 4 doubles the Δt limit (∝ sqrt ρ)."""
+    run on every case): undamped, ρ = 4 doubles the Δt limit (2/ω ∝ sqrt ρ).  Damped (ψ = 0.1),
+    the viscous bound (−c + sqrt(c² + 4ω²))/ω² binds and is not homogeneous in ρ (c ∝ 1/ρ,
+    ω ∝ 1/sqrt ρ): ρ = 4 gives slightly more than 2× (measured 2.015×)."""
     case = dataclasses.replace(hc.get_case("dt_095_column_symplectic"), n_steps=200)
-    a = hc.run_case(case)
-    b = hc.run_case(case, scene={"density": 4.0})
+    a = hc.run_case(case, scene={"damping": False})
+    b = hc.run_case(case, scene={"damping": False, "density": 4.0})
     assert b.dt_limit == pytest.approx(2.0 * a.dt_limit, rel=1e-9)
-    assert a.status == b.status == "stable"
+    # (no status check undamped: at 0.95× 2/ω the measured energy of symplectic Euler swings by
+    # O(ωΔt) and the harness's "no growth" test is meant for the damped case)
+    c = hc.run_case(case)
+    d = hc.run_case(case, scene={"density": 4.0})
+    assert c.dt_limit < a.dt_limit and 2.0 * c.dt_limit < d.dt_limit < 2.03 * c.dt_limit
+    assert c.status == d.status == "stable"
 
 
 def test_float32_drift_against_float64(x64):
