@@ -77,28 +77,42 @@ def _pressure(scale):
     return add
 
 
-def _tool(mesh, spec):
+def _tool_path(mesh, spec):
+    """The tool's start and end centres: it touches the outermost node at t = 0 and comes in
+    ``tool_depth`` along −x, at the bounding box's mid-height."""
     X = mesh.points
     lo, hi = X.min(axis=0), X.max(axis=0)
     c = 0.5 * (lo + hi)
     r = spec.tool_radius
-    start = (hi[0] + r, c[1], c[2])  # touches the outermost node at t = 0, comes in from +x
-    end = (hi[0] + r - spec.tool_depth, c[1], c[2])
-    return (hf.SphereTool(r, spec.tool_stiffness, (0.0, spec.tool_time), (start, end), spec.tool_nodes),), {}
+    return (hi[0] + r, c[1], c[2]), (hi[0] + r - spec.tool_depth, c[1], c[2])
+
+
+def _tool(mesh, spec):
+    start, end = _tool_path(mesh, spec)
+    return (hf.SphereTool(spec.tool_radius, spec.tool_stiffness, (0.0, spec.tool_time), (start, end),
+                          spec.tool_nodes),), {}
+
+
+def _patch_centre(mesh, spec) -> tuple:
+    """The ``tool_nodes`` node nearest the tool's final centre: the patch sits under the contact."""
+    end = np.asarray(_tool_path(mesh, spec)[1])
+    nodes = mesh.node_sets[spec.tool_nodes]
+    k = nodes[np.argmin(np.linalg.norm(mesh.points[nodes] - end, axis=1))]
+    return tuple(float(q) for q in mesh.points[k])
 
 
 def _efg_patch(mesh, spec):
-    """HOOK — "+ EFG patch" (issue 6 item 5): return ``((), {"refinement": ..., "refinement_centre":
-    ...})`` adding an EFG refinement zone under the tool (heartfem.efg.Refinement; Scene takes
-    ``refinement`` and ``refinement_centre``).  Until it is filled, None: the row is reported as
-    pending.  Example once chosen for this benchmark::
+    """"+ EFG patch": an EFG refinement zone (:class:`heartfem.efg.Refinement`, HRZ lumping) of
+    ``patch_radius`` and particle spacing ``patch_spacing`` centred under the tool
+    (:func:`_patch_centre`), on top of everything before it; background quadrature as in
+    configs/multiresolution.toml (8 sub-tets × 1 Gauss point per cell by default).  The FE nodes
+    inside it are replaced by particles; the EFG group runs on the pure-JAX path whichever kernel
+    the FE group uses, and costs (quadrature points × support) gathers and scatters per step."""
+    from heartfem.efg import Refinement
 
-        from heartfem.efg import Refinement
-        X = mesh.points
-        return (), {"refinement": Refinement(radius=..., spacing=..., lumping="hrz"),
-                    "refinement_centre": (X[:, 0].max(), X[:, 1].mean(), X[:, 2].mean())}
-    """
-    return None
+    ref = Refinement(radius=spec.patch_radius, spacing=spec.patch_spacing, lumping="hrz",
+                     subdivisions=spec.patch_subdivisions, gauss=spec.patch_gauss)
+    return (), {"refinement": ref, "refinement_centre": _patch_centre(mesh, spec)}
 
 
 #: the benchmark's rows, in order; adding a variant is adding one entry
@@ -108,7 +122,7 @@ VARIANTS: list[Variant] = [
     Variant("+ gravity", _gravity(-1e-5)),  # soft tissue in mm, time units of Table 1: a small sag
     Variant("+ pressure", _pressure(1.0)),
     Variant("+ tool", _tool),
-    Variant("+ EFG patch", _efg_patch),  # HOOK: fill _efg_patch
+    Variant("+ EFG patch", _efg_patch),
 ]
 
 #: controls: present-but-zero effects, each measured on top of the "elastic" variant
@@ -129,6 +143,10 @@ class BenchScene(SceneSpec):
     tool_depth: float = 1.0
     tool_time: float = Field(1000.0, gt=0, description="the tool's travel and the pressure ramp take this long")
     tool_nodes: str = "EPI"
+    patch_radius: float = Field(4.0, gt=0, description="the EFG patch's radius (FE nodes inside become particles)")
+    patch_spacing: float = Field(1.5, gt=0, description="the EFG patch's particle spacing h")
+    patch_subdivisions: int = Field(1, ge=0, description="EFG background quadrature: 8^s sub-tets per cell")
+    patch_gauss: Literal[1, 4] = Field(1, description="EFG background quadrature: Gauss points per sub-tet")
 
 
 class Config(ExperimentConfig):
@@ -261,6 +279,8 @@ def bench_scene(spec: BenchScene, cfg: Config, ctx) -> list[dict]:
                     eff, skw = built[name]
                     row["effects"] = ", ".join(type(e).__name__ for e in eff)
                     row["damping"] = skw.get("damping", True)
+                    if m.patch is not None:
+                        row["n_particles"] = int(m.patch.n_particles)
                     if kernel == "xla":
                         n_hlo, flops = _hlo_counts(m, m.initial_state(), th, dt)
                         row["hlo_instructions"], row["xla_flops"] = n_hlo, flops
@@ -301,7 +321,8 @@ def run(cfg: Config, ctx) -> dict:
     for spec in ctx.progress(cfg.scenes, desc="scenes"):
         rows += bench_scene(spec, cfg, ctx)
     ctx.table("effects", rows, columns=["scene", "kernel", "variant", "status", "n_tets", "us_per_step",
-                                        "ns_per_tet_step", "hlo_instructions", "xla_flops", "effects", "damping"])
+                                        "ns_per_tet_step", "hlo_instructions", "xla_flops", "effects", "damping",
+                                        "n_particles"])
     md = markdown(rows)
     (ctx.folder / "effects.md").write_text(md)
     ctx.files.append("effects.md")
