@@ -166,3 +166,32 @@ def test_shipped_configs_validate():
     for name in ("dt_sweep", "accuracy_vs_time", "hard_cases", "bench_effects"):
         _, cfg = load_experiment(default_config_path(name))
         assert cfg.experiment == name == cfg.name
+
+
+def test_bench_effects_efg_row_places_a_healthy_patch_under_the_tool(x64):
+    """The "+ EFG patch" variant of the shipped bench_effects config (issue 6, item 5): the patch
+    sits on the free epicardial node nearest the tool's final centre, replaces FE nodes by
+    particles (8 sub-tets × 1 Gauss point per EFG cell), and the benchmark's Δt (half the elastic
+    scene's limit, shared by every row) is inside the patched scene's limit."""
+    import heartfem as hf
+    from experiments import bench_effects as be
+    from heartfem.runner import default_config_path
+
+    _, cfg = load_experiment(default_config_path("bench_effects"))
+    spec = cfg.scenes[0]
+    mesh, th = spec.build_mesh(), spec.params()
+    add, kw = be._efg_patch(mesh, spec)
+    assert add == () and kw["refinement"].radius == spec.patch_radius
+    c = np.asarray(kw["refinement_centre"])
+    end = np.asarray(be._tool_path(mesh, spec)[1])
+    epi = mesh.node_sets["EPI"]
+    k = int(np.argmin(np.linalg.norm(mesh.points - c, axis=1)))
+    assert np.allclose(mesh.points[k], c) and k in set(epi.tolist()) and k not in set(mesh.node_sets["BASE"].tolist())
+    assert np.linalg.norm(c - end) == pytest.approx(np.linalg.norm(mesh.points[epi] - end, axis=1).min())
+    base = tuple(e.to_effect(mesh) for e in spec.effects)
+    model = hf.Scene(mesh, base, density=spec.material.density, dtype="float32", **kw).compile(cfg.integrator)
+    elastic = hf.Scene(mesh, base, density=spec.material.density, dtype="float32", damping=False).compile(cfg.integrator)
+    assert model.patch.n_particles >= 8
+    efg_points = model.disc.weights[1].shape[0]
+    assert efg_points % 8 == 0 and efg_points == 8 * model.patch.refinement.cell_capacity
+    assert cfg.dt_fraction * elastic.dt_limit(th).limit < model.dt_limit(th).limit
