@@ -60,7 +60,7 @@ def run_variant(label, mesh, cfg, refinement=None, centre=None, repeats=None):
     th = hf.Params(m["lam"], m["mu"], m["phi"], m["psi"])
     centre = (centre if centre is not None else st["patch_centre"]) if refinement else None
     model = _scene(mesh, cfg, refinement, centre).compile(st["integrator"])
-    limit, courant, stable = model.dt_limit(th)
+    limit, courant, stable = model.dt_limit(th)[:3]
     t_end = float(cfg["tool"]["times"][-1])
     dt0 = st["dt_fraction"] * limit
     frames = int(st.get("frames", 10))

@@ -24,6 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .material import SVK
+
 __all__ = [
     "QuadratureGroup",
     "Discretization",
@@ -230,6 +232,10 @@ class Discretization:
     ``rest (N,3)``, the rest positions of all nodes including particles, and ``surface``, the
     patch's contact points (:class:`SurfacePoints`).  All are None otherwise.  Because they live
     in the (traced) discretization, a moved patch brings its own.
+
+    ``law`` (static): the elastic law evaluated at every point (:mod:`heartfem.material`; default
+    St Venant–Kirchhoff).  :meth:`with_law` sets it; a law the native kernels do not implement
+    drops ``native`` and ``native_groups``, so the force runs the pure-JAX kernel.
     """
 
     supports: tuple
@@ -242,10 +248,17 @@ class Discretization:
     rest: jax.Array | None = None
     native_groups: tuple = ()
     surface: SurfacePoints | None = None
+    law: object = dataclasses.field(default=SVK, metadata=dict(static=True))
 
     @property
     def dtype(self):
         return self.mass.dtype
+
+    def with_law(self, law) -> "Discretization":
+        """The same discretization evaluating the elastic ``law`` (an instance, e.g. ``SVK``)."""
+        if law.native:
+            return dataclasses.replace(self, law=law)
+        return dataclasses.replace(self, law=law, native=None, native_groups=())
 
     def astype(self, dtype) -> "Discretization":
         nat = self.native

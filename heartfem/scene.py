@@ -26,13 +26,25 @@ from .effects import Bound, Effect
 from .forces import elastic_energy, internal_force
 from .integrators import Integrator, State, courant_dt, get_integrator
 from .jacobian import nodal_blocks
-from .material import Params
+from .material import Params, get_law
 
-__all__ = ["Scene", "Model", "Trajectory", "simulate", "StabilityError"]
+__all__ = ["Scene", "Model", "Trajectory", "simulate", "StabilityError", "DtLimit"]
 
 
 class StabilityError(ValueError):
     """Δt beyond a scheme's stability bound, or a state that blew up."""
+
+
+class DtLimit(NamedTuple):
+    """:meth:`Model.dt_limit`: ``limit`` = min(elastic, damped) [time]; ``courant`` (eq 10) and
+    ``stable`` (2/ω) make up the elastic part; ``damped`` the integrator's viscous bound;
+    ``binding``: "elastic" or "viscous", whichever is smaller."""
+
+    limit: float
+    courant: float
+    stable: float
+    damped: float
+    binding: str
 
 
 OK, NONFINITE, INVERTED = 0, 1, 2
@@ -73,7 +85,12 @@ class Trajectory(NamedTuple):
 @dataclasses.dataclass(frozen=True, eq=False)
 class Scene:
     """What to simulate: ``mesh`` (TetMesh), ``effects``, rest ``density`` [mass/length³],
-    whether the viscous stress is present (``damping``), and the ``dtype`` of the state."""
+    whether the viscous stress is present (``damping``), and the ``dtype`` of the state.
+
+    ``law``: the elastic law — ``"svk"`` (St Venant–Kirchhoff, eq 2, the default; native CPU
+    kernel), ``"clamped_svk"`` (inversion-safe clamped principal stretches), a mapping
+    ``{"name": "clamped_svk", "clamp": 0.3}`` or a law instance (:func:`heartfem.material.get_law`).
+    """
 
     mesh: object
     effects: Sequence[Effect] = ()
@@ -82,6 +99,7 @@ class Scene:
     dtype: str = "float32"
     refinement: object = None  # heartfem.efg.Refinement: an EFG patch (None: plain FE, no EFG code)
     refinement_centre: tuple | None = None
+    law: object = "svk"
 
     def compile(self, integrator="symplectic") -> "Model":
         return Model(self, get_integrator(integrator))
@@ -95,10 +113,11 @@ class Model:
         self.integrator = integrator
         self.dtype = jnp.dtype(scene.dtype)
         self.damping = bool(scene.damping)
+        self.law = get_law(scene.law)
         mesh = scene.mesh
         self.mesh = mesh
         self.n_fe = mesh.n_nodes
-        fe_disc = from_mesh(mesh, scene.density, self.dtype)
+        fe_disc = from_mesh(mesh, scene.density, self.dtype).with_law(self.law)
         mass = np.asarray(fe_disc.mass, np.float64)
         self.bound: list[Bound] = [e.bind(mesh, mass, self.dtype) for e in scene.effects]
         self._forces = [b.force for b in self.bound if b.force is not None]
@@ -115,8 +134,8 @@ class Model:
                 if b.fixed is not None:
                     keep |= b.fixed.any(axis=1)
             self._keep = keep
-            self.patch = build_patch(mesh, scene.refinement, scene.refinement_centre, density=scene.density,
-                                     dtype=self.dtype, keep=keep)
+            self.patch = self._with_law(build_patch(mesh, scene.refinement, scene.refinement_centre,
+                                                    density=scene.density, dtype=self.dtype, keep=keep))
             # penalty contact acts on the patch's surface points too (x_s = Σ N x, force spread by N)
             self._particle_forces = [fn for b in self.bound if b.name == "tool" for _, fn in b.terms]
             self._use(self.patch.disc)
@@ -145,8 +164,11 @@ class Model:
 
         if self.patch is None:
             raise ValueError("this scene has no refinement")
-        return build_patch(self.mesh, self.patch.refinement, centre, density=self.scene.density, dtype=self.dtype,
-                           keep=self._keep)
+        return self._with_law(build_patch(self.mesh, self.patch.refinement, centre, density=self.scene.density,
+                                          dtype=self.dtype, keep=self._keep))
+
+    def _with_law(self, patch):
+        return dataclasses.replace(patch, disc=patch.disc.with_law(self.law))
 
     # -------------------------------------------------------------- physics pieces
     def initial_state(self, x=None, v=None) -> State:
@@ -220,7 +242,7 @@ class Model:
         return reason, jnp.where(reason == INVERTED, k, -1).astype(jnp.int32)
 
     def energy(self, state: State, params) -> dict:
-        """Kinetic, elastic (St Venant–Kirchhoff) and gravity energies of a state."""
+        """Kinetic, elastic (the scene's law, default St Venant–Kirchhoff) and effect energies."""
         kin = 0.5 * jnp.sum(self.disc.mass[:, None] * state.v**2)
         out = {"kinetic": kin, "elastic": elastic_energy(state.x, params, self.disc)}
         for b in self.bound:
@@ -249,26 +271,75 @@ class Model:
         d = cKDTree(pts).query(pts, k=2)[0][:, 1].min()
         return min(dt, float(d) * float(np.sqrt(self.scene.density / (float(params.lam) + 2 * float(params.mu)))))
 
-    def omega_max(self, params) -> float:
-        """Largest angular frequency ω_max = sqrt(λ_max(M⁻¹K)) at rest over free dofs, K = −∂f/∂x
-        of the internal force (ARPACK on the sparse jacfwd stiffness, float64); cached per (λ, μ)."""
-        from .integrators import omega_max
-
-        key = (float(params.lam), float(params.mu), id(self.disc))
+    def _stiffness(self, lam, mu):
+        """``(K, fixed)``: the sparse ``−∂f/∂x`` of the internal force at rest with Lamé (lam, mu)
+        (float64, jacfwd blocks) and the (n, 3) mask of held or frozen components; cached."""
+        key = ("K", float(lam), float(mu), id(self.disc))
         if key not in self._omega_cache:
+            from .jacobian import disc_force_jacobian, force_jacobian
+
             fixed = np.zeros((self.mesh.n_nodes, 3), bool)
             for b in self.bound:
                 if b.fixed is not None:
                     fixed |= b.fixed
-            K = None
+            th = Params(lam, mu, 0.0, 0.0)
             if self.patch is not None:
-                from .jacobian import disc_force_jacobian
-
-                K = -disc_force_jacobian(self.disc, self.X, Params(params.lam, params.mu, 0.0, 0.0))
+                K = -disc_force_jacobian(self.disc, self.X, th)
                 frozen = np.asarray(self.disc.active)[:, 0] == 0
                 fixed = np.concatenate([fixed, np.zeros((self.disc.n_nodes - self.n_fe, 3), bool)]) | frozen[:, None]
-            self._omega_cache[key] = omega_max(self.mesh, params, np.asarray(self.disc.mass, np.float64), fixed, K=K)
+            else:
+                K = -force_jacobian(self.mesh, th)
+            self._omega_cache[key] = (K, fixed)
         return self._omega_cache[key]
+
+    def _top(self, kind: str, lam, mu) -> float:
+        key = (kind, float(lam), float(mu), id(self.disc))
+        if key not in self._omega_cache:
+            from .integrators import filtered_omega2, omega_max
+
+            K, fixed = self._stiffness(lam, mu)
+            mass = np.asarray(self.disc.mass, np.float64)
+            if kind == "omega":
+                self._omega_cache[key] = omega_max(self.mesh, None, mass, fixed, K=K)
+            else:
+                self._omega_cache[key] = filtered_omega2(K, mass, fixed)
+        return self._omega_cache[key]
+
+    def omega_max(self, params) -> float:
+        """Largest angular frequency ω_max = sqrt(λ_max(M⁻¹K)) at rest over free dofs, K = −∂f/∂x
+        of the internal force (Lanczos from a fixed start on the sparse jacfwd stiffness, float64);
+        cached per (λ, μ)."""
+        return self._top("omega", params.lam, params.mu)
+
+    def damping_rate(self, params) -> float:
+        """c_max = λ_max(M⁻¹C) at rest, C = −∂f/∂v: at rest the viscous tangent is the elastic one
+        with (λ, μ) → (φ, ψ), so c_max = ω_max(φ, ψ)² (0 without damping)."""
+        if not self.damping or (float(params.phi) == 0.0 and float(params.psi) == 0.0):
+            return 0.0
+        return self._top("omega", params.phi, params.psi) ** 2
+
+    def spectrum(self, params):
+        """:class:`~heartfem.integrators.Spectrum` of this scene at rest (what :meth:`dt_limit` uses)."""
+        from .integrators import ForwardEuler, SemiImplicit, Spectrum, damping_ratios
+
+        w = float(np.hypot(self.omega_max(params), self.penalty_omega()))
+        tau = damping_ratios(params) if self.damping else (0.0, 0.0)
+        wf = None
+        if isinstance(self.integrator, SemiImplicit):
+            wf = self._top("filtered", params.lam, params.mu) + self.penalty_omega() ** 2
+        fe = None
+        if isinstance(self.integrator, ForwardEuler):
+            key = ("fe", *(float(q) for q in params), self.damping, id(self.disc))
+            if key not in self._omega_cache:
+                from .integrators import forward_euler_limit
+
+                K, fixed = self._stiffness(params.lam, params.mu)
+                C = self._stiffness(params.phi, params.psi)[0] * (1.0 if self.damping else 0.0)
+                pen = self.penalty_omega()  # a tool adds undamped stiffness: keep the bound's share
+                exact = forward_euler_limit(K, C, np.asarray(self.disc.mass, np.float64), fixed)
+                self._omega_cache[key] = None if exact is None or pen > 0 else exact
+            fe = self._omega_cache[key]
+        return Spectrum(w, self.damping_rate(params), tau[0], tau[1], wf, fe)
 
     def penalty_omega(self) -> float:
         """``max sqrt(k/m_a)`` over the nodes a penalty tool can touch (0 without a tool).
@@ -289,24 +360,37 @@ class Model:
         w = np.hypot(self.omega_max(params), self.penalty_omega())
         return 2.0 / w
 
-    def dt_limit(self, params) -> tuple[float, float, float]:
-        """``(limit, courant, stable)``: this scheme's Δt limit ``courant_factor × min(courant,
-        stable)`` with eq 10's Courant Δt and :meth:`stable_dt`."""
+    def dt_limit(self, params) -> DtLimit:
+        """:class:`DtLimit`: ``limit = min(elastic, damped)`` with the elastic part
+        ``courant_factor × min(courant, stable)`` (eq 10's Courant Δt, :meth:`stable_dt`) and the
+        damped part this integrator's :meth:`~heartfem.integrators.Integrator.damped_limit` of
+        :meth:`spectrum` (the viscous limit; heartfem.integrators, "Stability limits")."""
         courant, stable = self.courant_dt(params), self.stable_dt(params)
-        return self.integrator.courant_factor * min(courant, stable), courant, stable
+        elastic = self.integrator.courant_factor * min(courant, stable)
+        damped = float(self.integrator.damped_limit(self.spectrum(params)))
+        binding = "viscous" if damped < elastic else "elastic"
+        return DtLimit(min(elastic, damped), courant, stable, damped, binding)
 
     def check_dt(self, dt: float, params) -> None:
-        """Raise :class:`StabilityError` if Δt exceeds :meth:`dt_limit`.
+        """Raise :class:`StabilityError` if Δt exceeds :meth:`dt_limit`, naming the bound that bites.
 
         Eq 10 with the shortest edge can overestimate the stable step of tets (by 1.6× on the
-        column), hence the minimum with ``2/ω``.
+        column), hence the minimum with ``2/ω``; a stiff or light damper (large ψ, small ρ, needle
+        elements) caps Δt further through the viscous bound.
         """
-        limit, courant, stable = self.dt_limit(params)
-        if float(dt) > limit:
+        lim = self.dt_limit(params)
+        if float(dt) > lim.limit:
+            it = self.integrator
+            spec = self.spectrum(params)
+            elastic = (f"elastic bound {it.courant_factor:g} × min(Courant Δt {lim.courant:.4g} (eq 10), "
+                       f"2/ω {lim.stable:.4g})")
+            viscous = (f"viscous bound {lim.damped:.4g} = {it.damped_formula} with c_max = {spec.damping_rate:.4g}, "
+                       f"ω = {spec.omega:.4g}, τ_min = {spec.tau_min:.3g}")
+            first, second = (viscous, elastic) if lim.binding == "viscous" else (elastic, viscous)
             raise StabilityError(
-                f"Δt = {float(dt):.4g} exceeds the {self.integrator.name} limit {limit:.4g} "
-                f"({self.integrator.courant_factor:g} × min(Courant Δt {courant:.4g} (eq 10), 2/ω {stable:.4g}); "
-                f"λ={float(params.lam):g}, μ={float(params.mu):g}, ρ={self.scene.density:g}); use a smaller Δt"
+                f"Δt = {float(dt):.4g} exceeds the {it.name} limit {lim.limit:.4g}, set by the {first}; "
+                f"(the {second}); λ={float(params.lam):g}, μ={float(params.mu):g}, φ={float(params.phi):g}, "
+                f"ψ={float(params.psi):g}, ρ={self.scene.density:g}; use a smaller Δt"
             )
 
     def rhs(self, t, y, params):
