@@ -101,6 +101,7 @@ def run(cfg: Config, ctx) -> dict:
         for k, v in m.items():
             ctx.save(f"{case}/{k}", v)
     with ctx.figure("regional", 1, 2, figsize=(12, 4.2)) as (fig, axes):
+        axes = axes.ravel()
         ratio_axes(axes[0], rows)
         first = next(iter(maps))
         uptake_axes(axes[1], maps[first], title=first)

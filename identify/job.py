@@ -80,7 +80,9 @@ class RegionsConfig(_Strict):
     """A regional refinement after the homogeneous fit (identify.regional.fit_defect): the tets whose
     relative wall uptake lies below ``threshold`` form a defect whose ``field`` is exp(s) × the
     healthy tissue's; s has a Gaussian prior of standard deviation ``prior_sd`` (log units); fitted
-    by ``method`` — "lbfgs" (reverse-mode gradients, checkpointed) or "lm" (jacfwd, 5 tangents).
+    by ``method`` — "lm" (jacfwd, 4 + 1 tangents: for one region 5.7× faster than L-BFGS here,
+    same estimate) or "lbfgs" (reverse-mode gradients through the checkpointed steps: its cost
+    does not grow with the number of regions).
     ``source = "truth"`` takes a synthetic study's true defect instead of the images' (a reference
     that separates the segmentation's error from the fit's)."""
 
@@ -88,7 +90,7 @@ class RegionsConfig(_Strict):
     threshold: float = Field(0.8, gt=0, lt=1)
     field: Literal["lam", "mu", "phi", "psi"] = "mu"
     prior_sd: float = Field(1.0, gt=0)
-    method: Literal["lbfgs", "lm"] = "lbfgs"
+    method: Literal["lm", "lbfgs"] = "lm"
     max_iter: int = Field(60, ge=1)
 
 
