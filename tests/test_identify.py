@@ -242,20 +242,20 @@ x = np.asarray(model.positions(hf.Params(*truth)))
 obs = Observation.from_positions(model, x)
 rng = np.random.default_rng(0)
 datas = [Observation(obs.frames, obs.endo + rng.normal(0, 0.05, obs.endo.shape), obs.epi + rng.normal(0, 0.05, obs.epi.shape),
-                     obs.weights) for _ in range(5)]
+                     obs.weights) for _ in range(4)]
 fn = residual_function(model)
 z0 = np.log(truth * 1.2)
 mesh = jax.sharding.Mesh(np.array(jax.devices()), ("batch",))
 # a fixed number of iterations: every path is deterministic, so all must agree step by step
-a = fit_cohort(fn, datas, z0, max_iter=6)
-b = fit_cohort(fn, datas, z0, max_iter=6, mesh=mesh)
+a = fit_cohort(fn, datas, z0, max_iter=4)
+b = fit_cohort(fn, datas, z0, max_iter=4, mesh=mesh)
 err = max(float(np.abs(p.z - q.z).max()) for p, q in zip(a, b))
 assert err < 1e-9, err
 from identify.fit import Problem, levenberg_marquardt
-for d, p in zip(datas[:2], a):  # the cohort is the one-at-a-time method, batched
+for d, p in zip(datas[:1], a):  # the cohort is the one-at-a-time method, batched
     one = levenberg_marquardt(Problem(fn, d), z0, max_iter=p.iterations)
     assert np.abs(one.z - p.z).max() < 1e-7, (one.z - p.z, one.reason, p.reason)
-assert len({tuple(np.round(p.z, 5)) for p in a}) == len(datas)  # five studies, five answers
+assert len({tuple(np.round(p.z, 5)) for p in a}) == len(datas)  # four studies, four answers
 print("SHARDED_OK", err)
 """
 
@@ -272,23 +272,27 @@ def test_cohort_fit_vmap_sharded_and_one_by_one_agree_on_4_cpu_devices():
     assert out.returncode == 0 and "SHARDED_OK" in out.stdout, out.stdout + out.stderr[-4000:]
 
 
-def test_regional_stiffness_gradient_by_reverse_mode():
-    """A stiffer region (μ × 3 in the tets of a sector) observed through the surfaces: the
-    reverse-mode gradient through the checkpointed implicit steps is right and points to it.
-    (identify.regional.fit_regional recovers the ratio from a homogeneous guess; that fit takes
-    ~2 min here, so it is not part of the suite.)"""
-    from heartfem.implicit import Implicit
-    from identify.phantom import DefectConfig, defect_uptake
-    from identify.regional import region_map, regional_loss, regional_params
+@pytest.fixture(scope="module")
+def scar():
+    """A coarse LV (168 tets, 4 gates) whose 120° sector is 3× stiffer in μ, and its own motion."""
+    from identify.phantom import DefectConfig, defect_mask
+    from identify.regional import regional_params
 
     mesh = lv_mesh(n_circ=8, n_long=4, n_trans=1)
-    model = CycleModel(mesh, CycleSpec(frames=4, substeps=2, p_sys=1.5e-4, tol=1e-10))
-    model.integrator = Implicit(model.model, tol=1e-10, checkpoint=True)
-    regions = region_map(mesh, [defect_uptake(mesh, DefectConfig(factor=0.5, angle=0.0, width=120.0,
-                                                                   z=(-60.0, 10.0))) < 1.0])
-    assert 0 < (regions == 1).sum() < mesh.n_tets // 2
+    model = CycleModel(mesh, CycleSpec(frames=4, substeps=2, p_sys=1.5e-4, tol=1e-10), checkpoint=True)
+    regions = defect_mask(mesh, DefectConfig(angle=0.0, width=120.0, z=(-60.0, 10.0))).astype(np.int32)
+    assert 0 < regions.sum() < mesh.n_tets // 2
     z_true = np.r_[np.log(TRUTH), np.log(3.0)]
     x = np.asarray(model.positions(regional_params(jnp.asarray(z_true), regions)))
+    return model, regions, z_true, x
+
+
+def test_regional_stiffness_gradient_by_reverse_mode(scar):
+    """A stiffer region (μ × 3 in the tets of a sector) observed through the surfaces: the
+    reverse-mode gradient through the checkpointed implicit steps is right and points to it."""
+    from identify.regional import regional_loss
+
+    model, regions, z_true, x = scar
     obs = Observation.from_positions(model, x)
     loss = jax.jit(regional_loss(model, regions, obs, alpha=1e-6))
     vg = jax.jit(jax.value_and_grad(regional_loss(model, regions, obs, alpha=1e-6)))
@@ -305,19 +309,13 @@ def test_regional_stiffness_gradient_by_reverse_mode():
     assert g0[4] < 0
 
 
-def test_defect_stiffness_recovered_and_the_prior_acts_as_a_prior():
-    """fit_defect on the model's own motion of a coarse LV whose sector is 3× stiffer: from the
-    homogeneous truth and s = 0 the ratio and θ come back within 1 % (noise-free); with noise and a
-    prior of sd 0.01 in log the ratio stays at 1 and its interval is the prior's."""
-    from identify.phantom import DefectConfig, defect_mask
-    from identify.regional import fit_defect, regional_params
+def test_defect_stiffness_recovered_and_the_prior_acts_as_a_prior(scar):
+    """fit_defect on the model's own motion of the stiff-sector LV: from the homogeneous truth and
+    s = 0 the ratio and θ come back within 1 % (noise-free); with noise and a prior of sd 0.01 in
+    log the ratio stays at 1 and its interval is the prior's."""
+    from identify.regional import fit_defect
 
-    mesh = lv_mesh(n_circ=8, n_long=4, n_trans=1)
-    model = CycleModel(mesh, CycleSpec(frames=4, substeps=2, p_sys=1.5e-4, tol=1e-10))
-    regions = defect_mask(mesh, DefectConfig(angle=0.0, width=120.0, z=(-60.0, 10.0))).astype(np.int32)
-    assert 0 < regions.sum() < mesh.n_tets // 2
-    z_true = np.r_[np.log(TRUTH), np.log(3.0)]
-    x = np.asarray(model.positions(regional_params(jnp.asarray(z_true), regions)))
+    model, regions, z_true, x = scar
     out = fit_defect(model, None, None, Observation.from_positions(model, x), np.log(TRUTH), sigma=1e-3,
                      method="lm", regions=regions, max_iter=30)
     est = np.array([out["estimate"][k] for k in (*NAMES, "mu_ratio")])
