@@ -1,18 +1,23 @@
 """Multiresolution study (issue 5, item 6): what an EFG patch buys near a tool, and at what cost.
 
-A sphere indents the top of a clamped block (``configs/multiresolution.toml``) along a smoothstep
-push and a hold.
+Two bodies (``study.body``), each indented by a sphere along a smoothstep push and a hold:
+
+* ``block`` — the top of a clamped unit block (``configs/multiresolution.toml``);
+* ``lv`` — the lateral epicardium of the idealised LV (:func:`heartfem.shapes.lv_ellipsoid`), base
+  clamped (``configs/multiresolution_lv.toml``): a body many times larger than the refined zone.
 
     python -m experiments.multiresolution [configs/multiresolution.toml] [--out results/multiresolution]
+    python -m experiments.multiresolution configs/multiresolution_lv.toml --out results/multiresolution_lv
 
 Variants: coarse FE; coarse FE + EFG patch at each particle spacing; uniformly refined FE at the
-same spacings; reference = the finest uniform mesh.  For each: the displacement error at the
+same spacings (column(1/h) for the block; lv_ellipsoid(level=k), which halves every edge per
+level, for the LV); reference = the finest uniform mesh.  For each: the displacement error at the
 coarse nodes near the contact (RMS over the saved frames of the push and hold, relative to the
 reference's RMS; nested column meshes share those nodes; under a patch the FE nodes take the
 particles' field back through :func:`heartfem.efg.release`), the RMS error of the tool's reaction
 force over the same frames (and at the end), the Δt limit, and wall time per simulated second
 (median of repeats, after compilation).
-Writes ``multiresolution.csv``, ``multiresolution.json`` and ``multiresolution.png``.
+Writes ``<name>.csv``, ``<name>.json`` and ``<name>.png`` (``name`` from the config).
 """
 
 from __future__ import annotations
@@ -50,15 +55,84 @@ def _scene(mesh, cfg, refinement=None, centre=None):
     t = cfg["tool"]
     times, centers = tool_path(t)
     tool = hf.SphereTool(radius=t["radius"], stiffness=t["stiffness"], times=times, centers=centers)
-    return hf.Scene(mesh, (hf.FixedNodes("bottom"), tool), density=cfg["material"]["density"], damping=True,
+    fixed = hf.FixedNodes(cfg["study"].get("fixed", "bottom"))
+    return hf.Scene(mesh, (fixed, tool), density=cfg["material"]["density"], damping=True,
                     dtype="float64", refinement=refinement, refinement_centre=centre)
+
+
+def meshes(st):
+    """(coarse mesh, [uniformly refined mesh per spacing], reference mesh) of ``st["body"]``.
+
+    ``block``: column(n, size) with n = coarse_n, round(1/h), reference_n.  ``lv``: the idealised
+    LV, lv_ellipsoid(**lv_options) coarse, lv_ellipsoid(level=k) for each of ``levels`` (one per
+    spacing; each level halves the edges) and ``reference_level``.  Both families are nested: the
+    refined meshes contain the coarse nodes."""
+    body = st.get("body", "block")
+    if body == "block":
+        size = tuple(st.get("size", (1.0, 1.0, 4.0)))
+        return (hf.shapes.column(st["coarse_n"], size),
+                [hf.shapes.column(int(round(1 / h)), size) for h in st["spacings"]],
+                hf.shapes.column(st["reference_n"], size))
+    if body == "lv":
+        lv = hf.shapes.lv_ellipsoid
+        return (lv(**st.get("lv_options", {})), [lv(level=k) for k in st["levels"]],
+                lv(level=st["reference_level"]))
+    raise ValueError(f"study.body: 'block' or 'lv', got {body!r}")
+
+
+def patch_centre(mesh, cfg):
+    """``study.patch_centre``, or else the ``study.patch_nodes`` node of ``mesh`` nearest the tool's
+    final centre (the patch sits under the contact, as in experiments/bench_effects.py)."""
+    st = cfg["study"]
+    if "patch_centre" in st:
+        return tuple(st["patch_centre"])
+    nodes = mesh.node_sets[st["patch_nodes"]]
+    end = np.asarray(cfg["tool"]["centers"][-1], float)
+    k = nodes[np.argmin(np.linalg.norm(mesh.points[nodes] - end, axis=1))]
+    return tuple(float(q) for q in mesh.points[k])
+
+
+def refinement(st, h):
+    return efg.Refinement(radius=st["patch_radius"], spacing=h, lumping=st.get("lumping", "hrz"),
+                          subdivisions=st.get("subdivisions", 1), gauss=st.get("gauss", 1),
+                          d_max=st.get("d_max", 2.2), node_support=st.get("node_support"),
+                          lattice_offset=st.get("lattice_offset", 0.5))
+
+
+def errors(rows, ref_row, probes):
+    """Each row (private ``_`` fields dropped) with its errors against ``ref_row``: the RMS over
+    saved frames and ``probes`` (coarse nodes, which nested meshes contain) of the displacement
+    error, and the RMS error of the tool's reaction along the push (``_F``), both relative to the
+    reference's RMS; and the relative error of the final reaction.  Errors over the whole push and
+    hold: a single end-of-run snapshot of a lightly damped body measures the phase of its ringing
+    as much as the resolution near the contact."""
+
+    def at_probes(r):  # (frames, probes, 3) displacements, frame 0 (rest) dropped
+        idx = [int(np.argmin(np.linalg.norm(r["_X"] - p, axis=1))) for p in probes]
+        assert np.allclose(r["_X"][idx], probes)
+        assert np.allclose(r["_t"], ref_row["_t"])  # every variant saves at the same times
+        return r["_x"][1:, idx] - probes[None]
+
+    u_ref = at_probes(ref_row)
+    scale = np.sqrt((u_ref**2).sum(axis=-1).mean())
+    F_scale = np.sqrt((ref_row["_F"] ** 2).mean())
+    table = []
+    for r in rows + [ref_row]:
+        e = np.sqrt(((at_probes(r) - u_ref) ** 2).sum(axis=-1).mean()) / scale
+        r2 = {k: v for k, v in r.items() if not k.startswith("_")}
+        r2["n_probes"] = len(probes)
+        r2["disp_error_near_contact"] = float(e)
+        r2["reaction_error"] = float(np.sqrt(((r["_F"] - ref_row["_F"]) ** 2).mean()) / F_scale)
+        r2["reaction_end_error"] = abs(r["reaction"] - ref_row["reaction"]) / abs(ref_row["reaction"])
+        table.append(r2)
+    return table
 
 
 def run_variant(label, mesh, cfg, refinement=None, centre=None, repeats=None):
     print(f"running {label} ...", flush=True)
     st, m = cfg["study"], cfg["material"]
     th = hf.Params(m["lam"], m["mu"], m["phi"], m["psi"])
-    centre = (centre if centre is not None else st["patch_centre"]) if refinement else None
+    centre = (centre if centre is not None else patch_centre(mesh, cfg)) if refinement else None
     model = _scene(mesh, cfg, refinement, centre).compile(st["integrator"])
     limit, courant, stable = model.dt_limit(th)[:3]
     t_end = float(cfg["tool"]["times"][-1])
@@ -73,10 +147,17 @@ def run_variant(label, mesh, cfg, refinement=None, centre=None, repeats=None):
         tic = time.perf_counter()
         jax.block_until_ready(run())
         times.append(time.perf_counter() - tic)
+    if not times:  # repeats = 0 (an expensive reference): no timing
+        times = [np.nan]
     traj.raise_if_bad(dt)
     # tool reaction −Σ f_tool at every saved frame (the FixedNodes effect adds no force)
     f_tool = jax.vmap(model.external_force)(traj.x, traj.v, traj.t)
     reaction = -np.asarray(f_tool.sum(axis=1))
+    # the reaction along the push direction: for the block (push along −z) its −z component
+    # would flip the sign of the old reaction_z, so the block keeps z
+    c = np.asarray(cfg["tool"]["centers"], float)
+    push = (c[1] - c[0]) / np.linalg.norm(c[1] - c[0])
+    F = reaction @ push if st.get("body", "block") == "lv" else reaction[:, 2]
     xs = traj.x
     if model.patch is not None:  # FE nodes under the patch take the particles' field (MLS at rest)
         xs = jax.vmap(lambda x, v: efg.release(hf.State(x, v), model.patch).x)(traj.x, traj.v)
@@ -86,8 +167,8 @@ def run_variant(label, mesh, cfg, refinement=None, centre=None, repeats=None):
         "dofs": int(3 * (np.asarray(model.disc.active).sum() if model.disc.active is not None else mesh.n_nodes)),
         "dt": dt, "dt_limit": limit, "courant_dt": courant, "stable_dt": stable, "steps": n,
         "omega_elastic": model.omega_max(th), "omega_penalty": model.penalty_omega(),
-        "wall_per_sim_second": float(np.median(times)) / t_end, "reaction_z": float(reaction[-1, 2]),
-        "_x": x_fe, "_X": np.asarray(mesh.points), "_F": reaction[1:, 2], "_t": np.asarray(traj.t),
+        "wall_per_sim_second": float(np.median(times)) / t_end, "reaction": float(F[-1]),
+        "_x": x_fe, "_X": np.asarray(mesh.points), "_F": F[1:], "_t": np.asarray(traj.t),
     }
 
 
@@ -101,52 +182,32 @@ def main(argv=None):
     st = cfg["study"]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    size = tuple(st.get("size", (1.0, 1.0, 4.0)))
-    coarse = hf.shapes.column(st["coarse_n"], size)
+    name = cfg.get("name", "multiresolution")
+    coarse, uniform, reference = meshes(st)
     rows = [run_variant("coarse FE", coarse, cfg)]
-    for h in st["spacings"]:
-        ref = efg.Refinement(radius=st["patch_radius"], spacing=h, lumping=st.get("lumping", "hrz"),
-                             subdivisions=st.get("subdivisions", 1), gauss=st.get("gauss", 1),
-                             d_max=st.get("d_max", 2.2), node_support=st.get("node_support"),
-                             lattice_offset=st.get("lattice_offset", 0.5))
-        for centre in st.get("patch_centres", [st["patch_centre"]]):
-            tag = f" @z={centre[2]:g}" if "patch_centres" in st else ""
+    for h, fine in zip(st["spacings"], uniform):
+        ref = refinement(st, h)
+        for centre in st.get("patch_centres", [None]):
+            tag = f" @z={centre[2]:g}" if centre is not None else ""
             rows.append(run_variant(f"coarse FE + EFG h={h:g}{tag}", coarse, cfg, ref, centre))
-        rows.append(run_variant(f"uniform FE h={h:g}", hf.shapes.column(int(round(1 / h)), size), cfg))
-    ref_row = run_variant("reference FE", hf.shapes.column(st["reference_n"], size), cfg, repeats=1)
+        rows.append(run_variant(f"uniform FE h={h:g}", fine, cfg))
+    for h in st.get("extra_spacings", []):  # patches finer than every affordable uniform mesh
+        rows.append(run_variant(f"coarse FE + EFG h={h:g}", coarse, cfg, refinement(st, h)))
+    ref_row = run_variant("reference FE", reference, cfg, repeats=st.get("reference_repeats", 1))
     # probes: coarse nodes near the contact; nested meshes contain them
     c = np.asarray(cfg["tool"]["centers"][-1])
     Xc = coarse.points
     probes = Xc[np.linalg.norm(Xc - c, axis=1) < st["probe_radius"]]
-
-    def at_probes(r):  # (frames, probes, 3) displacements, frame 0 (rest) dropped
-        idx = [int(np.argmin(np.linalg.norm(r["_X"] - p, axis=1))) for p in probes]
-        assert np.allclose(r["_X"][idx], probes)
-        assert np.allclose(r["_t"], ref_row["_t"])  # every variant saves at the same times
-        return r["_x"][1:, idx] - probes[None]
-
-    # errors over the whole push and hold (RMS over saved frames and probes), relative to the RMS
-    # of the reference: a single end-of-run snapshot of a lightly damped column measures the phase
-    # of its ringing as much as the resolution near the contact
-    u_ref = at_probes(ref_row)
-    scale = np.sqrt((u_ref**2).sum(axis=-1).mean())
-    F_scale = np.sqrt((ref_row["_F"] ** 2).mean())
-    table = []
-    for r in rows + [ref_row]:
-        e = np.sqrt(((at_probes(r) - u_ref) ** 2).sum(axis=-1).mean()) / scale
-        r2 = {k: v for k, v in r.items() if not k.startswith("_")}
-        r2["disp_error_near_contact"] = float(e)
-        r2["reaction_error"] = float(np.sqrt(((r["_F"] - ref_row["_F"]) ** 2).mean()) / F_scale)
-        r2["reaction_end_error"] = abs(r["reaction_z"] - ref_row["reaction_z"]) / abs(ref_row["reaction_z"])
-        table.append(r2)
+    table = errors(rows, ref_row, probes)
+    for r2 in table:
         print(f"{r2['label']:26s} tets={r2['n_tets']:6d} particles={r2['n_particles']:4d} dt={r2['dt']:.3g} "
-              f"err_u={e:.3g} err_F={r2['reaction_error']:.3g} wall/sim-s={r2['wall_per_sim_second']:.3g}",
-              flush=True)
-    with open(out / "multiresolution.csv", "w", newline="") as f:
+              f"err_u={r2['disp_error_near_contact']:.3g} err_F={r2['reaction_error']:.3g} "
+              f"wall/sim-s={r2['wall_per_sim_second']:.3g}", flush=True)
+    with open(out / f"{name}.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(table[0]))
         w.writeheader()
         w.writerows(table)
-    (out / "multiresolution.json").write_text(json.dumps(table, indent=1))
+    (out / f"{name}.json").write_text(json.dumps(table, indent=1))
     import matplotlib
 
     matplotlib.use("Agg")
@@ -164,7 +225,7 @@ def main(argv=None):
         ax.grid(True, which="both", alpha=0.3)
     axes[0].legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(out / "multiresolution.png", dpi=120)
+    fig.savefig(out / f"{name}.png", dpi=120)
 
 
 if __name__ == "__main__":

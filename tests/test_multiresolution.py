@@ -1,0 +1,40 @@
+"""experiments/multiresolution.py helpers: the LV case's meshes are nested, the patch sits on the
+EPI node under the tool, and the error metric is zero for the reference and scales with an offset."""
+
+import tomllib
+
+import numpy as np
+
+from experiments import multiresolution as mr
+from experiments.multiresolution import ROOT
+
+
+def _lv_cfg():
+    return tomllib.loads((ROOT / "configs" / "multiresolution_lv.toml").read_text())
+
+
+def test_lv_meshes_nested_and_patch_on_epi():
+    cfg = _lv_cfg()
+    st = dict(cfg["study"], reference_level=1)  # level 2 (88 608 tets) is too big for a unit test
+    coarse, uniform, reference = mr.meshes(st)
+    assert (coarse.n_tets, uniform[0].n_tets) == (1326, 10920)
+    d = np.linalg.norm(reference.points[None] - coarse.points[:, None], axis=-1).min(axis=1)
+    assert d.max() < 1e-9  # every coarse node is a node of the refined LV
+    c = np.asarray(mr.patch_centre(coarse, cfg))
+    epi = coarse.points[coarse.node_sets["EPI"]]
+    assert np.min(np.linalg.norm(epi - c, axis=1)) < 1e-12
+    np.testing.assert_allclose(c, [9.1819, 0.0, -7.9227], atol=1e-3)  # the node the config's tool aims at
+
+
+def test_errors_metric():
+    X = np.random.default_rng(0).normal(size=(20, 3))
+    t = np.linspace(0.0, 1.0, 4)
+    u = np.random.default_rng(1).normal(size=(4, 20, 3))
+    F = np.array([1.0, 2.0, 3.0])
+    ref = {"label": "ref", "_X": X, "_x": X + u, "_t": t, "_F": F, "reaction": 3.0}
+    off = dict(ref, label="off", _x=X + 1.1 * u, _F=1.1 * F, reaction=3.3)
+    rows = mr.errors([off], ref, X[:5])
+    assert rows[1]["disp_error_near_contact"] == 0.0 and rows[1]["reaction_error"] == 0.0
+    np.testing.assert_allclose([rows[0]["disp_error_near_contact"], rows[0]["reaction_error"],
+                                rows[0]["reaction_end_error"]], 0.1, rtol=1e-12)
+    assert "_x" not in rows[0] and rows[0]["n_probes"] == 5
