@@ -114,18 +114,21 @@ def _group_force_xla(x, v, params, support, grad, weight, n_nodes, damping, law=
     return jnp.zeros((n_nodes, 3), fk.dtype).at[support].add(fk)
 
 
-def _native_primal(x, v, p, nat: NativeTets, damping: bool):
-    name = _native.TARGETS[jnp.dtype(x.dtype).name]
+def _native_primal(x, v, p, nat: NativeTets | NativeGroup, damping: bool):
+    """The native kernel of ``nat``'s layout: linear tets, or a K-slot group (EFG points)."""
+    tets = isinstance(nat, NativeTets)
+    name = (_native.TARGETS if tets else _native.GROUP_TARGETS)[jnp.dtype(x.dtype).name]
     call = jax.ffi.ffi_call(name, jax.ShapeDtypeStruct(x.shape, x.dtype), vmap_method="sequential")
-    return call(x, v, nat.tets, nat.grad, nat.weight, p, nat.inc_ptr, nat.inc_idx, damping=damping,
-                min_parallel=_NATIVE_MIN_PARALLEL)
+    return call(x, v, nat.tets if tets else nat.support, nat.grad, nat.weight, p, nat.inc_ptr, nat.inc_idx,
+                damping=damping, min_parallel=_NATIVE_MIN_PARALLEL)
 
 
-def _native_reference(x, v, p, nat: NativeTets, damping: bool):
+def _native_reference(x, v, p, nat: NativeTets | NativeGroup, damping: bool):
     """The XLA formula on the native layout (for derivatives and non-CPU backends)."""
-    Q = nat.weight.shape[0]
-    support = nat.tets.T
-    grad = nat.grad.T.reshape(Q, 4, 3)
+    if isinstance(nat, NativeTets):
+        support, grad = nat.tets.T, nat.grad.T.reshape(nat.weight.shape[0], 4, 3)
+    else:
+        support, grad = nat.support, jnp.swapaxes(nat.grad, 1, 2)
     return _group_force_xla(x, v, Params(*p), support, grad, nat.weight, x.shape[0], damping)
 
 
@@ -142,36 +145,6 @@ def _native_force(x, v, p, nat, damping):
 def _native_force_jvp(damping, primals, tangents):
     out = _native_force(*primals, damping)
     ref = lambda x, v, p, nat: _native_reference(x, v, p, nat, damping)  # noqa: E731
-    _, dout = jax.jvp(ref, primals, tangents)
-    return out, dout
-
-
-def _group_primal(x, v, p, nat: NativeGroup, damping: bool):
-    name = _native.GROUP_TARGETS[jnp.dtype(x.dtype).name]
-    call = jax.ffi.ffi_call(name, jax.ShapeDtypeStruct(x.shape, x.dtype), vmap_method="sequential")
-    return call(x, v, nat.support, nat.grad, nat.weight, p, nat.inc_ptr, nat.inc_idx, damping=damping,
-                min_parallel=_NATIVE_MIN_PARALLEL)
-
-
-def _group_reference(x, v, p, nat: NativeGroup, damping: bool):
-    """The XLA formula on the K-slot layout (for derivatives and non-CPU backends)."""
-    grad = jnp.swapaxes(nat.grad, 1, 2)
-    return _group_force_xla(x, v, Params(*p), nat.support, grad, nat.weight, x.shape[0], damping)
-
-
-@functools.partial(jax.custom_jvp, nondiff_argnums=(4,))
-def _group_force(x, v, p, nat, damping):
-    return jax.lax.platform_dependent(
-        x, v, p, nat, damping,
-        cpu=lambda *a: _group_primal(*a[:4], damping),
-        default=lambda *a: _group_reference(*a[:4], damping),
-    )
-
-
-@_group_force.defjvp
-def _group_force_jvp(damping, primals, tangents):
-    out = _group_force(*primals, damping)
-    ref = lambda x, v, p, nat: _group_reference(x, v, p, nat, damping)  # noqa: E731
     _, dout = jax.jvp(ref, primals, tangents)
     return out, dout
 
@@ -208,7 +181,7 @@ def internal_force(
         p = jnp.stack([jnp.asarray(q, x.dtype) for q in params])
         total = _native_force(x, v if damping else x, p, disc.native, damping)
         for nat in disc.native_groups:  # K-slot groups (EFG points) on the group kernel
-            total = total + _group_force(x, v if damping else x, p, nat, damping)
+            total = total + _native_force(x, v if damping else x, p, nat, damping)
         groups = groups[1 + len(disc.native_groups):]
     for sup, grad, w in groups:
         f = _group_force_xla(x, v, params, sup, grad, w, disc.n_nodes, damping, disc.law)
