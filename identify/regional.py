@@ -183,19 +183,20 @@ def true_regions(truth, axis, mesh, field: str = "mu"):
 
 
 def fit_defect(model: CycleModel, rec, axis, obs, z_hom, *, sigma: float, inflation: float = 1.0,
-               threshold: float = 0.8, field: str = "mu", prior_sd: float = 1.0, method: str = "lbfgs",
+               threshold: float = 0.8, field: str = "mu", prior_sd: float = 1.0, method: str = "lm",
                huber: float | None = None, max_iter: int = 60, truth=None, regions=None, progress=None) -> dict:
     """The defect's ``field`` ratio ``exp(s)`` from the study (module docstring): region from the
     images; a first ridge weight from the homogeneous fit (``z_hom`` (4,), its residual sd
     ``sigma`` [mm] and correlation ``inflation``); fitted from ``(z_hom, 0)`` by ``method`` —
-    "lbfgs" (reverse-mode gradients; give a ``CycleModel(checkpoint=True)``) or "lm" (jacfwd,
-    4 + 1 tangents); the weight then re-set from the regional fit's own residual sd and
-    correlation, Levenberg–Marquardt to that posterior's mode, and its Laplace covariance. Returns a JSON-able dict (the summary's
-    ``regional`` entry); with ``truth`` it adds the true ratio and the region's Dice overlap.
+    "lm" (jacfwd, 4 + 1 tangents) or "lbfgs" (reverse-mode gradients; give a
+    ``CycleModel(checkpoint=True)``); the weight then re-set from the regional fit's own residual
+    sd and correlation, Levenberg–Marquardt to that posterior's mode, and its Laplace covariance.
+    Returns a JSON-able dict (the summary's ``regional`` entry); with ``truth`` it adds the true
+    ratio and the region's Dice overlap.
     ``regions`` (E,) overrides the image-derived region map (e.g. the true one, as a reference)."""
     import time
 
-    from .fit import NAMES, Problem, laplace, levenberg_marquardt
+    from .fit import NAMES, SYMBOLS, Problem, laplace, levenberg_marquardt
 
     tic = time.perf_counter()
     if regions is None and rec is None:
@@ -228,16 +229,17 @@ def fit_defect(model: CycleModel, rec, axis, obs, z_hom, *, sigma: float, inflat
     if method == "lbfgs":
         z, _, it, reason = fit_regional(model, regions, obs, z0, alpha=alpha, field=field, huber=huber,
                                         max_iter=max_iter, ftol=1e-6, progress=progress)  # LM polishes
+        r_ext = Problem(fn, weight(alpha)).residual_and_jacobian(z)[0]
     elif method == "lm":
         res = levenberg_marquardt(Problem(fn, weight(alpha)), z0, max_iter=max_iter)
-        z, it, reason = res.z, res.iterations, res.reason
+        z, it, reason, r_ext = res.z, res.iterations, res.reason, res.r
     else:
         raise ValueError(f"method must be 'lbfgs' or 'lm', got {method!r}")
     # the prior's weight from the regional fit's own residuals (the homogeneous fit's include the
     # defect's misfit), then Levenberg–Marquardt from there: the posterior mode and its Laplace
     # covariance for that weight (jacfwd, 5 tangents; α is data: no recompilation)
     n_frames = int(np.asarray(obs.weights).size)
-    r_data = np.asarray(Problem(fn, weight(alpha)).residual_and_jacobian(z)[0])[:-1]
+    r_data = np.asarray(r_ext)[:-1]
     infl1, corr_info = correlation_inflation(r_data, model, n_frames)
     sigma1 = float(np.sqrt(r_data @ r_data / max(r_data.size - 5, 1)))
     alpha1 = prior_weight(sigma1, prior_sd, infl1)
@@ -254,7 +256,7 @@ def fit_defect(model: CycleModel, rec, axis, obs, z_hom, *, sigma: float, inflat
                element_uptake=None if u is None else u.tolist(),
                centroids=np.asarray(model.mesh.points)[np.asarray(model.mesh.tets)].mean(axis=1).round(3).tolist())
     lo, hi = unc.ci95[name]
-    sym = {"lam": "λ", "mu": "μ", "phi": "φ", "psi": "ψ"}[field]
+    sym = SYMBOLS[field]
     where = f"relative uptake below {threshold:g}" if u is not None else "a given region map"
     out["statements"] = [f"The defect ({n_def} of {regions.size} tets, {where}) has "
                          f"{sym} × {theta[4]:.3g} [{lo:.3g}, {hi:.3g}] of the healthy wall's (95 % posterior interval, "
