@@ -22,6 +22,33 @@ namespace ffi = xla::ffi;
 
 namespace {
 
+// First Piola-type point stress P = -(w/2) F sigma (the paper's law; Fd used only with DAMP),
+// shared by both kernels: f_k = P gradN_k.
+template <typename T, bool DAMP>
+__attribute__((always_inline)) inline void point_stress(const T (&F)[3][3], const T (&Fd)[3][3], T lam, T mu,
+                                                        T phi, T psi, T wq, T (&P)[3][3]) {
+  T S[3][3];
+  {
+    T C[3][3];
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j) C[i][j] = F[0][i] * F[0][j] + F[1][i] * F[1][j] + F[2][i] * F[2][j];
+    const T tr = C[0][0] + C[1][1] + C[2][2] - T(3);
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j) S[i][j] = T(2) * mu * (C[i][j] - (i == j ? T(1) : T(0))) + (i == j ? lam * tr : T(0));
+  }
+  if (DAMP) {
+    T A[3][3];
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j) A[i][j] = F[0][i] * Fd[0][j] + F[1][i] * Fd[1][j] + F[2][i] * Fd[2][j];
+    const T trn = T(2) * (A[0][0] + A[1][1] + A[2][2]);
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j) S[i][j] += T(2) * psi * (A[i][j] + A[j][i]) + (i == j ? phi * trn : T(0));
+  }
+  const T h = T(-0.5) * wq;
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) P[i][j] = h * (F[i][0] * S[0][j] + F[i][1] * S[1][j] + F[i][2] * S[2][j]);
+}
+
 template <typename T, bool DAMP>
 void element_pass(int64_t e0, int64_t e1, int64_t Q, const T* __restrict x, const T* __restrict v,
                   const int32_t* __restrict tets, const T* __restrict g, const T* __restrict w,
@@ -45,34 +72,17 @@ void element_pass(int64_t e0, int64_t e1, int64_t Q, const T* __restrict x, cons
         for (int k = 0; k < 4; ++k) s += x[a[k] + i] * gk[k][j];
         F[i][j] = s;
       }
-    T S[3][3];
-    {
-      T C[3][3];
-      for (int i = 0; i < 3; ++i)
-        for (int j = 0; j < 3; ++j) C[i][j] = F[0][i] * F[0][j] + F[1][i] * F[1][j] + F[2][i] * F[2][j];
-      const T tr = C[0][0] + C[1][1] + C[2][2] - T(3);
-      for (int i = 0; i < 3; ++i)
-        for (int j = 0; j < 3; ++j) S[i][j] = T(2) * mu * (C[i][j] - (i == j ? T(1) : T(0))) + (i == j ? lam * tr : T(0));
-    }
+    T Fd[3][3];
     if (DAMP) {
-      T Fd[3][3];
       for (int i = 0; i < 3; ++i)
         for (int j = 0; j < 3; ++j) {
           T s = 0;
           for (int k = 0; k < 4; ++k) s += v[a[k] + i] * gk[k][j];
           Fd[i][j] = s;
         }
-      T A[3][3];
-      for (int i = 0; i < 3; ++i)
-        for (int j = 0; j < 3; ++j) A[i][j] = F[0][i] * Fd[0][j] + F[1][i] * Fd[1][j] + F[2][i] * Fd[2][j];
-      const T trn = T(2) * (A[0][0] + A[1][1] + A[2][2]);
-      for (int i = 0; i < 3; ++i)
-        for (int j = 0; j < 3; ++j) S[i][j] += T(2) * psi * (A[i][j] + A[j][i]) + (i == j ? phi * trn : T(0));
     }
-    const T h = T(-0.5) * w[e];
     T P[3][3];
-    for (int i = 0; i < 3; ++i)
-      for (int j = 0; j < 3; ++j) P[i][j] = h * (F[i][0] * S[0][j] + F[i][1] * S[1][j] + F[i][2] * S[2][j]);
+    point_stress<T, DAMP>(F, Fd, lam, mu, phi, psi, w[e], P);
     for (int k = 0; k < 4; ++k)
       for (int i = 0; i < 3; ++i)
         fe[i * (4 * Q + 1) + k * Q + e] = P[i][0] * gk[k][0] + P[i][1] * gk[k][1] + P[i][2] * gk[k][2];
@@ -153,27 +163,8 @@ void point_pass(int64_t q0, int64_t q1, int64_t K, int64_t Q, const T* __restric
         Fd[i][0] = d0, Fd[i][1] = d1, Fd[i][2] = d2;
       }
     }
-    T S[3][3];
-    {
-      T C[3][3];
-      for (int i = 0; i < 3; ++i)
-        for (int j = 0; j < 3; ++j) C[i][j] = F[0][i] * F[0][j] + F[1][i] * F[1][j] + F[2][i] * F[2][j];
-      const T tr = C[0][0] + C[1][1] + C[2][2] - T(3);
-      for (int i = 0; i < 3; ++i)
-        for (int j = 0; j < 3; ++j) S[i][j] = T(2) * mu * (C[i][j] - (i == j ? T(1) : T(0))) + (i == j ? lam * tr : T(0));
-    }
-    if (DAMP) {
-      T A[3][3];
-      for (int i = 0; i < 3; ++i)
-        for (int j = 0; j < 3; ++j) A[i][j] = F[0][i] * Fd[0][j] + F[1][i] * Fd[1][j] + F[2][i] * Fd[2][j];
-      const T trn = T(2) * (A[0][0] + A[1][1] + A[2][2]);
-      for (int i = 0; i < 3; ++i)
-        for (int j = 0; j < 3; ++j) S[i][j] += T(2) * psi * (A[i][j] + A[j][i]) + (i == j ? phi * trn : T(0));
-    }
-    const T h = T(-0.5) * w[q];
     T P[3][3];
-    for (int i = 0; i < 3; ++i)
-      for (int j = 0; j < 3; ++j) P[i][j] = h * (F[i][0] * S[0][j] + F[i][1] * S[1][j] + F[i][2] * S[2][j]);
+    point_stress<T, DAMP>(F, Fd, lam, mu, phi, psi, w[q], P);
     for (int i = 0; i < 3; ++i) {
       T* out = fe + i * plane + q * K;
       const T p0 = P[i][0], p1 = P[i][1], p2 = P[i][2];
