@@ -93,10 +93,20 @@ def patch_centre(mesh, cfg):
 
 
 def refinement(st, h):
+    """The :class:`~heartfem.efg.Refinement` of spacing ``h``; ``subdivisions``, ``gauss`` and
+    ``min_removed_share`` may be lists, one entry per ``study.spacings`` (a finer lattice in the
+    same coarse cells needs subdivided background cells)."""
+    i = [float(q) for q in st["spacings"]].index(float(h)) if float(h) in map(float, st["spacings"]) else 0
+
+    def pick(key, default):
+        val = st.get(key, default)
+        return val[min(i, len(val) - 1)] if isinstance(val, list) else val
+
     return efg.Refinement(radius=st["patch_radius"], spacing=h, lumping=st.get("lumping", "hrz"),
-                          subdivisions=st.get("subdivisions", 1), gauss=st.get("gauss", 1),
+                          subdivisions=pick("subdivisions", 1), gauss=pick("gauss", 1),
                           d_max=st.get("d_max", 2.2), node_support=st.get("node_support"),
-                          lattice_offset=st.get("lattice_offset", 0.5))
+                          lattice_offset=st.get("lattice_offset", 0.5),
+                          min_removed_share=pick("min_removed_share", 0.5))
 
 
 def errors(rows, ref_row, probes):
@@ -128,7 +138,26 @@ def errors(rows, ref_row, probes):
     return table
 
 
-def run_variant(label, mesh, cfg, refinement=None, centre=None, repeats=None):
+def cached_reference(path: Path, key: dict, compute):
+    """The reference row from ``path`` (an ``.npz``) when it was computed for the same ``key`` (the
+    inputs that define it: mesh, material, tool, time step, frames, integrator), else ``compute()``
+    saved there.  The finest mesh costs the most (lv level 3: ≈ 15 min on the 2-core VM); delete
+    the file, or change an input, to recompute it."""
+    tag = json.dumps(key, sort_keys=True)
+    if path.exists():
+        with np.load(path, allow_pickle=False) as z:
+            if str(z["key"]) == tag:
+                print(f"reference from {path}", flush=True)
+                row = json.loads(str(z["row"]))
+                row.update({k: z[k] for k in ("_x", "_X", "_F", "_t")})
+                return row
+    row = compute()
+    np.savez(path, key=tag, row=json.dumps({k: v for k, v in row.items() if not k.startswith("_")}),
+             **{k: row[k] for k in ("_x", "_X", "_F", "_t")})
+    return row
+
+
+def run_variant(label, mesh, cfg, refinement=None, centre=None, repeats=None, dt_fraction=None):
     print(f"running {label} ...", flush=True)
     st, m = cfg["study"], cfg["material"]
     th = hf.Params(m["lam"], m["mu"], m["phi"], m["psi"])
@@ -136,7 +165,7 @@ def run_variant(label, mesh, cfg, refinement=None, centre=None, repeats=None):
     model = _scene(mesh, cfg, refinement, centre).compile(st["integrator"])
     limit, courant, stable = model.dt_limit(th)[:3]
     t_end = float(cfg["tool"]["times"][-1])
-    dt0 = st["dt_fraction"] * limit
+    dt0 = (st["dt_fraction"] if dt_fraction is None else dt_fraction) * limit
     frames = int(st.get("frames", 10))
     n = int(np.ceil(t_end / dt0 / frames)) * frames
     dt = t_end / n
@@ -176,6 +205,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("config", nargs="?", default=str(ROOT / "configs" / "multiresolution.toml"))
     ap.add_argument("--out", default="results/multiresolution")
+    ap.add_argument("--reference-only", action="store_true",
+                    help="compute (or find) the cached reference, then stop")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     cfg = tomllib.loads(Path(args.config).read_text())
@@ -184,6 +215,15 @@ def main(argv=None):
     out.mkdir(parents=True, exist_ok=True)
     name = cfg.get("name", "multiresolution")
     coarse, uniform, reference = meshes(st)
+    key = {"body": st.get("body", "block"), "mesh": [int(reference.n_tets), int(reference.n_nodes)],
+           "points_sum": float(np.asarray(reference.points).sum()), "material": cfg["material"], "tool": cfg["tool"],
+           "fixed": st.get("fixed", "bottom"), "dt_fraction": st.get("reference_dt_fraction", st["dt_fraction"]),
+           "frames": st.get("frames", 10), "integrator": st["integrator"], "repeats": st.get("reference_repeats", 1)}
+    ref_row = cached_reference(out / f"{name}-reference.npz", key, lambda: run_variant(
+        "reference FE", reference, cfg, repeats=st.get("reference_repeats", 1),
+        dt_fraction=st.get("reference_dt_fraction")))
+    if args.reference_only:
+        return
     rows = [run_variant("coarse FE", coarse, cfg)]
     for h, fine in zip(st["spacings"], uniform):
         ref = refinement(st, h)
@@ -193,7 +233,6 @@ def main(argv=None):
         rows.append(run_variant(f"uniform FE h={h:g}", fine, cfg))
     for h in st.get("extra_spacings", []):  # patches finer than every affordable uniform mesh
         rows.append(run_variant(f"coarse FE + EFG h={h:g}", coarse, cfg, refinement(st, h)))
-    ref_row = run_variant("reference FE", reference, cfg, repeats=st.get("reference_repeats", 1))
     # probes: coarse nodes near the contact; nested meshes contain them
     c = np.asarray(cfg["tool"]["centers"][-1])
     Xc = coarse.points

@@ -143,19 +143,34 @@ def _point_incidence(support: np.ndarray, grad: np.ndarray, weight: np.ndarray,
     return ptr, idx
 
 
+def _live_first(support: np.ndarray, grad: np.ndarray, weight: np.ndarray):
+    """Reorder each point's slots so those that carry force come first: ``(support (Q,K),
+    grad (Q,K,3), count (Q,))``.  A slot is live when its gradient is non-zero and its point has
+    non-zero weight; the others (MLS support padding, removed FE nodes, capacity padding) add
+    exactly zero to every sum, so the order changes no result and the kernel stops at ``count``."""
+    live = (weight[:, None] != 0) & np.any(grad != 0, axis=-1)  # (Q,K)
+    order = np.argsort(~live, axis=1, kind="stable")
+    sup = np.take_along_axis(support, order, axis=1)
+    grad = np.take_along_axis(grad, order[..., None], axis=1)
+    return sup, grad, live.sum(axis=1).astype(np.int32)
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class NativeGroup:
     """A K-slot group (e.g. EFG points) in the native group kernel's point-major layout:
     ``support (Q,K)`` int32, ``grad (Q,3,K)`` with ``grad[q,j,k]`` = ∂N_k/∂X_j, ``weight (Q,)``,
     CSR incidence over the live slots ``inc_ptr (N+1,)``, ``inc_idx (Q·K,)`` (see
-    :func:`_point_incidence`)."""
+    :func:`_point_incidence`), and ``count (Q,)`` int32, the number of live slots of each point:
+    each row holds its live slots first (:func:`_live_first`), so the kernel's work follows the
+    support actually used, not the padded capacity K."""
 
     support: jax.Array
     grad: jax.Array
     weight: jax.Array
     inc_ptr: jax.Array
     inc_idx: jax.Array
+    count: jax.Array
 
 
 @jax.tree_util.register_dataclass
@@ -311,14 +326,15 @@ def discretize(groups: Sequence[QuadratureGroup], mass: np.ndarray, dtype=jnp.fl
         )
     native_groups = []
     for g in groups[1:]:
-        sup = np.maximum(g.support, 0)
-        ptr, idx = _point_incidence(sup, g.grad, g.weight, n_nodes)
+        sup, grad, count = _live_first(np.maximum(g.support, 0), g.grad, g.weight)
+        ptr, idx = _point_incidence(sup, grad, g.weight, n_nodes)
         native_groups.append(NativeGroup(
             support=jnp.asarray(sup, jnp.int32),
-            grad=jnp.asarray(np.swapaxes(g.grad, 1, 2), dtype),
+            grad=jnp.asarray(np.swapaxes(grad, 1, 2), dtype),
             weight=jnp.asarray(g.weight, dtype),
             inc_ptr=jnp.asarray(ptr),
             inc_idx=jnp.asarray(idx),
+            count=jnp.asarray(count),
         ))
     return Discretization(
         supports=tuple(jnp.asarray(np.maximum(g.support, 0), jnp.int32) for g in groups),

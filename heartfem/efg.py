@@ -322,6 +322,44 @@ def _surface_lattice(mesh, X, cells, removed_mask, h):
     return np.asarray(pts).reshape(-1, 3), np.asarray(host, int), np.asarray(bary).reshape(-1, 4)
 
 
+def _moment_conditioning(points, parts, radii, h, kind):
+    """``1/cond(A)`` of the MLS moment matrix ``A = Σ_I w_I p_I p_Iᵀ`` (basis scaled by h) at
+    each of ``points (M,3)`` (0 where fewer than 4 particles cover it), on the host."""
+    tree = cKDTree(parts)
+    lists = tree.query_ball_point(points, float(radii.max()))
+    K = max(1, max(len(lst) for lst in lists))
+    nbr = np.zeros((len(points), K), np.int64)
+    ok = np.zeros((len(points), K), bool)
+    for m, lst in enumerate(lists):
+        nbr[m, : len(lst)], ok[m, : len(lst)] = lst, True
+    d = points[:, None, :] - parts[nbr]
+    r = np.linalg.norm(d, axis=-1) / radii[nbr]
+    w = np.where(ok, np.asarray(weight_function(r, kind)[0]), 0.0)
+    P = np.concatenate([np.ones(d.shape[:2] + (1,)), -d / h], axis=-1)
+    ev = np.linalg.eigvalsh(np.einsum("mk,mka,mkb->mab", w, P, P))
+    return np.where(ev[:, -1] > 0, ev[:, 0] / np.where(ev[:, -1] > 0, ev[:, -1], 1.0), 0.0)
+
+
+def _condition_supports(points, parts, radii, h, kind, k, rcond=1e-4, rounds=8):
+    """Widen supports until every one of ``points`` has a well-conditioned moment matrix.
+
+    Near the patch edge a point's k nearest particles can be (nearly) coplanar — a layer of
+    particles at removed FE nodes on a surface, with the lattice only on one side — so covering
+    k particles is not enough at fine spacings.  Each round takes the points with ``1/cond(A) <
+    rcond`` and stretches the supports of their next 4 nearest particles to reach them (×1.05),
+    so only supports near trouble grow.  Returns the new radii (a copy)."""
+    radii = radii.copy()
+    tree = cKDTree(parts)
+    for _ in range(rounds):
+        bad = np.flatnonzero(_moment_conditioning(points, parts, radii, h, kind) < rcond)
+        if bad.size == 0:
+            break
+        k = min(k + 4, len(parts))
+        dist, near = tree.query(points[bad], k=k)
+        np.maximum.at(radii, near.reshape(-1), 1.05 * dist.reshape(-1))
+    return radii
+
+
 def _padded_mls(points, parts, radii, nbr, h, kind, P_cap, M_cap, b=None, db=None):
     """:func:`mls_shapes` on inputs padded to capacities (one compilation per refinement)."""
     M, P = len(points), len(parts)
@@ -399,6 +437,7 @@ def build_patch(mesh, refinement: Refinement, centre, *, density: float = 1.0, d
     dist, near = tree.query(cover, k=k)
     dist, near = dist.reshape(len(cover), k), near.reshape(len(cover), k)
     np.maximum.at(radii, near.reshape(-1), 1.05 * dist.reshape(-1))
+    radii = _condition_supports(cover, parts, radii, h, ref.weight, k)
     counts = (np.linalg.norm(qx[:, None, :] - parts[None, :, :], axis=2) < radii[None, :]).sum(axis=1)
     if s_rem.any():
         s_counts = (np.linalg.norm(sx[s_rem, None, :] - parts[None], axis=2) < radii[None, :]).sum(axis=1)

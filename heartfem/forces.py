@@ -119,8 +119,8 @@ def _native_primal(x, v, p, nat: NativeTets | NativeGroup, damping: bool):
     tets = isinstance(nat, NativeTets)
     name = (_native.TARGETS if tets else _native.GROUP_TARGETS)[jnp.dtype(x.dtype).name]
     call = jax.ffi.ffi_call(name, jax.ShapeDtypeStruct(x.shape, x.dtype), vmap_method="sequential")
-    return call(x, v, nat.tets if tets else nat.support, nat.grad, nat.weight, p, nat.inc_ptr, nat.inc_idx,
-                damping=damping, min_parallel=_NATIVE_MIN_PARALLEL)
+    args = (x, v, nat.tets if tets else nat.support, nat.grad, nat.weight, p, nat.inc_ptr, nat.inc_idx)
+    return call(*args, *(() if tets else (nat.count,)), damping=damping, min_parallel=_NATIVE_MIN_PARALLEL)
 
 
 def _native_reference(x, v, p, nat: NativeTets | NativeGroup, damping: bool):

@@ -177,22 +177,24 @@ def disc_force_jacobian(disc: Discretization, x, params: Params, *, chunk: int =
     parts = []
     fn = jax.jit(lambda xg, g, w: local_jacobians(
         lambda xe, ge, we: point_forces(xe, None, ge, we, p, False, disc.law), xg, g, w))
+    n = 3 * disc.n_nodes
+    A = sp.csr_matrix((n, n))
     for sup, grad, w in zip(d64.supports, d64.grads, d64.weights):
         on = np.flatnonzero(np.asarray(w) > 0)
         sup_h = np.asarray(sup)
+        live_h = np.any(np.asarray(grad) != 0, axis=-1)  # (Q,K): padded slots carry no force
         for s in range(0, on.size, chunk):
             idx = on[s:s + chunk]
             n_real = idx.size
             idx = np.concatenate([idx, np.full(chunk - n_real, idx[0])])  # one compiled shape
-            blocks = np.asarray(fn(X[sup[idx]], grad[idx], w[idx]))[:n_real]
-            parts.append((blocks, sup_h[idx[:n_real]]))
-    rows, cols, vals = [], [], []
-    for blocks, support in parts:
-        M, K = support.shape
-        dof = (3 * support[:, :, None] + np.arange(3)).reshape(M, 3 * K)
-        rows.append(np.broadcast_to(dof[:, :, None], blocks.shape).reshape(-1))
-        cols.append(np.broadcast_to(dof[:, None, :], blocks.shape).reshape(-1))
-        vals.append(blocks.reshape(-1))
-    n = 3 * disc.n_nodes
-    A = sp.coo_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
-    return A.tocsr()
+            blocks = np.asarray(fn(X[sup[idx]], grad[idx], w[idx]))[:n_real]  # (M, 3K, 3K)
+            support, live = sup_h[idx[:n_real]], live_h[idx[:n_real]]
+            M, K = support.shape
+            dof = (3 * support[:, :, None] + np.arange(3)).reshape(M, 3 * K)
+            on_dof = np.repeat(live, 3, axis=1)
+            keep = on_dof[:, :, None] & on_dof[:, None, :]
+            # summed chunk by chunk: the blocks of a large EFG support never all sit in memory
+            rows = np.broadcast_to(dof[:, :, None], blocks.shape)[keep]
+            cols = np.broadcast_to(dof[:, None, :], blocks.shape)[keep]
+            A = A + sp.csr_matrix((blocks[keep], (rows, cols)), shape=(n, n))
+    return A

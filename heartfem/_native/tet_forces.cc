@@ -110,58 +110,35 @@ void node_pass(int64_t n0, int64_t n1, int64_t plane, const int32_t* __restrict 
   }
 }
 
-// K-slot groups (EFG points: 4 FE slots + a padded MLS support), point-major layout so the
-// per-point sums over the support are contiguous SIMD reductions:
-//   sup (Q,K) node indices, g (Q,3,K) with g[(q*3 + j)*K + k] = dN_k/dX_j, w (Q,).
-// Points with w = 0 (capacity padding) are skipped: the incidence never reads their slots.
+// K-slot groups (EFG points: FE slots + a padded MLS support), point-major layout:
+//   sup (Q,K) node indices, g (Q,3,K) with g[(q*3 + j)*K + k] = dN_k/dX_j, w (Q,), cnt (Q,) the
+//   number of live slots of each point, which come first in its row (see NativeGroup).
+// One pass over the live slots accumulates F and Fd together (each gradient loaded once), so the
+// cost follows the live support (~25 slots here), not the padded capacity K (~58): 2.5x less
+// than separate per-row SIMD reductions over all K slots.  Points with w = 0 or cnt = 0
+// (capacity padding) are skipped: the incidence never reads their slots.
 // Slot forces go to fe[c*(K*Q+1) + q*K + k].
 template <typename T, bool DAMP>
 void point_pass(int64_t q0, int64_t q1, int64_t K, int64_t Q, const T* __restrict x, const T* __restrict v,
-                const int32_t* __restrict sup, const T* __restrict g, const T* __restrict w,
-                T lam, T mu, T phi, T psi, T* __restrict fe) {
-  std::vector<T> buf(6 * K);
-  T* __restrict xs = buf.data();  // gathered positions, component-major: xs[i*K + k]
-  T* __restrict vs = buf.data() + 3 * K;
+                const int32_t* __restrict sup, const int32_t* __restrict cnt, const T* __restrict g,
+                const T* __restrict w, T lam, T mu, T phi, T psi, T* __restrict fe) {
   const int64_t plane = K * Q + 1;
   for (int64_t q = q0; q < q1; ++q) {
-    if (w[q] == T(0)) continue;
+    const int64_t n = cnt[q];
+    if (w[q] == T(0) || n == 0) continue;
     const int32_t* s = sup + q * K;
     const T* g0 = g + (3 * q) * K;
     const T* g1 = g0 + K;
     const T* g2 = g1 + K;
-    for (int64_t k = 0; k < K; ++k) {
+    T F[3][3] = {}, Fd[3][3] = {};
+    for (int64_t k = 0; k < n; ++k) {
       const int64_t a = 3 * int64_t(s[k]);
-      xs[k] = x[a];
-      xs[K + k] = x[a + 1];
-      xs[2 * K + k] = x[a + 2];
-      if (DAMP) {
-        vs[k] = v[a];
-        vs[K + k] = v[a + 1];
-        vs[2 * K + k] = v[a + 2];
-      }
-    }
-    T F[3][3], Fd[3][3];
-    for (int i = 0; i < 3; ++i) {
-      const T* xi = xs + i * K;
-      T s0 = 0, s1 = 0, s2 = 0;
-#pragma omp simd reduction(+ : s0, s1, s2)
-      for (int64_t k = 0; k < K; ++k) {
-        s0 += xi[k] * g0[k];
-        s1 += xi[k] * g1[k];
-        s2 += xi[k] * g2[k];
-      }
-      F[i][0] = s0, F[i][1] = s1, F[i][2] = s2;
-      if (DAMP) {
-        const T* vi = vs + i * K;
-        T d0 = 0, d1 = 0, d2 = 0;
-#pragma omp simd reduction(+ : d0, d1, d2)
-        for (int64_t k = 0; k < K; ++k) {
-          d0 += vi[k] * g0[k];
-          d1 += vi[k] * g1[k];
-          d2 += vi[k] * g2[k];
+      const T gk[3] = {g0[k], g1[k], g2[k]};
+      for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) {
+          F[i][j] += x[a + i] * gk[j];
+          if (DAMP) Fd[i][j] += v[a + i] * gk[j];
         }
-        Fd[i][0] = d0, Fd[i][1] = d1, Fd[i][2] = d2;
-      }
     }
     T P[3][3];
     point_stress<T, DAMP>(F, Fd, lam, mu, phi, psi, w[q], P);
@@ -169,7 +146,7 @@ void point_pass(int64_t q0, int64_t q1, int64_t K, int64_t Q, const T* __restric
       T* out = fe + i * plane + q * K;
       const T p0 = P[i][0], p1 = P[i][1], p2 = P[i][2];
 #pragma omp simd
-      for (int64_t k = 0; k < K; ++k) out[k] = p0 * g0[k] + p1 * g1[k] + p2 * g2[k];
+      for (int64_t k = 0; k < n; ++k) out[k] = p0 * g0[k] + p1 * g1[k] + p2 * g2[k];
     }
   }
 }
@@ -232,14 +209,16 @@ ffi::Error TetForcesImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
 template <typename T, ffi::DataType DT>
 ffi::Error GroupForcesImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<ffi::S32> sup,
                            ffi::Buffer<DT> grad, ffi::Buffer<DT> weight, ffi::Buffer<DT> params,
-                           ffi::Buffer<ffi::S32> inc_ptr, ffi::Buffer<ffi::S32> inc_idx, ffi::ResultBuffer<DT> out,
+                           ffi::Buffer<ffi::S32> inc_ptr, ffi::Buffer<ffi::S32> inc_idx, ffi::Buffer<ffi::S32> count,
+                           ffi::ResultBuffer<DT> out,
                            bool damping, int64_t min_parallel) {
   const int64_t N = x.dimensions()[0];
   const int64_t Q = weight.dimensions()[0];
   if (sup.dimensions().size() != 2 || sup.dimensions()[0] != Q)
     return ffi::Error::InvalidArgument("group_forces: support must be (Q, K)");
   const int64_t K = sup.dimensions()[1];
-  if (grad.element_count() != 3 * K * Q || inc_ptr.element_count() != N + 1 || inc_idx.element_count() != K * Q)
+  if (grad.element_count() != 3 * K * Q || inc_ptr.element_count() != N + 1 || inc_idx.element_count() != K * Q ||
+      count.element_count() != Q)
     return ffi::Error::InvalidArgument("group_forces: inconsistent shapes");
   const T* p = params.typed_data();
   const T lam = p[0], mu = p[1], phi = p[2], psi = p[3];
@@ -249,14 +228,16 @@ ffi::Error GroupForcesImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<
   T* fe = buf.data();
   for (int c = 0; c < 3; ++c) fe[c * plane + K * Q] = T(0);
   const int64_t threads = std::max<int64_t>(1, pool.num_threads());
-  const int64_t parts = (K * Q >= 4 * min_parallel) ? std::min<int64_t>(threads, 8) : 1;
+  int64_t live = 0;  // threads only pay for a large live support
+  for (int64_t q = 0; q < Q; ++q) live += count.typed_data()[q];
+  const int64_t parts = (live >= 4 * min_parallel) ? std::min<int64_t>(threads, 8) : 1;
   auto ppass = [&](int64_t lo, int64_t hi) {
     if (damping)
-      point_pass<T, true>(lo, hi, K, Q, x.typed_data(), v.typed_data(), sup.typed_data(), grad.typed_data(),
-                          weight.typed_data(), lam, mu, phi, psi, fe);
+      point_pass<T, true>(lo, hi, K, Q, x.typed_data(), v.typed_data(), sup.typed_data(), count.typed_data(),
+                          grad.typed_data(), weight.typed_data(), lam, mu, phi, psi, fe);
     else
-      point_pass<T, false>(lo, hi, K, Q, x.typed_data(), v.typed_data(), sup.typed_data(), grad.typed_data(),
-                           weight.typed_data(), lam, mu, phi, psi, fe);
+      point_pass<T, false>(lo, hi, K, Q, x.typed_data(), v.typed_data(), sup.typed_data(), count.typed_data(),
+                           grad.typed_data(), weight.typed_data(), lam, mu, phi, psi, fe);
   };
   parallel_for(pool, Q, parts, ppass);
   auto npass = [&](int64_t lo, int64_t hi) {
@@ -268,7 +249,7 @@ ffi::Error GroupForcesImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<
 
 }  // namespace
 
-#define HEARTFEM_BIND(DT)                      \
+#define HEARTFEM_BIND_ARGS(DT)                 \
   ffi::Ffi::Bind()                             \
       .Ctx<ffi::ThreadPool>()                  \
       .Arg<ffi::Buffer<DT>>()                  \
@@ -278,6 +259,17 @@ ffi::Error GroupForcesImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<
       .Arg<ffi::Buffer<DT>>()                  \
       .Arg<ffi::Buffer<DT>>()                  \
       .Arg<ffi::Buffer<ffi::S32>>()            \
+      .Arg<ffi::Buffer<ffi::S32>>()
+
+#define HEARTFEM_BIND(DT)                      \
+  HEARTFEM_BIND_ARGS(DT)                       \
+      .Ret<ffi::Buffer<DT>>()                  \
+      .Attr<bool>("damping")                   \
+      .Attr<int64_t>("min_parallel")
+
+// the group kernel also takes each point's live-slot count
+#define HEARTFEM_BIND_GROUP(DT)                \
+  HEARTFEM_BIND_ARGS(DT)                       \
       .Arg<ffi::Buffer<ffi::S32>>()            \
       .Ret<ffi::Buffer<DT>>()                  \
       .Attr<bool>("damping")                   \
@@ -285,5 +277,5 @@ ffi::Error GroupForcesImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(heartfem_tet_forces_f32, (TetForcesImpl<float, ffi::F32>), HEARTFEM_BIND(ffi::F32));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(heartfem_tet_forces_f64, (TetForcesImpl<double, ffi::F64>), HEARTFEM_BIND(ffi::F64));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(heartfem_group_forces_f32, (GroupForcesImpl<float, ffi::F32>), HEARTFEM_BIND(ffi::F32));
-XLA_FFI_DEFINE_HANDLER_SYMBOL(heartfem_group_forces_f64, (GroupForcesImpl<double, ffi::F64>), HEARTFEM_BIND(ffi::F64));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(heartfem_group_forces_f32, (GroupForcesImpl<float, ffi::F32>), HEARTFEM_BIND_GROUP(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(heartfem_group_forces_f64, (GroupForcesImpl<double, ffi::F64>), HEARTFEM_BIND_GROUP(ffi::F64));
