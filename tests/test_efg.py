@@ -52,6 +52,43 @@ def test_too_few_particles_is_an_error_naming_the_point(x64):
         efg.neighbours(np.array([[0.2, 0.2, 0.2]]), parts, np.full(3, 5.0), 10)
 
 
+def test_supports_widen_until_the_moment_matrix_is_conditioned(x64, rng):
+    """A point whose supports hold only a plane of particles (singular moment matrix) gets the
+    next-nearest off-plane particles' supports stretched to it; points already well covered keep
+    their supports."""
+    h = 0.2
+    plane = np.stack(np.meshgrid(np.arange(5) * h, np.arange(5) * h, indexing="ij"), -1).reshape(-1, 2)
+    layer = np.concatenate([plane, np.zeros((len(plane), 1))], axis=1)
+    parts = np.concatenate([layer, layer + [0, 0, 2 * h]])  # two layers, 2h apart
+    radii = np.full(len(parts), 1.3 * h)
+    pts = np.array([[0.4, 0.4, 0.02], [0.4, 0.4, 0.2]])  # on the bottom layer; midway between
+    before = efg._moment_conditioning(pts, parts, radii, h, "cubic")
+    assert before[0] < 1e-8 and before[1] < 1e-8  # a coplanar support / no support
+    wider = efg._condition_supports(pts, parts, radii, h, "cubic", k=4)
+    after = efg._moment_conditioning(pts, parts, wider, h, "cubic")
+    assert np.all(after >= 1e-4) and np.all(wider >= radii)
+    far = np.linalg.norm(parts - [0.0, 0.0, 0.0], axis=1) > 0.9  # the corners' supports were not needed
+    assert np.all(wider[far] == radii[far])
+
+
+def test_native_group_rows_hold_their_live_slots_first(x64):
+    """The native layout reorders each point's slots live-first and counts them: the counted slots
+    are exactly the non-zero gradients of the JAX layout, each with its node."""
+    _, p = _cube_patch()
+    d = p.disc
+    ng = d.native_groups[0]
+    grad_jax, sup_jax, w = np.asarray(d.grads[1]), np.asarray(d.supports[1]), np.asarray(d.weights[1])
+    count, g, sup = np.asarray(ng.count), np.swapaxes(np.asarray(ng.grad), 1, 2), np.asarray(ng.support)
+    live = (w[:, None] != 0) & np.any(grad_jax != 0, axis=-1)
+    np.testing.assert_array_equal(count, live.sum(1))
+    assert count.max() < g.shape[1] and np.all(g[np.arange(g.shape[1])[None, :] >= count[:, None]] == 0)
+    for q in np.flatnonzero(w > 0)[::7]:
+        k = count[q]
+        a = sorted(zip(sup[q, :k], map(tuple, g[q, :k])))
+        b = sorted(zip(sup_jax[q][live[q]], map(tuple, grad_jax[q][live[q]])))
+        assert a == b
+
+
 def _cube_patch(subdivisions=1, **kw):
     mesh = hf.shapes.column(4, size=(2.0, 2.0, 2.0))
     ref = Refinement(radius=0.45, spacing=0.2, lumping="hrz", subdivisions=subdivisions, **kw)
