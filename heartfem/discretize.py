@@ -121,56 +121,38 @@ def _slot_incidence(support: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.n
     return ptr, rows[order].astype(np.int32)
 
 
-def _point_incidence(support: np.ndarray, grad: np.ndarray, weight: np.ndarray,
-                     n_nodes: int) -> tuple[np.ndarray, np.ndarray]:
-    """CSR incidence of a K-slot group in the point-major numbering ``q*K + k`` of the group kernel.
-
-    Only slots that can carry force are listed: a point with zero weight (capacity padding) or a
-    slot with a zero gradient (support padding, removed FE nodes) has exactly zero slot force, so
-    leaving it out changes no sum — and keeps the padding's node 0 from collecting thousands of
-    zeros.  ``idx`` always has length ``Q*K`` (fixed shapes for a moved patch): entries past
-    ``ptr[N]`` point at the kernel's zero pad entry ``Q*K`` and are never read.
-    """
+def _ragged_live(support: np.ndarray, grad: np.ndarray, weight: np.ndarray):
+    """The live slots of a K-slot group, point by point: ``(offsets (Q+1,), support (Q·K,),
+    grad (Q·K, 3))`` with point q's slots at ``offsets[q]:offsets[q+1]`` and zeros past
+    ``offsets[Q]`` (the length stays Q·K, so a moved patch keeps the shapes).  A slot is live when
+    its gradient is non-zero and its point has non-zero weight; the others (MLS support padding,
+    removed FE nodes, capacity padding) add exactly zero to every sum."""
     Q, K = support.shape
     live = (weight[:, None] != 0) & np.any(grad != 0, axis=-1)  # (Q,K)
-    slots = np.flatnonzero(live.reshape(-1))
-    nodes = support.reshape(-1)[slots]
-    order = np.argsort(nodes, kind="stable")
-    counts = np.bincount(nodes, minlength=n_nodes)
-    ptr = np.concatenate([[0], np.cumsum(counts)]).astype(np.int32)
-    idx = np.full(Q * K, Q * K, np.int32)
-    idx[: slots.size] = slots[order]
-    return ptr, idx
-
-
-def _live_first(support: np.ndarray, grad: np.ndarray, weight: np.ndarray):
-    """Reorder each point's slots so those that carry force come first: ``(support (Q,K),
-    grad (Q,K,3), count (Q,))``.  A slot is live when its gradient is non-zero and its point has
-    non-zero weight; the others (MLS support padding, removed FE nodes, capacity padding) add
-    exactly zero to every sum, so the order changes no result and the kernel stops at ``count``."""
-    live = (weight[:, None] != 0) & np.any(grad != 0, axis=-1)  # (Q,K)
-    order = np.argsort(~live, axis=1, kind="stable")
-    sup = np.take_along_axis(support, order, axis=1)
-    grad = np.take_along_axis(grad, order[..., None], axis=1)
-    return sup, grad, live.sum(axis=1).astype(np.int32)
+    offsets = np.concatenate([[0], np.cumsum(live.sum(axis=1))]).astype(np.int32)
+    sup = np.zeros(Q * K, np.int32)
+    g = np.zeros((Q * K, 3))
+    n = int(offsets[-1])
+    sup[:n] = support[live]
+    g[:n] = grad[live]
+    return offsets, sup, g
 
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class NativeGroup:
-    """A K-slot group (e.g. EFG points) in the native group kernel's point-major layout:
-    ``support (Q,K)`` int32, ``grad (Q,3,K)`` with ``grad[q,j,k]`` = ∂N_k/∂X_j, ``weight (Q,)``,
-    CSR incidence over the live slots ``inc_ptr (N+1,)``, ``inc_idx (Q·K,)`` (see
-    :func:`_point_incidence`), and ``count (Q,)`` int32, the number of live slots of each point:
-    each row holds its live slots first (:func:`_live_first`), so the kernel's work follows the
-    support actually used, not the padded capacity K."""
+    """A K-slot group (e.g. EFG points) for the native group kernel, ragged: ``offsets (Q+1,)``
+    int32, ``slot_support (Q·K,)`` int32 and ``slot_grad (Q·K, 3)`` = ∂N/∂X of the live slots,
+    point q's at ``offsets[q]:offsets[q+1]`` (:func:`_ragged_live`), so the kernel reads only the
+    support in use; ``weight (Q,)``.  ``support (Q,K)`` and ``grad (Q,K,3)``: the padded layout
+    the pure-JAX formula (derivatives, non-CPU backends) runs on."""
 
     support: jax.Array
     grad: jax.Array
     weight: jax.Array
-    inc_ptr: jax.Array
-    inc_idx: jax.Array
-    count: jax.Array
+    offsets: jax.Array
+    slot_support: jax.Array
+    slot_grad: jax.Array
 
 
 @jax.tree_util.register_dataclass
@@ -280,8 +262,8 @@ class Discretization:
         if nat is not None:
             nat = dataclasses.replace(nat, grad=nat.grad.astype(dtype), weight=nat.weight.astype(dtype))
         cast = lambda a: None if a is None else a.astype(dtype)  # noqa: E731
-        ngs = tuple(dataclasses.replace(g, grad=g.grad.astype(dtype), weight=g.weight.astype(dtype))
-                    for g in self.native_groups)
+        ngs = tuple(dataclasses.replace(g, grad=g.grad.astype(dtype), weight=g.weight.astype(dtype),
+                                        slot_grad=g.slot_grad.astype(dtype)) for g in self.native_groups)
         return dataclasses.replace(
             self,
             grads=tuple(g.astype(dtype) for g in self.grads),
@@ -326,15 +308,15 @@ def discretize(groups: Sequence[QuadratureGroup], mass: np.ndarray, dtype=jnp.fl
         )
     native_groups = []
     for g in groups[1:]:
-        sup, grad, count = _live_first(np.maximum(g.support, 0), g.grad, g.weight)
-        ptr, idx = _point_incidence(sup, grad, g.weight, n_nodes)
+        sup = np.maximum(g.support, 0)
+        off, slot_sup, slot_grad = _ragged_live(sup, g.grad, g.weight)
         native_groups.append(NativeGroup(
             support=jnp.asarray(sup, jnp.int32),
-            grad=jnp.asarray(np.swapaxes(grad, 1, 2), dtype),
+            grad=jnp.asarray(g.grad, dtype),
             weight=jnp.asarray(g.weight, dtype),
-            inc_ptr=jnp.asarray(ptr),
-            inc_idx=jnp.asarray(idx),
-            count=jnp.asarray(count),
+            offsets=jnp.asarray(off),
+            slot_support=jnp.asarray(slot_sup),
+            slot_grad=jnp.asarray(slot_grad, dtype),
         ))
     return Discretization(
         supports=tuple(jnp.asarray(np.maximum(g.support, 0), jnp.int32) for g in groups),

@@ -119,8 +119,11 @@ def _native_primal(x, v, p, nat: NativeTets | NativeGroup, damping: bool):
     tets = isinstance(nat, NativeTets)
     name = (_native.TARGETS if tets else _native.GROUP_TARGETS)[jnp.dtype(x.dtype).name]
     call = jax.ffi.ffi_call(name, jax.ShapeDtypeStruct(x.shape, x.dtype), vmap_method="sequential")
-    args = (x, v, nat.tets if tets else nat.support, nat.grad, nat.weight, p, nat.inc_ptr, nat.inc_idx)
-    return call(*args, *(() if tets else (nat.count,)), damping=damping, min_parallel=_NATIVE_MIN_PARALLEL)
+    if tets:
+        args = (x, v, nat.tets, nat.grad, nat.weight, p, nat.inc_ptr, nat.inc_idx)
+    else:
+        args = (x, v, nat.offsets, nat.slot_support, nat.slot_grad, nat.weight, p)
+    return call(*args, damping=damping, min_parallel=_NATIVE_MIN_PARALLEL)
 
 
 def _native_reference(x, v, p, nat: NativeTets | NativeGroup, damping: bool):
@@ -128,7 +131,7 @@ def _native_reference(x, v, p, nat: NativeTets | NativeGroup, damping: bool):
     if isinstance(nat, NativeTets):
         support, grad = nat.tets.T, nat.grad.T.reshape(nat.weight.shape[0], 4, 3)
     else:
-        support, grad = nat.support, jnp.swapaxes(nat.grad, 1, 2)
+        support, grad = nat.support, nat.grad
     return _group_force_xla(x, v, Params(*p), support, grad, nat.weight, x.shape[0], damping)
 
 

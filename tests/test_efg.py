@@ -71,20 +71,20 @@ def test_supports_widen_until_the_moment_matrix_is_conditioned(x64, rng):
     assert np.all(wider[far] == radii[far])
 
 
-def test_native_group_rows_hold_their_live_slots_first(x64):
-    """The native layout reorders each point's slots live-first and counts them: the counted slots
-    are exactly the non-zero gradients of the JAX layout, each with its node."""
+def test_native_group_stores_exactly_the_live_slots_point_by_point(x64):
+    """The native (ragged) layout holds, for each point, exactly the slots of the padded JAX
+    layout with a non-zero gradient — same nodes, same gradients — and nothing past the end."""
     _, p = _cube_patch()
     d = p.disc
     ng = d.native_groups[0]
     grad_jax, sup_jax, w = np.asarray(d.grads[1]), np.asarray(d.supports[1]), np.asarray(d.weights[1])
-    count, g, sup = np.asarray(ng.count), np.swapaxes(np.asarray(ng.grad), 1, 2), np.asarray(ng.support)
+    off, sup, g = np.asarray(ng.offsets), np.asarray(ng.slot_support), np.asarray(ng.slot_grad)
     live = (w[:, None] != 0) & np.any(grad_jax != 0, axis=-1)
-    np.testing.assert_array_equal(count, live.sum(1))
-    assert count.max() < g.shape[1] and np.all(g[np.arange(g.shape[1])[None, :] >= count[:, None]] == 0)
+    np.testing.assert_array_equal(np.diff(off), live.sum(1))
+    assert sup.shape == (grad_jax.shape[0] * grad_jax.shape[1],) and off[-1] < sup.size
+    assert np.all(g[off[-1]:] == 0) and live.sum(1).max() < grad_jax.shape[1]  # the padding is gone
     for q in np.flatnonzero(w > 0)[::7]:
-        k = count[q]
-        a = sorted(zip(sup[q, :k], map(tuple, g[q, :k])))
+        a = sorted(zip(sup[off[q]:off[q + 1]], map(tuple, g[off[q]:off[q + 1]])))
         b = sorted(zip(sup_jax[q][live[q]], map(tuple, grad_jax[q][live[q]])))
         assert a == b
 
@@ -239,19 +239,23 @@ def test_native_k_slot_kernel_equals_jax_primal_and_jvp(x64, rng, damping):
     dx, dv = jnp.asarray(rng.normal(size=X.shape)), jnp.asarray(rng.normal(size=X.shape))
     th = hf.Params(2.0, 1.0, 0.3, 0.2)
     out = {}
-    for native in (True, False):  # not jitted: use_native is read at trace time
-        forces.use_native(native)
+    was = forces._NATIVE_MIN_PARALLEL
+    for key, native, min_parallel in (("serial", True, was), ("threads", True, 1), ("jax", False, was)):
+        forces.use_native(native)  # not jitted: use_native and the threshold are read at trace time
+        forces._NATIVE_MIN_PARALLEL = min_parallel  # 1: the threaded path with private nodal sums
         try:
             f = lambda x, v: hf.internal_force(x, v, th, d, damping=damping)  # noqa: E731
-            out[native] = jax.jvp(f, (x, v), (dx, dv))
+            out[key] = jax.jvp(f, (x, v), (dx, dv))
         finally:
             forces.use_native(True)
-    for a, b in zip(out[True], out[False]):
-        a, b = np.asarray(a), np.asarray(b)
-        assert np.abs(b).max() > 0
-        assert np.abs(a - b).max() <= 1e-12 * np.abs(b).max()
+            forces._NATIVE_MIN_PARALLEL = was
+    for key in ("serial", "threads"):
+        for a, b in zip(out[key], out["jax"]):
+            a, b = np.asarray(a), np.asarray(b)
+            assert np.abs(b).max() > 0
+            assert np.abs(a - b).max() <= 1e-12 * np.abs(b).max()
     # the particles' rows really come from the group kernel: non-zero, and the padded slots add nothing
-    assert np.abs(np.asarray(out[True][0])[mesh.n_nodes:mesh.n_nodes + p.n_particles]).max() > 0
+    assert np.abs(np.asarray(out["serial"][0])[mesh.n_nodes:mesh.n_nodes + p.n_particles]).max() > 0
 
 
 def test_surface_point_contact_under_rigid_translation_equals_the_uniform_fe_surface(x64, rng):

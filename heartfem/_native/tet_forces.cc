@@ -10,7 +10,7 @@
 // Both passes split over XLA's intra-op thread pool when the mesh is large enough.
 //
 // A second entry point, group_forces, runs the same formula on a group with K slots per point
-// (EFG points: padded MLS supports, zero gradients in the padding), point-major, see point_pass.
+// (EFG points: MLS supports of any size) in a ragged layout, see ragged_pass.
 #include <algorithm>
 #include <atomic>
 #include <cstdint>
@@ -110,30 +110,23 @@ void node_pass(int64_t n0, int64_t n1, int64_t plane, const int32_t* __restrict 
   }
 }
 
-// K-slot groups (EFG points: FE slots + a padded MLS support), point-major layout:
-//   sup (Q,K) node indices, g (Q,3,K) with g[(q*3 + j)*K + k] = dN_k/dX_j, w (Q,), cnt (Q,) the
-//   number of live slots of each point, which come first in its row (see NativeGroup).
-// One pass over the live slots accumulates F and Fd together (each gradient loaded once), so the
-// cost follows the live support (~25 slots here), not the padded capacity K (~58): 2.5x less
-// than separate per-row SIMD reductions over all K slots.  Points with w = 0 or cnt = 0
-// (capacity padding) are skipped: the incidence never reads their slots.
-// Slot forces go to fe[c*(K*Q+1) + q*K + k].
+// K-slot groups (EFG points: FE slots + an MLS support of any size) in a ragged layout: point q's
+// live slots are s in [off[q], off[q+1]) with node sup[s] and gradient g[3s + j] = dN_s/dX_j.
+// Only live slots are stored contiguously, so the pass reads exactly the support in use (a
+// padded (Q,K) layout streams its padding through the cache: 19 MB a step for a fine LV patch).
+// One pass over a point's slots accumulates F and Fd together, then the slot forces
+// f_s = P gradN_s are added straight into the nodal forces f (no slot buffer, no second pass).
 template <typename T, bool DAMP>
-void point_pass(int64_t q0, int64_t q1, int64_t K, int64_t Q, const T* __restrict x, const T* __restrict v,
-                const int32_t* __restrict sup, const int32_t* __restrict cnt, const T* __restrict g,
-                const T* __restrict w, T lam, T mu, T phi, T psi, T* __restrict fe) {
-  const int64_t plane = K * Q + 1;
+void ragged_pass(int64_t q0, int64_t q1, const T* __restrict x, const T* __restrict v,
+                 const int32_t* __restrict off, const int32_t* __restrict sup, const T* __restrict g,
+                 const T* __restrict w, T lam, T mu, T phi, T psi, T* __restrict f) {
   for (int64_t q = q0; q < q1; ++q) {
-    const int64_t n = cnt[q];
-    if (w[q] == T(0) || n == 0) continue;
-    const int32_t* s = sup + q * K;
-    const T* g0 = g + (3 * q) * K;
-    const T* g1 = g0 + K;
-    const T* g2 = g1 + K;
+    const int64_t s0 = off[q], s1 = off[q + 1];
+    if (w[q] == T(0) || s1 == s0) continue;
     T F[3][3] = {}, Fd[3][3] = {};
-    for (int64_t k = 0; k < n; ++k) {
-      const int64_t a = 3 * int64_t(s[k]);
-      const T gk[3] = {g0[k], g1[k], g2[k]};
+    for (int64_t s = s0; s < s1; ++s) {
+      const int64_t a = 3 * int64_t(sup[s]);
+      const T gk[3] = {g[3 * s], g[3 * s + 1], g[3 * s + 2]};
       for (int i = 0; i < 3; ++i)
         for (int j = 0; j < 3; ++j) {
           F[i][j] += x[a + i] * gk[j];
@@ -142,11 +135,10 @@ void point_pass(int64_t q0, int64_t q1, int64_t K, int64_t Q, const T* __restric
     }
     T P[3][3];
     point_stress<T, DAMP>(F, Fd, lam, mu, phi, psi, w[q], P);
-    for (int i = 0; i < 3; ++i) {
-      T* out = fe + i * plane + q * K;
-      const T p0 = P[i][0], p1 = P[i][1], p2 = P[i][2];
-#pragma omp simd
-      for (int64_t k = 0; k < n; ++k) out[k] = p0 * g0[k] + p1 * g1[k] + p2 * g2[k];
+    for (int64_t s = s0; s < s1; ++s) {
+      const int64_t a = 3 * int64_t(sup[s]);
+      const T gk[3] = {g[3 * s], g[3 * s + 1], g[3 * s + 2]};
+      for (int i = 0; i < 3; ++i) f[a + i] += P[i][0] * gk[0] + P[i][1] * gk[1] + P[i][2] * gk[2];
     }
   }
 }
@@ -207,49 +199,52 @@ ffi::Error TetForcesImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT
 }
 
 template <typename T, ffi::DataType DT>
-ffi::Error GroupForcesImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<ffi::S32> sup,
-                           ffi::Buffer<DT> grad, ffi::Buffer<DT> weight, ffi::Buffer<DT> params,
-                           ffi::Buffer<ffi::S32> inc_ptr, ffi::Buffer<ffi::S32> inc_idx, ffi::Buffer<ffi::S32> count,
-                           ffi::ResultBuffer<DT> out,
-                           bool damping, int64_t min_parallel) {
+ffi::Error GroupForcesImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<ffi::S32> off,
+                           ffi::Buffer<ffi::S32> sup, ffi::Buffer<DT> grad, ffi::Buffer<DT> weight,
+                           ffi::Buffer<DT> params, ffi::ResultBuffer<DT> out, bool damping, int64_t min_parallel) {
   const int64_t N = x.dimensions()[0];
   const int64_t Q = weight.dimensions()[0];
-  if (sup.dimensions().size() != 2 || sup.dimensions()[0] != Q)
-    return ffi::Error::InvalidArgument("group_forces: support must be (Q, K)");
-  const int64_t K = sup.dimensions()[1];
-  if (grad.element_count() != 3 * K * Q || inc_ptr.element_count() != N + 1 || inc_idx.element_count() != K * Q ||
-      count.element_count() != Q)
-    return ffi::Error::InvalidArgument("group_forces: inconsistent shapes");
+  const int64_t S = sup.element_count();
+  if (off.element_count() != Q + 1 || grad.element_count() != 3 * S)
+    return ffi::Error::InvalidArgument("group_forces: offsets must be (Q+1,), grad (S, 3) for S slots");
+  const int32_t* o = off.typed_data();
+  if (o[0] < 0 || o[Q] > S)
+    return ffi::Error::InvalidArgument("group_forces: offsets out of range");
   const T* p = params.typed_data();
   const T lam = p[0], mu = p[1], phi = p[2], psi = p[3];
-  const int64_t plane = K * Q + 1;
-  thread_local std::vector<T> buf;
-  if (buf.size() < size_t(3 * plane)) buf.resize(3 * plane);
-  T* fe = buf.data();
-  for (int c = 0; c < 3; ++c) fe[c * plane + K * Q] = T(0);
+  const int64_t live = o[Q] - o[0];
   const int64_t threads = std::max<int64_t>(1, pool.num_threads());
-  int64_t live = 0;  // threads only pay for a large live support
-  for (int64_t q = 0; q < Q; ++q) live += count.typed_data()[q];
   const int64_t parts = (live >= 4 * min_parallel) ? std::min<int64_t>(threads, 8) : 1;
-  auto ppass = [&](int64_t lo, int64_t hi) {
+  const int64_t chunk = (Q + parts - 1) / parts;
+  T* f = out->typed_data();
+  std::fill(f, f + 3 * N, T(0));
+  // threads add into private copies of f (nodes are shared between points), summed at the end
+  thread_local std::vector<T> priv;
+  if (parts > 1 && priv.size() < size_t(3 * N * (parts - 1))) priv.resize(3 * N * (parts - 1));
+  T* const privp = priv.data();  // a lambda names the *running* thread's thread_local: pass the pointer
+  auto body = [&](int64_t lo, int64_t hi) {
+    if (lo >= hi) return;  // an empty chunk (Q < parts): its buffer is never summed
+    const int64_t part = lo / chunk;  // parallel_for's chunk index of [lo, hi)
+    T* dst = part == 0 ? f : privp + 3 * N * (part - 1);
+    if (part > 0) std::fill(dst, dst + 3 * N, T(0));
     if (damping)
-      point_pass<T, true>(lo, hi, K, Q, x.typed_data(), v.typed_data(), sup.typed_data(), count.typed_data(),
-                          grad.typed_data(), weight.typed_data(), lam, mu, phi, psi, fe);
+      ragged_pass<T, true>(lo, hi, x.typed_data(), v.typed_data(), o, sup.typed_data(), grad.typed_data(),
+                           weight.typed_data(), lam, mu, phi, psi, dst);
     else
-      point_pass<T, false>(lo, hi, K, Q, x.typed_data(), v.typed_data(), sup.typed_data(), count.typed_data(),
-                           grad.typed_data(), weight.typed_data(), lam, mu, phi, psi, fe);
+      ragged_pass<T, false>(lo, hi, x.typed_data(), v.typed_data(), o, sup.typed_data(), grad.typed_data(),
+                            weight.typed_data(), lam, mu, phi, psi, dst);
   };
-  parallel_for(pool, Q, parts, ppass);
-  auto npass = [&](int64_t lo, int64_t hi) {
-    node_pass<T>(lo, hi, plane, inc_ptr.typed_data(), inc_idx.typed_data(), fe, out->typed_data());
-  };
-  parallel_for(pool, N, parts, npass);
+  parallel_for(pool, Q, parts, body);
+  for (int64_t part = 1; part < parts && part * chunk < Q; ++part) {
+    const T* src = privp + 3 * N * (part - 1);
+    for (int64_t i = 0; i < 3 * N; ++i) f[i] += src[i];
+  }
   return ffi::Error::Success();
 }
 
 }  // namespace
 
-#define HEARTFEM_BIND_ARGS(DT)                 \
+#define HEARTFEM_BIND(DT)                      \
   ffi::Ffi::Bind()                             \
       .Ctx<ffi::ThreadPool>()                  \
       .Arg<ffi::Buffer<DT>>()                  \
@@ -259,18 +254,22 @@ ffi::Error GroupForcesImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<
       .Arg<ffi::Buffer<DT>>()                  \
       .Arg<ffi::Buffer<DT>>()                  \
       .Arg<ffi::Buffer<ffi::S32>>()            \
-      .Arg<ffi::Buffer<ffi::S32>>()
-
-#define HEARTFEM_BIND(DT)                      \
-  HEARTFEM_BIND_ARGS(DT)                       \
+      .Arg<ffi::Buffer<ffi::S32>>()            \
       .Ret<ffi::Buffer<DT>>()                  \
       .Attr<bool>("damping")                   \
       .Attr<int64_t>("min_parallel")
 
-// the group kernel also takes each point's live-slot count
+// the group kernel: x, v, offsets, support, grad, weight, params (ragged layout)
 #define HEARTFEM_BIND_GROUP(DT)                \
-  HEARTFEM_BIND_ARGS(DT)                       \
+  ffi::Ffi::Bind()                             \
+      .Ctx<ffi::ThreadPool>()                  \
+      .Arg<ffi::Buffer<DT>>()                  \
+      .Arg<ffi::Buffer<DT>>()                  \
       .Arg<ffi::Buffer<ffi::S32>>()            \
+      .Arg<ffi::Buffer<ffi::S32>>()            \
+      .Arg<ffi::Buffer<DT>>()                  \
+      .Arg<ffi::Buffer<DT>>()                  \
+      .Arg<ffi::Buffer<DT>>()                  \
       .Ret<ffi::Buffer<DT>>()                  \
       .Attr<bool>("damping")                   \
       .Attr<int64_t>("min_parallel")
