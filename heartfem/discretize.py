@@ -161,42 +161,36 @@ class SurfacePoints:
     """Contact evaluation points of a refined surface (an EFG patch), padded to a capacity S.
 
     The world position of point s is the coupled FE–MLS interpolation at its rest position,
-    ``x_s = Σ_k fe_value[s,k] x[fe_nodes[s,k]] + Σ_I phi[s,I] x[n_fe + I]`` (kept FE nodes of its
-    cell, then every particle slot I), and a force ``f_s`` on it acts on the nodes with the same
-    weights (virtual work; the weights sum to 1, so the total is ``f_s``).  The particle part is a
-    dense ``(S, P)`` matrix: one small matrix product instead of an XLA gather/scatter of S × K
-    entries, which costs milliseconds per step inside a scan on the CPU.
+    ``x_s = Σ_k values[s,k] x[nodes[s,k]]`` (the kept FE nodes of its cell with their barycentric
+    weights, then the particles of its MLS support with their corrected MLS functions), and a
+    force ``f_s`` on it acts on the nodes with the same weights (virtual work; the weights sum to
+    1, so the total is ``f_s``).  Sparse rows padded with zero weights, evaluated by
+    :func:`heartfem.forces.sparse_rows` (a native loop on the CPU).
 
-    ``fe_nodes (S,4)`` int32, ``fe_value (S,4)``, ``phi (S,P)``, ``valid (S,1)`` 1/0 (padding).
+    ``nodes (S,K)`` int32, ``values (S,K)``, ``valid (S,1)`` 1/0 (padding points).
     """
 
-    fe_nodes: jax.Array
-    fe_value: jax.Array
-    phi: jax.Array
+    nodes: jax.Array
+    values: jax.Array
     valid: jax.Array
 
     def positions(self, x):
         """``(S,3)`` world positions of the points for nodal positions ``x (N,3)``."""
-        n_fe = x.shape[0] - self.phi.shape[1]
-        fe = sum(self.fe_value[:, k:k + 1] * x[self.fe_nodes[:, k]] for k in range(self.fe_nodes.shape[1]))
-        xp = x[n_fe:]
-        # three matrix-vector products: XLA's CPU dot of an (S,P)@(P,3) is 2-3× slower
-        return fe + jnp.stack([self.phi @ xp[:, d] for d in range(3)], axis=-1)
+        from .forces import sparse_rows
+
+        return sparse_rows("interpolate", x, self.nodes, self.values)
 
     def spread(self, fs, n_nodes: int):
         """Nodal forces ``(n_nodes,3)`` of point forces ``fs (S,3)`` (padding points dropped)."""
-        fs = fs * self.valid
-        n_fe = n_nodes - self.phi.shape[1]
-        f = jnp.zeros((n_fe, 3), fs.dtype).at[self.fe_nodes].add(self.fe_value[..., None] * fs[:, None, :])
-        return jnp.concatenate([f, jnp.stack([fs[:, d] @ self.phi for d in range(3)], axis=-1)])
+        from .forces import sparse_rows
+
+        return sparse_rows("spread", fs * self.valid, self.nodes, self.values, n_nodes)
 
     def dense(self, n_nodes: int) -> np.ndarray:
         """Host ``(S, n_nodes)`` interpolation matrix (padding rows zero)."""
-        S, P = self.phi.shape
+        S, K = self.nodes.shape
         B = np.zeros((S, n_nodes))
-        np.add.at(B, (np.repeat(np.arange(S), self.fe_nodes.shape[1]), np.asarray(self.fe_nodes).reshape(-1)),
-                  np.asarray(self.fe_value).reshape(-1))
-        B[:, n_nodes - P:] += np.asarray(self.phi)
+        np.add.at(B, (np.repeat(np.arange(S), K), np.asarray(self.nodes).reshape(-1)), np.asarray(self.values).reshape(-1))
         return B * np.asarray(self.valid)
 
 
@@ -272,8 +266,7 @@ class Discretization:
             native=nat,
             native_groups=ngs,
             surface=None if self.surface is None else dataclasses.replace(
-                self.surface, fe_value=self.surface.fe_value.astype(dtype), phi=self.surface.phi.astype(dtype),
-                valid=self.surface.valid.astype(dtype)),
+                self.surface, values=self.surface.values.astype(dtype), valid=self.surface.valid.astype(dtype)),
             active=cast(self.active),
             rest=cast(self.rest),
         )
@@ -283,8 +276,8 @@ def discretize(groups: Sequence[QuadratureGroup], mass: np.ndarray, dtype=jnp.fl
                rest=None, surface=None) -> Discretization:
     """Stack host groups and masses into a :class:`Discretization` of ``dtype``.
 
-    ``active (N,)``, ``rest (N,3)`` and ``surface`` (host ``(fe_nodes (S,4), fe_value (S,4),
-    phi (S,P), valid (S,))``, see :class:`SurfacePoints`): optional, for scenes with an EFG patch."""
+    ``active (N,)``, ``rest (N,3)`` and ``surface`` (host ``(nodes (S,K), values (S,K), valid (S,))``,
+    see :class:`SurfacePoints`): optional, for scenes with an EFG patch."""
     mass = np.asarray(mass, dtype=np.float64)
     n_nodes = int(len(mass))
     for g in groups:
@@ -329,8 +322,8 @@ def discretize(groups: Sequence[QuadratureGroup], mass: np.ndarray, dtype=jnp.fl
         rest=None if rest is None else jnp.asarray(rest, dtype),
         native_groups=tuple(native_groups),
         surface=None if surface is None else SurfacePoints(
-            fe_nodes=jnp.asarray(surface[0], jnp.int32), fe_value=jnp.asarray(surface[1], dtype),
-            phi=jnp.asarray(surface[2], dtype), valid=jnp.asarray(np.asarray(surface[3], np.float64)[:, None], dtype)),
+            nodes=jnp.asarray(surface[0], jnp.int32), values=jnp.asarray(surface[1], dtype),
+            valid=jnp.asarray(np.asarray(surface[2], np.float64)[:, None], dtype)),
     )
 
 

@@ -536,22 +536,22 @@ def build_patch(mesh, refinement: Refinement, centre, *, density: float = 1.0, d
 
 def _surface_interpolation(sx, host, bary, reach, X, tets, removed_mask, grad_fe, parts, radii, h, ref, N, P_cap,
                            S_cap):
-    """Host arrays ``(fe_nodes (S_cap,4), fe_value (S_cap,4), phi (S_cap,P_cap), valid (S_cap,))`` of the coupled
-    interpolation at the contact points: kept FE nodes of the host cell with their barycentric
-    weights, particles with the corrected MLS ``φ_I`` (b = Σ_removed N_j p(x_j), as in the EFG
-    group), so ``x_s = Σ_kept N_j x_j + Σ_I φ_I x_I`` reproduces linear fields exactly."""
+    """Host sparse rows ``(nodes (S_cap, 4+Kp), values (S_cap, 4+Kp), valid (S_cap,))`` of the
+    coupled interpolation at the contact points: the kept FE nodes of the host cell with their
+    barycentric weights (slots 0–3), then the particles of the point's MLS support (global node
+    ``N + I``) with the corrected MLS ``φ_I`` (b = Σ_removed N_j p(x_j), as in the EFG group), so
+    ``x_s = Σ_kept N_j x_j + Σ_I φ_I x_I`` reproduces linear fields exactly.  Padding: weight 0."""
     Kp = ref.support_capacity
     S = len(sx)
-    fe_nodes = np.zeros((S_cap, 4), np.int64)
-    fe_val = np.zeros((S_cap, 4))
-    phi_d = np.zeros((S_cap, P_cap))
+    nodes_out = np.zeros((S_cap, 4 + Kp), np.int64)
+    vals = np.zeros((S_cap, 4 + Kp))
     valid = np.zeros(S_cap)
     if S == 0:
-        return fe_nodes, fe_val, phi_d, valid
+        return nodes_out, vals, valid
     nodes = tets[host]
     rem = removed_mask[nodes]
-    fe_nodes[:S] = np.where(rem, 0, nodes)
-    fe_val[:S] = np.where(rem, 0.0, bary)
+    nodes_out[:S, :4] = np.where(rem, 0, nodes)
+    vals[:S, :4] = np.where(rem, 0.0, bary)
     valid[:S] = 1.0
     idx = np.flatnonzero(reach)
     if idx.size:
@@ -567,9 +567,9 @@ def _surface_interpolation(sx, host, bary, reach, X, tets, removed_mask, grad_fe
             raise EFGError(f"MLS moment matrix at surface point {np.round(y[m], 6).tolist()} is singular: its "
                            "particles are (nearly) coplanar (increase d_max)")
         ok = nbr >= 0
-        rows = np.repeat(idx, nbr.shape[1])
-        np.add.at(phi_d, (rows[ok.reshape(-1)], nbr.reshape(-1)[ok.reshape(-1)]), phi.reshape(-1)[ok.reshape(-1)])
-    return fe_nodes, fe_val, phi_d, valid
+        nodes_out[idx, 4:] = np.where(ok, N + np.maximum(nbr, 0), 0)
+        vals[idx, 4:] = np.where(ok, phi, 0.0)
+    return nodes_out, vals, valid
 
 
 def inactive_patch(mesh, refinement: Refinement, *, density: float = 1.0, dtype=jnp.float32):
@@ -595,7 +595,7 @@ def inactive_patch(mesh, refinement: Refinement, *, density: float = 1.0, dtype=
     active = np.concatenate([np.ones(N), np.zeros(P_cap)])
     rest = np.concatenate([X, np.broadcast_to(X.mean(0), (P_cap, 3))])
     S_cap = ref.surface_capacity or 1
-    surface = (np.zeros((S_cap, 4), np.int64), np.zeros((S_cap, 4)), np.zeros((S_cap, P_cap)), np.zeros(S_cap))
+    surface = (np.zeros((S_cap, 4 + Kp), np.int64), np.zeros((S_cap, 4 + Kp)), np.zeros(S_cap))
     return discretize(groups, mass, dtype, active=active, rest=rest, surface=surface)
 
 

@@ -152,6 +152,42 @@ def _native_force_jvp(damping, primals, tangents):
     return out, dout
 
 
+def _rows_reference(op, a, idx, val, n):
+    """Pure-JAX sparse rows: ``interpolate`` y_s = Σ_k val[s,k] a[idx[s,k]] (S,3); ``spread``
+    (the transpose) f (n,3) with f[idx[s,k]] += val[s,k] a_s."""
+    if op == "interpolate":
+        return jnp.einsum("sk,skc->sc", val, a[idx])
+    return jnp.zeros((n, 3), a.dtype).at[idx].add(val[..., None] * a[:, None, :])
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 4))
+def _rows(op, a, idx, val, n):
+    def native(a, idx, val):
+        shape = (idx.shape[0], 3) if op == "interpolate" else (n, 3)
+        call = jax.ffi.ffi_call(_native.ROW_TARGETS[op][jnp.dtype(a.dtype).name], jax.ShapeDtypeStruct(shape, a.dtype),
+                                vmap_method="sequential")
+        return call(a, idx, val)
+
+    return jax.lax.platform_dependent(a, idx, val, cpu=native, default=lambda *z: _rows_reference(op, *z, n))
+
+
+@_rows.defjvp
+def _rows_jvp(op, n, primals, tangents):
+    _, dout = jax.jvp(lambda a, idx, val: _rows_reference(op, a, idx, val, n), primals, tangents)
+    return _rows(op, *primals, n), dout
+
+
+def sparse_rows(op: str, a, idx, val, n: int | None = None):
+    """Sparse interpolation rows ``idx, val (S,K)`` (zero-padded): ``op="interpolate"`` maps nodal
+    ``a (N,3)`` to ``(S,3)`` point values, ``op="spread"`` maps point forces ``a (S,3)`` back to
+    ``(n,3)`` nodal forces (the transpose).  On the CPU a native loop (XLA's gather and scatter
+    cost ~1–2 ns a value there; a dense (S,N) product grows with the patch); elsewhere, and for
+    every derivative, the pure-JAX formula."""
+    if use_native() and a.dtype in (jnp.float32, jnp.float64):
+        return _rows(op, a, idx, val, n)
+    return _rows_reference(op, a, idx, val, n)
+
+
 _use_native = [True]
 
 

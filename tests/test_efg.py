@@ -327,3 +327,22 @@ def test_shepard_masses_are_positive_and_exact_in_total(x64):
         np.testing.assert_allclose(m[act].sum(), 2.0 * 4.0, rtol=1e-10)
         out[lump] = m[mesh.n_nodes:mesh.n_nodes + p.n_particles].min()
     assert out["shepard"] > 3 * out["hrz"], out
+
+
+def test_sparse_rows_native_equal_jax_and_are_transposes(x64, rng):
+    """The contact points' sparse rows: the native interpolate/spread equal the JAX formula, spread
+    is the transpose of interpolate (⟨B x, y⟩ = ⟨x, Bᵀ y⟩), and reverse mode goes through."""
+    from heartfem import forces
+
+    N, S, K = 30, 12, 7
+    idx = jnp.asarray(rng.integers(0, N, size=(S, K)), jnp.int32)
+    val = jnp.asarray(rng.normal(size=(S, K)) * (rng.uniform(size=(S, K)) < 0.7))
+    x, y = jnp.asarray(rng.normal(size=(N, 3))), jnp.asarray(rng.normal(size=(S, 3)))
+    Bx = forces.sparse_rows("interpolate", x, idx, val)
+    Bty = forces.sparse_rows("spread", y, idx, val, N)
+    ref = forces._rows_reference
+    np.testing.assert_allclose(np.asarray(Bx), np.asarray(ref("interpolate", x, idx, val, None)), rtol=0, atol=1e-13)
+    np.testing.assert_allclose(np.asarray(Bty), np.asarray(ref("spread", y, idx, val, N)), rtol=0, atol=1e-13)
+    assert abs(float(jnp.sum(Bx * y) - jnp.sum(x * Bty))) < 1e-12
+    g = jax.grad(lambda x: jnp.sum(forces.sparse_rows("interpolate", x, idx, val) ** 2))(x)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(2 * ref("spread", Bx, idx, val, N)), atol=1e-12)

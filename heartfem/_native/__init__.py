@@ -24,7 +24,7 @@ import tempfile
 import warnings
 from pathlib import Path
 
-__all__ = ["available", "load", "TARGETS", "GROUP_TARGETS"]
+__all__ = ["available", "load", "TARGETS", "GROUP_TARGETS", "ROW_TARGETS"]
 
 _SRC = Path(__file__).with_name("tet_forces.cc")
 _FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-ffp-contract=fast", "-fopenmp-simd", "-std=c++17", "-shared",
@@ -32,6 +32,8 @@ _FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-ffp-contract=fast", "-fop
 TARGETS = {"float32": "heartfem_tet_forces_f32", "float64": "heartfem_tet_forces_f64"}
 #: the K-slot (EFG) group kernel, same formula, point-major layout
 GROUP_TARGETS = {"float32": "heartfem_group_forces_f32", "float64": "heartfem_group_forces_f64"}
+#: sparse interpolation rows and their transpose (an EFG patch's contact points)
+ROW_TARGETS = {op: {"float32": f"heartfem_{op}_f32", "float64": f"heartfem_{op}_f64"} for op in ("interpolate", "spread")}
 
 
 def _cache_dir() -> Path:
@@ -70,7 +72,8 @@ def load() -> bool:
 
     try:
         lib = ctypes.cdll.LoadLibrary(str(_build()))
-        for name in (*TARGETS.values(), *GROUP_TARGETS.values()):
+        rows = [n for t in ROW_TARGETS.values() for n in t.values()]
+        for name in (*TARGETS.values(), *GROUP_TARGETS.values(), *rows):
             jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, name)), platform="cpu")
     except Exception as exc:  # no compiler, old jaxlib headers...: fall back, loudly
         warnings.warn(f"heartfem native CPU kernel unavailable, using the pure-JAX kernel: {exc}", stacklevel=2)
