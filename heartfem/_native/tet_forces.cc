@@ -256,9 +256,10 @@ ffi::Error InterpImpl(ffi::Buffer<DT> x, ffi::Buffer<ffi::S32> idx, ffi::Buffer<
   for (int64_t s = 0; s < S; ++s) {
     T y0 = 0, y1 = 0, y2 = 0;
     for (int64_t k = 0; k < K; ++k) {
+      const T c = w[s * K + k];
+      if (c == T(0)) continue;  // padding: most of a row (K is the support capacity)
       const int64_t a = id[s * K + k];
       if (a < 0 || a >= N) return ffi::Error::InvalidArgument("interpolate: node index out of range");
-      const T c = w[s * K + k];
       y0 += c * xp[3 * a], y1 += c * xp[3 * a + 1], y2 += c * xp[3 * a + 2];
     }
     out[3 * s] = y0, out[3 * s + 1] = y1, out[3 * s + 2] = y2;
@@ -278,9 +279,10 @@ ffi::Error SpreadImpl(ffi::Buffer<DT> fs, ffi::Buffer<ffi::S32> idx, ffi::Buffer
   std::fill(out, out + 3 * N, T(0));
   for (int64_t s = 0; s < S; ++s)
     for (int64_t k = 0; k < K; ++k) {
+      const T c = w[s * K + k];
+      if (c == T(0)) continue;
       const int64_t a = id[s * K + k];
       if (a < 0 || a >= N) return ffi::Error::InvalidArgument("spread: node index out of range");
-      const T c = w[s * K + k];
       out[3 * a] += c * g[3 * s], out[3 * a + 1] += c * g[3 * s + 1], out[3 * a + 2] += c * g[3 * s + 2];
     }
   return ffi::Error::Success();
