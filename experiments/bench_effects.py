@@ -106,8 +106,9 @@ def _efg_patch(mesh, spec):
     ``patch_radius`` and particle spacing ``patch_spacing`` centred under the tool
     (:func:`_patch_centre`), on top of everything before it; background quadrature as in
     configs/multiresolution.toml (8 sub-tets × 1 Gauss point per cell by default).  The FE nodes
-    inside it are replaced by particles; the EFG group runs on the pure-JAX path whichever kernel
-    the FE group uses, and costs (quadrature points × support) gathers and scatters per step."""
+    inside it are replaced by particles; the EFG group runs on the native group kernel with the
+    ``native`` kernels (pure JAX with ``xla``) and costs (quadrature points × live support) slots
+    per step."""
     from heartfem.efg import Refinement
 
     ref = Refinement(radius=spec.patch_radius, spacing=spec.patch_spacing, lumping="hrz",

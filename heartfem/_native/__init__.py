@@ -1,5 +1,6 @@
-"""Native (C++) XLA FFI kernels for internal forces on the CPU backend: linear tets (K = 4,
-slot-major) and K-slot groups (EFG points, point-major).
+"""Native (C++) XLA FFI kernels on the CPU backend: internal forces of linear tets (K = 4,
+slot-major) and of K-slot groups (EFG points, ragged live slots), and the sparse interpolation
+rows of an EFG patch's contact points (interpolate, spread).
 
 XLA's CPU backend gathers and scatters element by element (≈1–2 ns per value here) and re-emits a
 fused expression once per output of a concatenation, so the pure-JAX kernel costs 60–170 ns per
@@ -30,7 +31,7 @@ _SRC = Path(__file__).with_name("tet_forces.cc")
 _FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-ffp-contract=fast", "-fopenmp-simd", "-std=c++17", "-shared",
           "-fPIC"]
 TARGETS = {"float32": "heartfem_tet_forces_f32", "float64": "heartfem_tet_forces_f64"}
-#: the K-slot (EFG) group kernel, same formula, point-major layout
+#: the K-slot (EFG) group kernel, same formula, ragged layout of the live slots
 GROUP_TARGETS = {"float32": "heartfem_group_forces_f32", "float64": "heartfem_group_forces_f64"}
 #: sparse interpolation rows and their transpose (an EFG patch's contact points)
 ROW_TARGETS = {op: {"float32": f"heartfem_{op}_f32", "float64": f"heartfem_{op}_f64"} for op in ("interpolate", "spread")}
