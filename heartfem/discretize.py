@@ -167,24 +167,26 @@ class SurfacePoints:
     1, so the total is ``f_s``).  Sparse rows padded with zero weights, evaluated by
     :func:`heartfem.forces.sparse_rows` (a native loop on the CPU).
 
-    ``nodes (S,K)`` int32, ``values (S,K)``, ``valid (S,1)`` 1/0 (padding points).
+    ``nodes (S,K)`` int32, ``values (S,K)`` with each row's non-zero entries first, ``length (S,)``
+    int32 how many, ``valid (S,1)`` 1/0 (padding points).
     """
 
     nodes: jax.Array
     values: jax.Array
     valid: jax.Array
+    length: jax.Array
 
     def positions(self, x):
         """``(S,3)`` world positions of the points for nodal positions ``x (N,3)``."""
         from .forces import sparse_rows
 
-        return sparse_rows("interpolate", x, self.nodes, self.values)
+        return sparse_rows("interpolate", x, self.nodes, self.values, length=self.length)
 
     def spread(self, fs, n_nodes: int):
         """Nodal forces ``(n_nodes,3)`` of point forces ``fs (S,3)`` (padding points dropped)."""
         from .forces import sparse_rows
 
-        return sparse_rows("spread", fs * self.valid, self.nodes, self.values, n_nodes)
+        return sparse_rows("spread", fs * self.valid, self.nodes, self.values, n_nodes, length=self.length)
 
     def dense(self, n_nodes: int) -> np.ndarray:
         """Host ``(S, n_nodes)`` interpolation matrix (padding rows zero)."""
@@ -321,10 +323,19 @@ def discretize(groups: Sequence[QuadratureGroup], mass: np.ndarray, dtype=jnp.fl
         active=None if active is None else jnp.asarray(np.asarray(active, np.float64)[:, None], dtype),
         rest=None if rest is None else jnp.asarray(rest, dtype),
         native_groups=tuple(native_groups),
-        surface=None if surface is None else SurfacePoints(
-            nodes=jnp.asarray(surface[0], jnp.int32), values=jnp.asarray(surface[1], dtype),
-            valid=jnp.asarray(np.asarray(surface[2], np.float64)[:, None], dtype)),
+        surface=None if surface is None else _surface_points(surface, dtype),
     )
+
+
+def _surface_points(surface, dtype) -> SurfacePoints:
+    """:class:`SurfacePoints` of host ``(nodes (S,K), values (S,K), valid (S,))``, each row's
+    non-zero entries moved first (a stable sort: the order of the sum is kept) and counted."""
+    nodes, values, valid = (np.asarray(a) for a in surface)
+    order = np.argsort(values == 0, axis=1, kind="stable")
+    return SurfacePoints(nodes=jnp.asarray(np.take_along_axis(nodes, order, axis=1), jnp.int32),
+                         values=jnp.asarray(np.take_along_axis(values, order, axis=1), dtype),
+                         valid=jnp.asarray(np.asarray(valid, np.float64)[:, None], dtype),
+                         length=jnp.asarray((values != 0).sum(axis=1), jnp.int32))
 
 
 def from_mesh(mesh, density: float = 1.0, dtype=jnp.float32) -> Discretization:

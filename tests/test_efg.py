@@ -346,3 +346,12 @@ def test_sparse_rows_native_equal_jax_and_are_transposes(x64, rng):
     assert abs(float(jnp.sum(Bx * y) - jnp.sum(x * Bty))) < 1e-12
     g = jax.grad(lambda x: jnp.sum(forces.sparse_rows("interpolate", x, idx, val) ** 2))(x)
     np.testing.assert_allclose(np.asarray(g), np.asarray(2 * ref("spread", Bx, idx, val, N)), atol=1e-12)
+    # rows with their entries first and a length: the native loop stops there, same values
+    order = np.argsort(np.asarray(val) == 0, axis=1, kind="stable")
+    idx2, val2 = np.take_along_axis(np.asarray(idx), order, 1), np.take_along_axis(np.asarray(val), order, 1)
+    length = jnp.asarray((val2 != 0).sum(1), jnp.int32)
+    idx2, val2 = jnp.asarray(idx2), jnp.asarray(val2)
+    np.testing.assert_allclose(np.asarray(forces.sparse_rows("interpolate", x, idx2, val2, length=length)),
+                               np.asarray(Bx), atol=1e-13)
+    np.testing.assert_allclose(np.asarray(forces.sparse_rows("spread", y, idx2, val2, N, length=length)),
+                               np.asarray(Bty), atol=1e-13)

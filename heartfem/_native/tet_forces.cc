@@ -243,21 +243,23 @@ ffi::Error GroupForcesImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<
 }
 
 // Sparse interpolation rows (contact points of an EFG patch): y_s = sum_k val[s,k] x[idx[s,k]]
-// (S, Kc) padded with val = 0, and its transpose f_a = sum_{(s,k): idx[s,k] = a} val[s,k] fs_s.
+// (S, Kc), row s's len[s] entries first (the rest is padding, never read), and its transpose
+// f_a = sum_{(s,k): idx[s,k] = a} val[s,k] fs_s.
 template <typename T, ffi::DataType DT>
-ffi::Error InterpImpl(ffi::Buffer<DT> x, ffi::Buffer<ffi::S32> idx, ffi::Buffer<DT> val, ffi::ResultBuffer<DT> y) {
+ffi::Error InterpImpl(ffi::Buffer<DT> x, ffi::Buffer<ffi::S32> idx, ffi::Buffer<DT> val, ffi::Buffer<ffi::S32> len,
+                      ffi::ResultBuffer<DT> y) {
   const int64_t N = x.dimensions()[0], S = idx.dimensions()[0], K = idx.element_count() / std::max<int64_t>(S, 1);
-  if (val.element_count() != S * K || y->element_count() != 3 * S)
-    return ffi::Error::InvalidArgument("interpolate: idx, val must be (S, K) and y (S, 3)");
+  if (val.element_count() != S * K || y->element_count() != 3 * S || len.element_count() != S)
+    return ffi::Error::InvalidArgument("interpolate: idx, val must be (S, K), len (S,) and y (S, 3)");
+  const int32_t* n = len.typed_data();
   const int32_t* id = idx.typed_data();
   const T* w = val.typed_data();
   const T* xp = x.typed_data();
   T* out = y->typed_data();
   for (int64_t s = 0; s < S; ++s) {
     T y0 = 0, y1 = 0, y2 = 0;
-    for (int64_t k = 0; k < K; ++k) {
+    for (int64_t k = 0; k < std::min<int64_t>(n[s], K); ++k) {  // a row's entries come first
       const T c = w[s * K + k];
-      if (c == T(0)) continue;  // padding: most of a row (K is the support capacity)
       const int64_t a = id[s * K + k];
       if (a < 0 || a >= N) return ffi::Error::InvalidArgument("interpolate: node index out of range");
       y0 += c * xp[3 * a], y1 += c * xp[3 * a + 1], y2 += c * xp[3 * a + 2];
@@ -268,19 +270,20 @@ ffi::Error InterpImpl(ffi::Buffer<DT> x, ffi::Buffer<ffi::S32> idx, ffi::Buffer<
 }
 
 template <typename T, ffi::DataType DT>
-ffi::Error SpreadImpl(ffi::Buffer<DT> fs, ffi::Buffer<ffi::S32> idx, ffi::Buffer<DT> val, ffi::ResultBuffer<DT> f) {
+ffi::Error SpreadImpl(ffi::Buffer<DT> fs, ffi::Buffer<ffi::S32> idx, ffi::Buffer<DT> val, ffi::Buffer<ffi::S32> len,
+                      ffi::ResultBuffer<DT> f) {
   const int64_t N = f->dimensions()[0], S = idx.dimensions()[0], K = idx.element_count() / std::max<int64_t>(S, 1);
-  if (val.element_count() != S * K || fs.element_count() != 3 * S)
-    return ffi::Error::InvalidArgument("spread: idx, val must be (S, K) and fs (S, 3)");
+  if (val.element_count() != S * K || fs.element_count() != 3 * S || len.element_count() != S)
+    return ffi::Error::InvalidArgument("spread: idx, val must be (S, K), len (S,) and fs (S, 3)");
+  const int32_t* n = len.typed_data();
   const int32_t* id = idx.typed_data();
   const T* w = val.typed_data();
   const T* g = fs.typed_data();
   T* out = f->typed_data();
   std::fill(out, out + 3 * N, T(0));
   for (int64_t s = 0; s < S; ++s)
-    for (int64_t k = 0; k < K; ++k) {
+    for (int64_t k = 0; k < std::min<int64_t>(n[s], K); ++k) {
       const T c = w[s * K + k];
-      if (c == T(0)) continue;
       const int64_t a = id[s * K + k];
       if (a < 0 || a >= N) return ffi::Error::InvalidArgument("spread: node index out of range");
       out[3 * a] += c * g[3 * s], out[3 * a + 1] += c * g[3 * s + 1], out[3 * a + 2] += c * g[3 * s + 2];
@@ -326,7 +329,12 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(heartfem_group_forces_f32, (GroupForcesImpl<float,
 XLA_FFI_DEFINE_HANDLER_SYMBOL(heartfem_group_forces_f64, (GroupForcesImpl<double, ffi::F64>), HEARTFEM_BIND_GROUP(ffi::F64));
 
 #define HEARTFEM_BIND_ROWS(DT) \
-  ffi::Ffi::Bind().Arg<ffi::Buffer<DT>>().Arg<ffi::Buffer<ffi::S32>>().Arg<ffi::Buffer<DT>>().Ret<ffi::Buffer<DT>>()
+  ffi::Ffi::Bind()                   \
+      .Arg<ffi::Buffer<DT>>()        \
+      .Arg<ffi::Buffer<ffi::S32>>()  \
+      .Arg<ffi::Buffer<DT>>()        \
+      .Arg<ffi::Buffer<ffi::S32>>()  \
+      .Ret<ffi::Buffer<DT>>()
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(heartfem_interpolate_f32, (InterpImpl<float, ffi::F32>), HEARTFEM_BIND_ROWS(ffi::F32));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(heartfem_interpolate_f64, (InterpImpl<double, ffi::F64>), HEARTFEM_BIND_ROWS(ffi::F64));
