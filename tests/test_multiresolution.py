@@ -38,3 +38,26 @@ def test_errors_metric():
     np.testing.assert_allclose([rows[0]["disp_error_near_contact"], rows[0]["reaction_error"],
                                 rows[0]["reaction_end_error"]], 0.1, rtol=1e-12)
     assert "_x" not in rows[0] and rows[0]["n_probes"] == 5
+
+
+def test_cached_reference_reused_only_for_the_same_inputs(tmp_path):
+    calls = []
+
+    def compute():
+        calls.append(1)
+        return {"label": "reference FE", "wall_per_sim_second": float("nan"), "_x": np.ones((2, 3, 3)) * len(calls),
+                "_X": np.zeros((3, 3)), "_F": np.arange(2.0), "_t": np.arange(3.0)}
+
+    path = tmp_path / "ref.npz"
+    a = mr.cached_reference(path, {"mesh": [1, 2], "dt_fraction": 0.9}, compute)
+    b = mr.cached_reference(path, {"dt_fraction": 0.9, "mesh": [1, 2]}, compute)  # same key, other order
+    assert len(calls) == 1 and np.array_equal(a["_x"], b["_x"]) and b["label"] == "reference FE"
+    assert np.isnan(b["wall_per_sim_second"])
+    c = mr.cached_reference(path, {"mesh": [1, 2], "dt_fraction": 0.5}, compute)  # an input changed
+    assert len(calls) == 2 and c["_x"][0, 0, 0] == 2
+
+
+def test_refinement_takes_per_spacing_quadrature():
+    st = dict(_lv_cfg()["study"], spacings=[1.5, 0.75], subdivisions=[0, 1], gauss=4)
+    assert (mr.refinement(st, 1.5).subdivisions, mr.refinement(st, 0.75).subdivisions) == (0, 1)
+    assert mr.refinement(st, 0.75).gauss == 4 and mr.refinement(st, 0.75).spacing == 0.75
