@@ -19,3 +19,10 @@ def x64():
 @pytest.fixture
 def rng():
     return np.random.default_rng(20261213)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Run the ``slow``-marked tests first (a stable sort): with ``pytest -n 2`` the longest jobs
+    then start at once on both workers instead of one of them landing last (the suite's wall time
+    on CI is the longer worker's)."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)

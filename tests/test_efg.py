@@ -187,6 +187,7 @@ def test_moving_the_patch_reuses_the_compiled_step_and_round_trips_fields(x64, r
     np.testing.assert_allclose(np.asarray(back.x[: mesh.n_nodes]), lin[: mesh.n_nodes], atol=1e-12)
 
 
+@pytest.mark.slow
 def test_coupled_jacobian_semi_implicit_and_param_gradients(x64):
     from heartfem.jacobian import disc_force_jacobian
 

@@ -36,6 +36,7 @@ def _noisy(model, x, sigma, seed):
                        obs.epi + rng.normal(0.0, sigma, obs.epi.shape), obs.weights)
 
 
+@pytest.mark.slow
 def test_every_parameter_moves_the_surfaces(small):
     model, fn, x = small
     obs = Observation.from_positions(model, x)
@@ -179,6 +180,7 @@ def test_fit_config_errors_name_the_key(tmp_path):
         load_fit_config(p)
 
 
+@pytest.mark.slow
 def test_identify_fit_end_to_end_small(tmp_path):
     """The main job on a small synthetic patient: every stage runs, the outputs are written."""
     from identify.cli import main
@@ -260,6 +262,7 @@ print("SHARDED_OK", err)
 """
 
 
+@pytest.mark.slow
 def test_cohort_fit_vmap_sharded_and_one_by_one_agree_on_4_cpu_devices():
     """fit_cohort by vmap, by shard_map over 4 forced host devices, and levenberg_marquardt one study
     at a time give the same iterates (a fresh interpreter: XLA_FLAGS must precede JAX's start)."""
@@ -287,6 +290,7 @@ def scar():
     return model, regions, z_true, x
 
 
+@pytest.mark.slow
 def test_regional_stiffness_gradient_by_reverse_mode(scar):
     """A stiffer region (μ × 3 in the tets of a sector) observed through the surfaces: the
     reverse-mode gradient through the checkpointed implicit steps is right and points to it."""

@@ -61,6 +61,7 @@ def test_backward_euler_is_first_order(loaded):
     assert np.all((rates > 0.8) & (rates < 1.3)), rates
 
 
+@pytest.mark.slow
 def test_jacfwd_and_grad_match_finite_differences(loaded):
     X = loaded.model.mesh.points
 

@@ -112,6 +112,7 @@ def _loss_factory(model, s0, n_steps=150, save_every=30, checkpoint=False):
 
 
 @pytest.mark.parametrize("integrator", ["symplectic", "semi_implicit"])
+@pytest.mark.slow
 def test_trajectory_gradient_matches_finite_differences(x64, integrator):
     mesh, model = _column_model(integrator, damping=True)
     s0 = _perturbed(model, mesh)
