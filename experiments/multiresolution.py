@@ -96,7 +96,8 @@ def refinement(st, h):
     """The :class:`~heartfem.efg.Refinement` of spacing ``h``; ``subdivisions``, ``gauss`` and
     ``min_removed_share`` may be lists, one entry per ``study.spacings`` (a finer lattice in the
     same coarse cells needs subdivided background cells)."""
-    i = [float(q) for q in st["spacings"]].index(float(h)) if float(h) in map(float, st["spacings"]) else 0
+    spacings = [float(q) for q in st["spacings"]]
+    i = spacings.index(float(h)) if float(h) in spacings else 0
 
     def pick(key, default):
         val = st.get(key, default)
@@ -141,7 +142,7 @@ def errors(rows, ref_row, probes):
 def cached_reference(path: Path, key: dict, compute):
     """The reference row from ``path`` (an ``.npz``) when it was computed for the same ``key`` (the
     inputs that define it: mesh, material, tool, time step, frames, integrator), else ``compute()``
-    saved there.  The finest mesh costs the most (lv level 3: ≈ 15 min on the 2-core VM); delete
+    saved there.  The finest mesh costs the most (lv level 3: 20 min on the 2-core VM); delete
     the file, or change an input, to recompute it."""
     tag = json.dumps(key, sort_keys=True)
     if path.exists():

@@ -174,7 +174,6 @@ def disc_force_jacobian(disc: Discretization, x, params: Params, *, chunk: int =
     X = jnp.asarray(x, jnp.float64)
     p = Params(*(jnp.asarray(q, jnp.float64) for q in params))
     d64 = disc.astype(jnp.float64)
-    parts = []
     fn = jax.jit(lambda xg, g, w: local_jacobians(
         lambda xe, ge, we: point_forces(xe, None, ge, we, p, False, disc.law), xg, g, w))
     n = 3 * disc.n_nodes
