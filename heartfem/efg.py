@@ -322,10 +322,11 @@ def _surface_lattice(mesh, X, cells, removed_mask, h):
     return np.asarray(pts).reshape(-1, 3), np.asarray(host, int), np.asarray(bary).reshape(-1, 4)
 
 
-def _moment_conditioning(points, parts, radii, h, kind):
+def _moment_conditioning(points, parts, radii, h, kind, tree=None):
     """``1/cond(A)`` of the MLS moment matrix ``A = Σ_I w_I p_I p_Iᵀ`` (basis scaled by h) at
-    each of ``points (M,3)`` (0 where fewer than 4 particles cover it), on the host."""
-    tree = cKDTree(parts)
+    each of ``points (M,3)`` (0 where fewer than 4 particles cover it), on the host; ``tree``: a
+    ``cKDTree`` of ``parts`` to reuse."""
+    tree = cKDTree(parts) if tree is None else tree
     lists = tree.query_ball_point(points, float(radii.max()))
     K = max(1, max(len(lst) for lst in lists))
     nbr = np.zeros((len(points), K), np.int64)
@@ -340,7 +341,7 @@ def _moment_conditioning(points, parts, radii, h, kind):
     return np.where(ev[:, -1] > 0, ev[:, 0] / np.where(ev[:, -1] > 0, ev[:, -1], 1.0), 0.0)
 
 
-def _condition_supports(points, parts, radii, h, kind, k, rcond=1e-4, rounds=8):
+def _condition_supports(points, parts, radii, h, kind, k, rcond=1e-4, rounds=8, tree=None):
     """Widen supports until every one of ``points`` has a well-conditioned moment matrix.
 
     Near the patch edge a point's k nearest particles can be (nearly) coplanar — a layer of
@@ -349,9 +350,9 @@ def _condition_supports(points, parts, radii, h, kind, k, rcond=1e-4, rounds=8):
     rcond`` and stretches the supports of their next 4 nearest particles to reach them (×1.05),
     so only supports near trouble grow.  Returns the new radii (a copy)."""
     radii = radii.copy()
-    tree = cKDTree(parts)
+    tree = cKDTree(parts) if tree is None else tree
     for _ in range(rounds):
-        bad = np.flatnonzero(_moment_conditioning(points, parts, radii, h, kind) < rcond)
+        bad = np.flatnonzero(_moment_conditioning(points, parts, radii, h, kind, tree) < rcond)
         if bad.size == 0:
             break
         k = min(k + 4, len(parts))
@@ -437,7 +438,7 @@ def build_patch(mesh, refinement: Refinement, centre, *, density: float = 1.0, d
     dist, near = tree.query(cover, k=k)
     dist, near = dist.reshape(len(cover), k), near.reshape(len(cover), k)
     np.maximum.at(radii, near.reshape(-1), 1.05 * dist.reshape(-1))
-    radii = _condition_supports(cover, parts, radii, h, ref.weight, k)
+    radii = _condition_supports(cover, parts, radii, h, ref.weight, k, tree=tree)
     counts = (np.linalg.norm(qx[:, None, :] - parts[None, :, :], axis=2) < radii[None, :]).sum(axis=1)
     if s_rem.any():
         s_counts = (np.linalg.norm(sx[s_rem, None, :] - parts[None], axis=2) < radii[None, :]).sum(axis=1)
