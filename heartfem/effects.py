@@ -45,9 +45,20 @@ def waveform(times, values, dtype) -> Callable:
     if np.any(np.diff(ts) < 0):
         raise ValueError(f"waveform: times must be non-decreasing, got {ts.tolist()}")
     tj, vj = jnp.asarray(ts, dtype), jnp.asarray(vs, dtype)
-    if vs.ndim == 1:
-        return lambda t: jnp.interp(t, tj, vj)
-    return lambda t: jnp.stack([jnp.interp(t, tj, vj[:, d]) for d in range(vs.shape[1])])
+    if ts.size == 1:
+        return lambda t: vj[0]
+
+    def w(t):
+        # jnp.interp's formula (clamped ends; a repeated time is a jump), but the interval found by
+        # counting knots ≤ t — one fused comparison instead of searchsorted's while loop, which
+        # costs a few µs in every step of a time loop (T is a handful of key times)
+        i = jnp.clip(jnp.sum(tj <= t), 1, ts.size - 1)
+        t0, t1, v0, v1 = tj[i - 1], tj[i], vj[i - 1], vj[i]
+        dt = t1 - t0
+        s = jnp.where(dt > 0, jnp.clip((t - t0) / jnp.where(dt > 0, dt, 1), 0, 1), (t >= t1).astype(tj.dtype))
+        return v0 + s * (v1 - v0)
+
+    return w
 
 
 def _nodes(mesh, spec: NodeSpec, what: str) -> np.ndarray:
@@ -223,7 +234,14 @@ class SphereTool(Effect):
             return k * jnp.maximum(R - r, 0.0) * d / safe
 
         w = float(np.sqrt(k / np.asarray(mass)[idx].min())) if idx.size else 0.0
-        return Bound("tool", force=_scatter(idx[:, None], mesh.n_nodes, fn), terms=[(idx[:, None], fn)],
+        touch = np.zeros((mesh.n_nodes, 1))
+        touch[idx] = 1.0
+        touch = jnp.asarray(touch, dtype)
+
+        def force(x, v, t):  # every node, masked: no gather/scatter of the touchable set each step
+            return fn(x, t) * touch
+
+        return Bound("tool", force=force, terms=[(idx[:, None], fn)],
                      penalty_omega=w, penalty_k=float(k))
 
     def center(self, t):

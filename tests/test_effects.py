@@ -65,6 +65,34 @@ def test_tool_pushes_only_where_it_touches_and_reaction_balances(x64):
     assert res.x[mesh.node_set("top"), 2].min() < 4.0 - 1e-3
 
 
+def test_waveform_is_numpys_interp_with_jumps_and_clamped_ends(x64, rng):
+    """The per-step waveform (knots counted, no searchsorted loop) equals np.interp: inside, at the
+    knots, at a repeated time (a jump: the later value from it on), before and after the ends."""
+    from heartfem.effects import waveform
+
+    t = np.array([-1.0, 0.0, 0.3, 1.0, 1.0 + 1e-9, 2.0, 3.0, 3.5, 5.0, 7.0])
+    for ts, vs in (([0.0, 1.0, 1.0, 3.0], rng.normal(size=(4, 3))), ([0.0, 2.0, 5.0], rng.normal(size=3)),
+                   ([1.0, 1.0], rng.normal(size=(2, 2))), ([2.0], rng.normal(size=(1, 3)))):
+        w = waveform(ts, vs, jnp.float64)
+        V = np.asarray(vs).reshape(len(ts), -1)
+        got = np.stack([np.asarray(w(jnp.float64(q))).reshape(-1) for q in t])
+        ref = np.stack([[np.interp(q, ts, V[:, d]) for d in range(V.shape[1])] for q in t])
+        np.testing.assert_allclose(got, ref, rtol=1e-14, atol=1e-15)
+
+
+def test_tool_acts_only_on_its_node_set(x64):
+    """A sphere reaching past the "top" set pushes the top nodes only (the force is masked by the set)."""
+    mesh = hf.shapes.column(2)
+    tool = hf.SphereTool(radius=1.0, stiffness=1e3, times=(0.0,), centers=((0.5, 0.5, 4.2),), nodes="top")
+    model = hf.Scene(mesh, (tool,), damping=False, dtype="float64").compile()
+    f = np.asarray(model.external_force(model.X, model.X * 0, 0.0))
+    top = np.zeros(mesh.n_nodes, bool)
+    top[mesh.node_set("top")] = True
+    inside = np.linalg.norm(mesh.points - np.array([0.5, 0.5, 4.2]), axis=1) < 1.0
+    assert (inside & ~top).any() and (inside & top).any()
+    assert np.all(f[~top] == 0) and np.all(np.linalg.norm(f[inside & top], axis=1) > 0)
+
+
 def test_bad_effect_input_is_refused_with_the_name(x64):
     mesh = hf.shapes.column(1)
     with pytest.raises(hf.MeshError, match="no node set 'TOP'"):

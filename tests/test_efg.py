@@ -223,21 +223,24 @@ def test_scene_without_refinement_has_no_efg_group():
     assert model.patch is None and len(model.disc.supports) == 1 and model.disc.active is None
 
 
+@pytest.mark.parametrize("dtype,tol", [("float64", 1e-12), ("float32", 2e-5)])
 @pytest.mark.parametrize("damping", [True, False])
-def test_native_k_slot_kernel_equals_jax_primal_and_jvp(x64, rng, damping):
+def test_native_k_slot_kernel_equals_jax_primal_and_jvp(x64, rng, damping, dtype, tol):
     """The EFG group (4 FE + padded MLS slots) on the native group kernel equals the pure-JAX
-    formula to 1e-12, value and JVP (the JVP goes through the JAX reference by construction)."""
+    formula to 1e-12 in float64 (2e-5 in float32: the vectorised gathers of both precisions),
+    value and JVP (the JVP goes through the JAX reference by construction)."""
     from heartfem import forces
 
     if not forces.use_native():
         pytest.skip("native kernel unavailable (no C++ compiler)")
     mesh, p = _cube_patch()
-    d = p.disc
+    d = p.disc.astype(jnp.dtype(dtype))
     assert len(d.native_groups) == 1 and d.native_groups[0].support.shape[1] > 8
+    assert d.native_groups[0].slot_grad.dtype == jnp.dtype(dtype)
     X = np.asarray(d.rest)
-    x = jnp.asarray(X + 0.05 * rng.normal(size=X.shape))
-    v = jnp.asarray(rng.normal(size=X.shape))
-    dx, dv = jnp.asarray(rng.normal(size=X.shape)), jnp.asarray(rng.normal(size=X.shape))
+    x = jnp.asarray(X + 0.05 * rng.normal(size=X.shape), dtype)
+    v = jnp.asarray(rng.normal(size=X.shape), dtype)
+    dx, dv = jnp.asarray(rng.normal(size=X.shape), dtype), jnp.asarray(rng.normal(size=X.shape), dtype)
     th = hf.Params(2.0, 1.0, 0.3, 0.2)
     out = {}
     was = forces._NATIVE_MIN_PARALLEL
@@ -254,7 +257,7 @@ def test_native_k_slot_kernel_equals_jax_primal_and_jvp(x64, rng, damping):
         for a, b in zip(out[key], out["jax"]):
             a, b = np.asarray(a), np.asarray(b)
             assert np.abs(b).max() > 0
-            assert np.abs(a - b).max() <= 1e-12 * np.abs(b).max()
+            assert np.abs(a - b).max() <= tol * np.abs(b).max()
     # the particles' rows really come from the group kernel: non-zero, and the padded slots add nothing
     assert np.abs(np.asarray(out["serial"][0])[mesh.n_nodes:mesh.n_nodes + p.n_particles]).max() > 0
 

@@ -57,7 +57,11 @@ def test_cached_reference_reused_only_for_the_same_inputs(tmp_path):
     assert len(calls) == 2 and c["_x"][0, 0, 0] == 2
 
 
-def test_refinement_takes_per_spacing_quadrature():
-    st = dict(_lv_cfg()["study"], spacings=[1.5, 0.75], subdivisions=[0, 1], gauss=4)
+def test_refinement_takes_per_spacing_quadrature_and_radius():
+    st = dict(_lv_cfg()["study"], spacings=[1.5, 0.75], subdivisions=[0, 1], gauss=4, patch_radius=[5.0, 6.0],
+              min_removed_share=[0.1, 0.5])
     assert (mr.refinement(st, 1.5).subdivisions, mr.refinement(st, 0.75).subdivisions) == (0, 1)
     assert mr.refinement(st, 0.75).gauss == 4 and mr.refinement(st, 0.75).spacing == 0.75
+    assert (mr.refinement(st, 1.5).radius, mr.refinement(st, 0.75).radius) == (5.0, 6.0)
+    assert (mr.refinement(st, 1.5).min_removed_share, mr.refinement(st, 0.75).min_removed_share) == (0.1, 0.5)
+    assert mr.refinement(dict(st, patch_radius=4.0), 0.75).radius == 4.0  # a scalar serves every spacing

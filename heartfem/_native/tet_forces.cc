@@ -16,6 +16,10 @@
 #include <cstdint>
 #include <vector>
 
+#if defined(__AVX2__) && defined(__FMA__)
+#include <immintrin.h>
+#endif
+
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -116,6 +120,80 @@ void node_pass(int64_t n0, int64_t n1, int64_t plane, const int32_t* __restrict 
 // padded (Q,K) layout streams its padding through the cache: 19 MB a step for a fine LV patch).
 // One pass over a point's slots accumulates F and Fd together, then the slot forces
 // f_s = P gradN_s are added straight into the nodal forces f (no slot buffer, no second pass).
+// F = sum_s x_s (x) g_s (and Fd from v) over the slots [s0, s1) of one point.  Scalar: 18 FMAs
+// and 9 loads a slot; it is load-bound, so the AVX2 specialisation below keeps each row F_i. as one
+// 4-lane vector (lane 3 unused): F_i. += x_si * g_s, 6 vector FMAs and 7 loads a slot (~1.4x the
+// EFG group kernel's speed on the LV patch; the nodal scatter after the stress stays scalar, where
+// store-to-load forwarding serves the repeated nodes of neighbouring points best).
+template <typename T, bool DAMP>
+__attribute__((always_inline)) inline void gather_gradients(int64_t s0, int64_t s1, const T* __restrict x,
+                                                            const T* __restrict v, const int32_t* __restrict sup,
+                                                            const T* __restrict g, T (&F)[3][3], T (&Fd)[3][3]) {
+  for (int64_t s = s0; s < s1; ++s) {
+    const int64_t a = 3 * int64_t(sup[s]);
+    const T gk[3] = {g[3 * s], g[3 * s + 1], g[3 * s + 2]};
+    for (int i = 0; i < 3; ++i)
+      for (int j = 0; j < 3; ++j) {
+        F[i][j] += x[a + i] * gk[j];
+        if (DAMP) Fd[i][j] += v[a + i] * gk[j];
+      }
+  }
+}
+
+#if defined(__AVX2__) && defined(__FMA__)
+template <>
+__attribute__((always_inline)) inline void gather_gradients<double, true>(int64_t s0, int64_t s1,
+                                                                          const double* __restrict x,
+                                                                          const double* __restrict v,
+                                                                          const int32_t* __restrict sup,
+                                                                          const double* __restrict g,
+                                                                          double (&F)[3][3], double (&Fd)[3][3]) {
+  const __m256i m3 = _mm256_set_epi64x(0, -1, -1, -1);  // g_s is 3 doubles: never read past the slot array
+  __m256d F0 = _mm256_setzero_pd(), F1 = F0, F2 = F0, D0 = F0, D1 = F0, D2 = F0;
+  for (int64_t s = s0; s < s1; ++s) {
+    const int64_t a = 3 * int64_t(sup[s]);
+    const __m256d gk = _mm256_maskload_pd(g + 3 * s, m3);
+    F0 = _mm256_fmadd_pd(_mm256_broadcast_sd(x + a), gk, F0);
+    F1 = _mm256_fmadd_pd(_mm256_broadcast_sd(x + a + 1), gk, F1);
+    F2 = _mm256_fmadd_pd(_mm256_broadcast_sd(x + a + 2), gk, F2);
+    D0 = _mm256_fmadd_pd(_mm256_broadcast_sd(v + a), gk, D0);
+    D1 = _mm256_fmadd_pd(_mm256_broadcast_sd(v + a + 1), gk, D1);
+    D2 = _mm256_fmadd_pd(_mm256_broadcast_sd(v + a + 2), gk, D2);
+  }
+  alignas(32) double r[6][4];
+  _mm256_store_pd(r[0], F0), _mm256_store_pd(r[1], F1), _mm256_store_pd(r[2], F2);
+  _mm256_store_pd(r[3], D0), _mm256_store_pd(r[4], D1), _mm256_store_pd(r[5], D2);
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) F[i][j] = r[i][j], Fd[i][j] = r[3 + i][j];
+}
+
+template <>
+__attribute__((always_inline)) inline void gather_gradients<float, true>(int64_t s0, int64_t s1,
+                                                                         const float* __restrict x,
+                                                                         const float* __restrict v,
+                                                                         const int32_t* __restrict sup,
+                                                                         const float* __restrict g,
+                                                                         float (&F)[3][3], float (&Fd)[3][3]) {
+  const __m128i m3 = _mm_set_epi32(0, -1, -1, -1);
+  __m128 F0 = _mm_setzero_ps(), F1 = F0, F2 = F0, D0 = F0, D1 = F0, D2 = F0;
+  for (int64_t s = s0; s < s1; ++s) {
+    const int64_t a = 3 * int64_t(sup[s]);
+    const __m128 gk = _mm_maskload_ps(g + 3 * s, m3);
+    F0 = _mm_fmadd_ps(_mm_broadcast_ss(x + a), gk, F0);
+    F1 = _mm_fmadd_ps(_mm_broadcast_ss(x + a + 1), gk, F1);
+    F2 = _mm_fmadd_ps(_mm_broadcast_ss(x + a + 2), gk, F2);
+    D0 = _mm_fmadd_ps(_mm_broadcast_ss(v + a), gk, D0);
+    D1 = _mm_fmadd_ps(_mm_broadcast_ss(v + a + 1), gk, D1);
+    D2 = _mm_fmadd_ps(_mm_broadcast_ss(v + a + 2), gk, D2);
+  }
+  alignas(16) float r[6][4];
+  _mm_store_ps(r[0], F0), _mm_store_ps(r[1], F1), _mm_store_ps(r[2], F2);
+  _mm_store_ps(r[3], D0), _mm_store_ps(r[4], D1), _mm_store_ps(r[5], D2);
+  for (int i = 0; i < 3; ++i)
+    for (int j = 0; j < 3; ++j) F[i][j] = r[i][j], Fd[i][j] = r[3 + i][j];
+}
+#endif
+
 template <typename T, bool DAMP>
 void ragged_pass(int64_t q0, int64_t q1, const T* __restrict x, const T* __restrict v,
                  const int32_t* __restrict off, const int32_t* __restrict sup, const T* __restrict g,
@@ -124,15 +202,7 @@ void ragged_pass(int64_t q0, int64_t q1, const T* __restrict x, const T* __restr
     const int64_t s0 = off[q], s1 = off[q + 1];
     if (w[q] == T(0) || s1 == s0) continue;
     T F[3][3] = {}, Fd[3][3] = {};
-    for (int64_t s = s0; s < s1; ++s) {
-      const int64_t a = 3 * int64_t(sup[s]);
-      const T gk[3] = {g[3 * s], g[3 * s + 1], g[3 * s + 2]};
-      for (int i = 0; i < 3; ++i)
-        for (int j = 0; j < 3; ++j) {
-          F[i][j] += x[a + i] * gk[j];
-          if (DAMP) Fd[i][j] += v[a + i] * gk[j];
-        }
-    }
+    gather_gradients<T, DAMP>(s0, s1, x, v, sup, g, F, Fd);
     T P[3][3];
     point_stress<T, DAMP>(F, Fd, lam, mu, phi, psi, w[q], P);
     for (int64_t s = s0; s < s1; ++s) {
