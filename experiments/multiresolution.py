@@ -93,9 +93,9 @@ def patch_centre(mesh, cfg):
 
 
 def refinement(st, h):
-    """The :class:`~heartfem.efg.Refinement` of spacing ``h``; ``subdivisions``, ``gauss`` and
-    ``min_removed_share`` may be lists, one entry per ``study.spacings`` (a finer lattice in the
-    same coarse cells needs subdivided background cells)."""
+    """The :class:`~heartfem.efg.Refinement` of spacing ``h``; ``patch_radius``, ``subdivisions``,
+    ``gauss`` and ``min_removed_share`` may be lists, one entry per ``study.spacings`` (a finer
+    lattice in the same coarse cells needs subdivided background cells)."""
     spacings = [float(q) for q in st["spacings"]]
     i = spacings.index(float(h)) if float(h) in spacings else 0
 
@@ -103,7 +103,7 @@ def refinement(st, h):
         val = st.get(key, default)
         return val[min(i, len(val) - 1)] if isinstance(val, list) else val
 
-    return efg.Refinement(radius=st["patch_radius"], spacing=h, lumping=st.get("lumping", "hrz"),
+    return efg.Refinement(radius=pick("patch_radius", st["patch_radius"]), spacing=h, lumping=st.get("lumping", "hrz"),
                           subdivisions=pick("subdivisions", 1), gauss=pick("gauss", 1),
                           d_max=st.get("d_max", 2.2), node_support=st.get("node_support"),
                           lattice_offset=st.get("lattice_offset", 0.5),
