@@ -1,0 +1,94 @@
+"""Cost half of issue 5's goal, timed round-robin: coarse FE + EFG patch against uniform FE.
+
+    python -m experiments.bench_multiresolution [configs/multiresolution_lv.toml] [--rounds 7] [--steps 300]
+
+For each particle spacing of the multiresolution study's config (``study.spacings``): the patched
+coarse model and the uniformly refined one at the same spacing (``study.levels`` for the LV,
+column(1/h) for the block), each at the study's Δt (``dt_fraction`` × its Δt limit).  A round
+times ``steps`` steps of every model once (``heartfem.simulate``, one save, after compilation),
+in turn, so that a drifting, shared machine favours none; the median over ``rounds`` rounds of
+wall time per step, divided by Δt, is the cost per simulated second, and the ratio of the two
+medians is what the goal bounds (≤ 0.2).  Per-round ratios are kept too (their spread is the
+machine's noise).
+
+Writes ``bench_multiresolution.json`` (``--out``, default ``results/<study name>``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+import tomllib
+from pathlib import Path
+
+import jax
+import numpy as np
+
+import heartfem as hf
+from experiments import multiresolution as mr
+
+
+def models(cfg):
+    """[(spacing, label, model)] — per spacing the patched coarse model, then the uniform one."""
+    st = cfg["study"]
+    coarse, uniform, _ = mr.meshes(st)
+    out = []
+    for h, mesh in zip(st["spacings"], uniform):
+        ref = mr.refinement(st, h)
+        out.append((h, "patch", mr._scene(coarse, cfg, ref, mr.patch_centre(coarse, cfg)).compile(st["integrator"])))
+        out.append((h, "uniform", mr._scene(mesh, cfg).compile(st["integrator"])))
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("config", nargs="?", default=str(mr.ROOT / "configs" / "multiresolution_lv.toml"))
+    ap.add_argument("--rounds", type=int, default=7)
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    cfg = tomllib.loads(Path(args.config).read_text())
+    st, m = cfg["study"], cfg["material"]
+    th = hf.Params(m["lam"], m["mu"], m["phi"], m["psi"])
+    runs = []
+    for h, kind, model in models(cfg):
+        dt = st["dt_fraction"] * model.dt_limit(th).limit
+        s0 = model.initial_state()
+        fn = (lambda model=model, s0=s0, dt=dt: hf.simulate(model, s0, th, dt, args.steps, args.steps))
+        jax.block_until_ready(fn())  # compile
+        runs.append({"spacing": h, "kind": kind, "dt": dt, "fn": fn, "step_s": []})
+    for _ in range(args.rounds):
+        for r in runs:
+            tic = time.perf_counter()
+            jax.block_until_ready(r["fn"]())
+            r["step_s"].append((time.perf_counter() - tic) / args.steps)
+    rows = []
+    for h in st["spacings"]:
+        p, u = [r for r in runs if r["spacing"] == h]
+        cost = {r["kind"]: float(np.median(r["step_s"])) / r["dt"] for r in (p, u)}
+        per_round = np.asarray(p["step_s"]) / p["dt"] / (np.asarray(u["step_s"]) / u["dt"])
+        rows.append({
+            "spacing": h,
+            "patch_step_us": 1e6 * float(np.median(p["step_s"])), "uniform_step_us": 1e6 * float(np.median(u["step_s"])),
+            "patch_dt": p["dt"], "uniform_dt": u["dt"],
+            "patch_wall_per_sim_second": cost["patch"], "uniform_wall_per_sim_second": cost["uniform"],
+            "cost_ratio": cost["patch"] / cost["uniform"],
+            "cost_ratio_per_round": [float(q) for q in per_round],
+        })
+        print(f"h={h:g}: patch {rows[-1]['patch_step_us']:.0f} us/step at dt {p['dt']:.3g}, uniform "
+              f"{rows[-1]['uniform_step_us']:.0f} us/step at dt {u['dt']:.3g}: cost ratio {rows[-1]['cost_ratio']:.3f} "
+              f"(rounds {per_round.min():.3f}-{per_round.max():.3f})", flush=True)
+    out = Path(args.out) if args.out else mr.ROOT / "results" / cfg.get("name", "multiresolution")
+    out.mkdir(parents=True, exist_ok=True)
+    doc = {"config": args.config, "rounds": args.rounds, "steps": args.steps, "machine": platform.processor() or
+           platform.machine(), "cpus": os.cpu_count(), "jax": jax.__version__, "rows": rows}
+    (out / "bench_multiresolution.json").write_text(json.dumps(doc, indent=1))
+    return doc
+
+
+if __name__ == "__main__":
+    main()
