@@ -121,9 +121,9 @@ void node_pass(int64_t n0, int64_t n1, int64_t plane, const int32_t* __restrict 
 // One pass over a point's slots accumulates F and Fd together, then the slot forces
 // f_s = P gradN_s are added straight into the nodal forces f (no slot buffer, no second pass).
 // F = sum_s x_s (x) g_s (and Fd from v) over the slots [s0, s1) of one point.  Scalar: 18 FMAs
-// and 9 loads a slot; it is load-bound, so the AVX2 specialisation below keeps each row F_i. as one
-// 4-lane vector (lane 3 unused): F_i. += x_si * g_s, 6 vector FMAs and 7 loads a slot (~1.4x the
-// EFG group kernel's speed on the LV patch; the nodal scatter after the stress stays scalar, where
+// and 9 loads a slot; it is load-bound, so with AVX2 gather_rows keeps each row F_i. as one 4-lane
+// vector (lane 3 unused): F_i. += x_si * g_s, 6 vector FMAs and 7 loads a slot (~1.4x the EFG
+// group kernel's speed on the LV patch; the nodal scatter after the stress stays scalar, where
 // store-to-load forwarding serves the repeated nodes of neighbouring points best).
 template <typename T, bool DAMP>
 __attribute__((always_inline)) inline void gather_gradients(int64_t s0, int64_t s1, const T* __restrict x,
@@ -141,56 +141,49 @@ __attribute__((always_inline)) inline void gather_gradients(int64_t s0, int64_t 
 }
 
 #if defined(__AVX2__) && defined(__FMA__)
-template <>
-__attribute__((always_inline)) inline void gather_gradients<double, true>(int64_t s0, int64_t s1,
-                                                                          const double* __restrict x,
-                                                                          const double* __restrict v,
-                                                                          const int32_t* __restrict sup,
-                                                                          const double* __restrict g,
-                                                                          double (&F)[3][3], double (&Fd)[3][3]) {
-  const __m256i m3 = _mm256_set_epi64x(0, -1, -1, -1);  // g_s is 3 doubles: never read past the slot array
-  __m256d F0 = _mm256_setzero_pd(), F1 = F0, F2 = F0, D0 = F0, D1 = F0, D2 = F0;
-  for (int64_t s = s0; s < s1; ++s) {
-    const int64_t a = 3 * int64_t(sup[s]);
-    const __m256d gk = _mm256_maskload_pd(g + 3 * s, m3);
-    F0 = _mm256_fmadd_pd(_mm256_broadcast_sd(x + a), gk, F0);
-    F1 = _mm256_fmadd_pd(_mm256_broadcast_sd(x + a + 1), gk, F1);
-    F2 = _mm256_fmadd_pd(_mm256_broadcast_sd(x + a + 2), gk, F2);
-    D0 = _mm256_fmadd_pd(_mm256_broadcast_sd(v + a), gk, D0);
-    D1 = _mm256_fmadd_pd(_mm256_broadcast_sd(v + a + 1), gk, D1);
-    D2 = _mm256_fmadd_pd(_mm256_broadcast_sd(v + a + 2), gk, D2);
-  }
-  alignas(32) double r[6][4];
-  _mm256_store_pd(r[0], F0), _mm256_store_pd(r[1], F1), _mm256_store_pd(r[2], F2);
-  _mm256_store_pd(r[3], D0), _mm256_store_pd(r[4], D1), _mm256_store_pd(r[5], D2);
-  for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) F[i][j] = r[i][j], Fd[i][j] = r[3 + i][j];
-}
+// 4-lane vectors of each precision, lane 3 unused (g_s is 3 values: masked load, never read past
+// the slot array).
+template <typename T> struct Lanes;
+template <> struct Lanes<double> {
+  using V = __m256d;
+  static V zero() { return _mm256_setzero_pd(); }
+  static V load3(const double* p) { return _mm256_maskload_pd(p, _mm256_set_epi64x(0, -1, -1, -1)); }
+  static V bcast(const double* p) { return _mm256_broadcast_sd(p); }
+  static V fma(V a, V b, V c) { return _mm256_fmadd_pd(a, b, c); }
+  static void store(double* p, V v) { _mm256_storeu_pd(p, v); }
+};
+template <> struct Lanes<float> {
+  using V = __m128;
+  static V zero() { return _mm_setzero_ps(); }
+  static V load3(const float* p) { return _mm_maskload_ps(p, _mm_set_epi32(0, -1, -1, -1)); }
+  static V bcast(const float* p) { return _mm_broadcast_ss(p); }
+  static V fma(V a, V b, V c) { return _mm_fmadd_ps(a, b, c); }
+  static void store(float* p, V v) { _mm_storeu_ps(p, v); }
+};
 
-template <>
-__attribute__((always_inline)) inline void gather_gradients<float, true>(int64_t s0, int64_t s1,
-                                                                         const float* __restrict x,
-                                                                         const float* __restrict v,
-                                                                         const int32_t* __restrict sup,
-                                                                         const float* __restrict g,
-                                                                         float (&F)[3][3], float (&Fd)[3][3]) {
-  const __m128i m3 = _mm_set_epi32(0, -1, -1, -1);
-  __m128 F0 = _mm_setzero_ps(), F1 = F0, F2 = F0, D0 = F0, D1 = F0, D2 = F0;
+template <typename T, bool DAMP>
+__attribute__((always_inline)) inline void gather_rows(int64_t s0, int64_t s1, const T* __restrict x,
+                                                       const T* __restrict v, const int32_t* __restrict sup,
+                                                       const T* __restrict g, T (&F)[3][3], T (&Fd)[3][3]) {
+  using L = Lanes<T>;
+  typename L::V F0 = L::zero(), F1 = F0, F2 = F0, D0 = F0, D1 = F0, D2 = F0;
   for (int64_t s = s0; s < s1; ++s) {
     const int64_t a = 3 * int64_t(sup[s]);
-    const __m128 gk = _mm_maskload_ps(g + 3 * s, m3);
-    F0 = _mm_fmadd_ps(_mm_broadcast_ss(x + a), gk, F0);
-    F1 = _mm_fmadd_ps(_mm_broadcast_ss(x + a + 1), gk, F1);
-    F2 = _mm_fmadd_ps(_mm_broadcast_ss(x + a + 2), gk, F2);
-    D0 = _mm_fmadd_ps(_mm_broadcast_ss(v + a), gk, D0);
-    D1 = _mm_fmadd_ps(_mm_broadcast_ss(v + a + 1), gk, D1);
-    D2 = _mm_fmadd_ps(_mm_broadcast_ss(v + a + 2), gk, D2);
+    const typename L::V gk = L::load3(g + 3 * s);
+    F0 = L::fma(L::bcast(x + a), gk, F0);
+    F1 = L::fma(L::bcast(x + a + 1), gk, F1);
+    F2 = L::fma(L::bcast(x + a + 2), gk, F2);
+    if (DAMP) {
+      D0 = L::fma(L::bcast(v + a), gk, D0);
+      D1 = L::fma(L::bcast(v + a + 1), gk, D1);
+      D2 = L::fma(L::bcast(v + a + 2), gk, D2);
+    }
   }
-  alignas(16) float r[6][4];
-  _mm_store_ps(r[0], F0), _mm_store_ps(r[1], F1), _mm_store_ps(r[2], F2);
-  _mm_store_ps(r[3], D0), _mm_store_ps(r[4], D1), _mm_store_ps(r[5], D2);
+  T r[6][4];
+  L::store(r[0], F0), L::store(r[1], F1), L::store(r[2], F2);
+  L::store(r[3], D0), L::store(r[4], D1), L::store(r[5], D2);
   for (int i = 0; i < 3; ++i)
-    for (int j = 0; j < 3; ++j) F[i][j] = r[i][j], Fd[i][j] = r[3 + i][j];
+    for (int j = 0; j < 3; ++j) F[i][j] = r[i][j], Fd[i][j] = DAMP ? r[3 + i][j] : T(0);
 }
 #endif
 
@@ -202,7 +195,11 @@ void ragged_pass(int64_t q0, int64_t q1, const T* __restrict x, const T* __restr
     const int64_t s0 = off[q], s1 = off[q + 1];
     if (w[q] == T(0) || s1 == s0) continue;
     T F[3][3] = {}, Fd[3][3] = {};
+#if defined(__AVX2__) && defined(__FMA__)
+    gather_rows<T, DAMP>(s0, s1, x, v, sup, g, F, Fd);
+#else
     gather_gradients<T, DAMP>(s0, s1, x, v, sup, g, F, Fd);
+#endif
     T P[3][3];
     point_stress<T, DAMP>(F, Fd, lam, mu, phi, psi, w[q], P);
     for (int64_t s = s0; s < s1; ++s) {
