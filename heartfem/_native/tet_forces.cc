@@ -114,12 +114,6 @@ void node_pass(int64_t n0, int64_t n1, int64_t plane, const int32_t* __restrict 
   }
 }
 
-// K-slot groups (EFG points: FE slots + an MLS support of any size) in a ragged layout: point q's
-// live slots are s in [off[q], off[q+1]) with node sup[s] and gradient g[3s + j] = dN_s/dX_j.
-// Only live slots are stored contiguously, so the pass reads exactly the support in use (a
-// padded (Q,K) layout streams its padding through the cache: 19 MB a step for a fine LV patch).
-// One pass over a point's slots accumulates F and Fd together, then the slot forces
-// f_s = P gradN_s are added straight into the nodal forces f (no slot buffer, no second pass).
 // F = sum_s x_s (x) g_s (and Fd from v) over the slots [s0, s1) of one point.  Scalar: 18 FMAs
 // and 9 loads a slot; it is load-bound, so with AVX2 gather_rows keeps each row F_i. as one 4-lane
 // vector (lane 3 unused): F_i. += x_si * g_s, 6 vector FMAs and 7 loads a slot (~1.4x the EFG
@@ -187,6 +181,12 @@ __attribute__((always_inline)) inline void gather_rows(int64_t s0, int64_t s1, c
 }
 #endif
 
+// K-slot groups (EFG points: FE slots + an MLS support of any size) in a ragged layout: point q's
+// live slots are s in [off[q], off[q+1]) with node sup[s] and gradient g[3s + j] = dN_s/dX_j.
+// Only live slots are stored contiguously, so the pass reads exactly the support in use (a
+// padded (Q,K) layout streams its padding through the cache: 19 MB a step for a fine LV patch).
+// One pass over a point's slots accumulates F and Fd together, then the slot forces
+// f_s = P gradN_s are added straight into the nodal forces f (no slot buffer, no second pass).
 template <typename T, bool DAMP>
 void ragged_pass(int64_t q0, int64_t q1, const T* __restrict x, const T* __restrict v,
                  const int32_t* __restrict off, const int32_t* __restrict sup, const T* __restrict g,
