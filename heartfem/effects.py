@@ -97,6 +97,20 @@ class Effect:
 
 
 def _scatter(support, n_nodes, fn):
+    """Nodal forces ``(n_nodes,3)`` of local terms ``fn(x[support] (M,K,3), t) → (M,K,3)``, summed.
+
+    One-node terms (K = 1: loads, the tool) are evaluated at every node and weighted by how often
+    each node is a term: the same sum without a gather and a scatter in every step (fn must then
+    be finite at the other nodes too)."""
+    support = np.asarray(support)
+    if support.shape[1] == 1:
+        count = np.zeros((n_nodes, 1))
+        np.add.at(count, support[:, 0], 1.0)
+
+        def force(x, v, t):
+            return fn(x[:, None, :], t)[:, 0, :] * jnp.asarray(count, x.dtype)
+
+        return force
     sup = jnp.asarray(support, jnp.int32)
 
     def force(x, v, t):
@@ -234,14 +248,7 @@ class SphereTool(Effect):
             return k * jnp.maximum(R - r, 0.0) * d / safe
 
         w = float(np.sqrt(k / np.asarray(mass)[idx].min())) if idx.size else 0.0
-        touch = np.zeros((mesh.n_nodes, 1))
-        touch[idx] = 1.0
-        touch = jnp.asarray(touch, dtype)
-
-        def force(x, v, t):  # every node, masked: no gather/scatter of the touchable set each step
-            return fn(x, t) * touch
-
-        return Bound("tool", force=force, terms=[(idx[:, None], fn)],
+        return Bound("tool", force=_scatter(idx[:, None], mesh.n_nodes, fn), terms=[(idx[:, None], fn)],
                      penalty_omega=w, penalty_k=float(k))
 
     def center(self, t):
