@@ -14,6 +14,8 @@ rebuilt for new parameters inside ``jit``/``grad``.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -25,7 +27,7 @@ from .forces import point_forces
 from .material import Params
 
 __all__ = ["element_jacobians", "nodal_blocks", "assemble_sparse", "force_jacobian", "local_jacobians",
-           "disc_force_jacobian"]
+           "disc_force_jacobian", "dense_force_jacobian"]
 
 
 def local_jacobians(fn, xl: Float[Array, "M K 3"], *args) -> Float[Array, "M 3K 3K"]:
@@ -196,4 +198,43 @@ def disc_force_jacobian(disc: Discretization, x, params: Params, *, chunk: int =
             rows = np.broadcast_to(dof[:, :, None], blocks.shape)[keep]
             cols = np.broadcast_to(dof[:, None, :], blocks.shape)[keep]
             A = A + sp.csr_matrix((blocks[keep], (rows, cols)), shape=(n, n))
+    return A
+
+
+def dense_force_jacobian(disc: Discretization, x, params: Params, *, chunk: int = 512) -> jax.Array:
+    """Dense ``∂f/∂x`` ``(3n, 3n)`` (node-major) of every quadrature group of ``disc``, for models
+    with few nodes and large supports (a coarse mesh with an EFG patch).
+
+    Per point, ``∂f_k/∂x_l = −w Σ_ab C_iajb g_ka g_lb`` with ``C = ∂P/∂F`` from ``jax.jacfwd`` of
+    the Piola stress (9 tangents a point, where the element ``jacfwd`` needs 3K), and the blocks
+    added straight into the dense matrix ``chunk`` points at a time (``lax.scan``).  Float64.
+    """
+    X = jnp.asarray(x, jnp.float64)
+    p = Params(*(jnp.asarray(q, jnp.float64) for q in params))
+    d64 = disc.astype(jnp.float64)
+    n = 3 * disc.n_nodes
+    return _dense_jacobian(X, p, d64, n, chunk)
+
+
+@functools.partial(jax.jit, static_argnames=("n", "chunk"))
+def _dense_jacobian(X, p, disc, n, chunk):
+    A = jnp.zeros((n, n), X.dtype)
+    for sup, grad, w in zip(disc.supports, disc.grads, disc.weights):
+        Q, K = sup.shape
+        pad = (-Q) % chunk
+        sup = jnp.concatenate([sup, jnp.zeros((pad, K), sup.dtype)]).reshape(-1, chunk, K)
+        grad = jnp.concatenate([grad, jnp.zeros((pad, K, 3), grad.dtype)]).reshape(-1, chunk, K, 3)
+        w = jnp.concatenate([w, jnp.zeros(pad, w.dtype)]).reshape(-1, chunk)
+
+        def add(A, blk):
+            s, g, wq = blk
+            F = jnp.einsum("qki,qkj->qij", X[s], g)
+            C = jax.vmap(jax.jacfwd(lambda f: _piola(f, f, p, False, disc.law)))(F)  # (q,3,3,3,3)
+            B = -wq[:, None, None, None, None] * jnp.einsum("qiajb,qka,qlb->qkilj", C, g, g)
+            dof = (3 * s[:, :, None] + jnp.arange(3)[None, None, :]).reshape(chunk, 3 * K)
+            rows = jnp.broadcast_to(dof[:, :, None], (chunk, 3 * K, 3 * K))
+            cols = jnp.broadcast_to(dof[:, None, :], (chunk, 3 * K, 3 * K))
+            return A.at[rows, cols].add(B.reshape(chunk, 3 * K, 3 * K)), None
+
+        A = jax.lax.scan(add, A, (sup, grad, w))[0]
     return A

@@ -278,19 +278,25 @@ class Model:
         if key not in self._omega_cache:
             from .jacobian import disc_force_jacobian, force_jacobian
 
-            fixed = np.zeros((self.mesh.n_nodes, 3), bool)
-            for b in self.bound:
-                if b.fixed is not None:
-                    fixed |= b.fixed
             th = Params(lam, mu, 0.0, 0.0)
             if self.patch is not None:
                 K = -disc_force_jacobian(self.disc, self.X, th)
-                frozen = np.asarray(self.disc.active)[:, 0] == 0
-                fixed = np.concatenate([fixed, np.zeros((self.disc.n_nodes - self.n_fe, 3), bool)]) | frozen[:, None]
             else:
                 K = -force_jacobian(self.mesh, th)
-            self._omega_cache[key] = (K, fixed)
+            self._omega_cache[key] = (K, self.held())
         return self._omega_cache[key]
+
+    def held(self) -> np.ndarray:
+        """``(n, 3)`` bool: components held by an effect (FixedNodes) or frozen by a patch (the FE
+        nodes under it and the unused particle slots) — the degrees of freedom that do not move."""
+        fixed = np.zeros((self.mesh.n_nodes, 3), bool)
+        for b in self.bound:
+            if b.fixed is not None:
+                fixed |= b.fixed
+        if self.patch is None:
+            return fixed
+        frozen = np.asarray(self.disc.active)[:, 0] == 0
+        return np.concatenate([fixed, np.zeros((self.disc.n_nodes - self.n_fe, 3), bool)]) | frozen[:, None]
 
     def _top(self, kind: str, lam, mu) -> float:
         key = (kind, float(lam), float(mu), id(self.disc))

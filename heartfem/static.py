@@ -1,11 +1,16 @@
 """Static equilibrium by Newton's method on the sparse ``jax.jacfwd`` tangent, with load stepping.
 
 Solves ``r(x) = f_int(x) + s · f_ext(x, t) = 0`` on the free degrees of freedom for load factors
-``s = 1/n, 2/n, …, 1`` (the viscous stress vanishes at rest).  The tangent ``∂r/∂x`` is
-assembled sparse from element blocks (:func:`heartfem.jacobian.element_jacobians`) and from
-each effect's local terms (follower pressure, tool contact) — all by ``jax.jacfwd`` — and each
-Newton step is one ``scipy.sparse.linalg.spsolve``.  Used for verification (Lamé sphere) and for
-quasi-static frames.
+``s = 1/n, 2/n, …, 1`` (``ramp="load"``), or ``r(x) = f_int(x) + f_ext(x, t_k) = 0`` along the
+effects' own time path ``t_k = t_0 + (t − t_0) k/n`` (``ramp="time"``: a tool moved in steps,
+the natural continuation for contact, where scaling the penalty force is a poor one); the
+viscous stress vanishes at rest.  The tangent ``∂r/∂x`` is assembled sparse from the quadrature
+groups' point blocks (:func:`heartfem.jacobian.disc_force_jacobian`: FE tets and an EFG patch
+alike), from each effect's local terms (follower pressure, tool contact) and, with a patch, from
+the tool's contact at the patch's surface points (``Σ_s N_sᵀ (∂f/∂x_s) N_s``) — all by
+``jax.jacfwd`` — and each Newton step is one ``scipy.sparse.linalg.spsolve``.  The free degrees
+of freedom exclude held components and, with a patch, its frozen FE nodes and unused particle
+slots.  Used for verification (Lamé sphere), quasi-static frames and static indentation studies.
 """
 
 from __future__ import annotations
@@ -19,10 +24,10 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .forces import internal_force
-from .jacobian import assemble_sparse, element_jacobians, local_jacobians
+from .jacobian import assemble_sparse, dense_force_jacobian, disc_force_jacobian, element_jacobians, local_jacobians
 from .scene import Model
 
-__all__ = ["StaticResult", "solve_static"]
+__all__ = ["StaticResult", "equilibrium_equations", "solve_static"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -35,61 +40,96 @@ class StaticResult:
     residuals: list
 
 
-def solve_static(model: Model, params, *, t: float = 0.0, load_steps: int = 5, tol: float = 1e-9,
-                 max_iter: int = 30, x0=None) -> StaticResult:
-    """Equilibrium of ``model`` under its effects evaluated at time ``t`` (see module docstring).
+def equilibrium_equations(model: Model, params, *, dense_limit: int = 4000):
+    """``(residual, tangent, free)`` of ``model``'s static equilibrium (see module docstring).
 
-    ``tol`` is relative to the norm of the full external load at the rest position.  Raises
-    ``RuntimeError`` naming the load step if Newton does not converge there.
+    ``residual(x, s, t)`` → ``(n, 3)``: internal force plus ``s`` × the effects' force at time
+    ``t`` (jitted); ``tangent(x, s, t)`` → ``∂r/∂x`` restricted to the free degrees of freedom
+    (node-major: x0, y0, z0, x1, …), ``scipy.sparse`` CSR or, for a patch, a dense ndarray;
+    ``free``: those dofs' flat indices.
+    With a patch and at most ``dense_limit`` nodes (FE nodes and particle slots) the point blocks
+    are added into a dense matrix (:func:`heartfem.jacobian.dense_force_jacobian`: a coarse mesh
+    with a patch couples a quarter of its dofs to each other, too dense for a sparse LU);
+    otherwise they are summed sparse.
     """
     p = model.params(params)
     n = model.disc.n_nodes
-    fixed = np.zeros((n, 3), bool)
-    for b in model.bound:
-        if b.fixed is not None:
-            fixed |= b.fixed
-    free = np.flatnonzero(~fixed.reshape(-1))
-    tj = jnp.asarray(t, model.dtype)
+    free = np.flatnonzero(~model.held().reshape(-1))
     zeros = jnp.zeros((n, 3), model.dtype)
 
     @jax.jit
-    def residual(x, s):
+    def residual(x, s, t):
         r = internal_force(x, zeros, p, model.disc, False)
-        ext = model.external_force(x, zeros, tj)
+        ext = model.external_force(x, zeros, t)
         return r if ext is None else r + s * ext
 
     terms = [(np.asarray(sup), fn) for b in model.bound for sup, fn in b.local_terms() if fn is not None]
+    surf = model.disc.surface if model.patch is not None else None
+    contact = model._particle_forces if surf is not None else []
 
     @jax.jit
-    def blocks(x, s):
-        out = [element_jacobians(x, None, p, model.disc, 0, damping=False)]
-        for sup, fn in terms:
-            out.append(s * local_jacobians(lambda xl: fn(xl, tj), x[jnp.asarray(sup)]))
+    def blocks(x, s, t):
+        out = [s * local_jacobians(lambda xl: fn(xl, t), x[jnp.asarray(sup)]) for sup, fn in terms]
+        if contact:  # f_a = Σ_s N_sa f(x_s), x_s = Σ_b N_sb x_b  →  ∂f_a/∂x_b = Σ_s N_sa N_sb ∂f/∂x_s
+            xs = surf.positions(x)[:, None, :]
+            J = sum(local_jacobians(lambda xl: fn(xl, t), xs) for fn in contact)  # (S,3,3)
+            vals = surf.values * surf.valid
+            S, K = vals.shape
+            out.append(s * jnp.einsum("sa,sb,sij->saibj", vals, vals, J).reshape(S, 3 * K, 3 * K))
         return out
 
-    def tangent(x, s):
-        bl = blocks(x, s)
-        K = assemble_sparse(bl[0], model.mesh.tets, n)
-        for (sup, _), b in zip(terms, bl[1:]):
+    supports = [sup for sup, _ in terms] + ([np.asarray(surf.nodes)] if contact else [])
+
+    def tangent(x, s, t):
+        if model.patch is not None and n <= dense_limit:
+            # a patch's points couple K² node pairs each (K ≈ 30–70 particles): added into a dense
+            # matrix in XLA, not summed as scipy matrices chunk by chunk
+            K = np.asarray(dense_force_jacobian(model.disc, x, p))
+            for sup, b in zip(supports, blocks(x, s, t)):
+                K = K + assemble_sparse(b, sup, n).toarray()
+            return K[np.ix_(free, free)]
+        if model.patch is None:
+            K = assemble_sparse(element_jacobians(x, None, p, model.disc, 0, damping=False), model.mesh.tets, n)
+        else:
+            K = disc_force_jacobian(model.disc, x, p)
+        for sup, b in zip(supports, blocks(x, s, t)):
             K = K + assemble_sparse(b, sup, n)
         return K.tocsr()[free][:, free]
 
+    return residual, tangent, free
+
+
+def solve_static(model: Model, params, *, t: float = 0.0, load_steps: int = 5, tol: float = 1e-9,
+                 max_iter: int = 30, x0=None, ramp: str = "load", t_start: float = 0.0) -> StaticResult:
+    """Equilibrium of ``model`` under its effects evaluated at time ``t`` (see module docstring).
+
+    ``tol`` is relative to the norm of the full external load at the rest position; ``ramp``
+    "load" (scale the load at ``t``) or "time" (step the effects from ``t_start`` to ``t``).
+    Raises ``RuntimeError`` naming the load step if Newton does not converge there.
+    """
+    if ramp not in ("load", "time"):
+        raise ValueError(f"ramp must be 'load' or 'time', got {ramp!r}")
+    residual, tangent, free = equilibrium_equations(model, params)
+    n = model.disc.n_nodes
+    steps = [((k / load_steps, t) if ramp == "load" else (1.0, t_start + (t - t_start) * k / load_steps))
+             for k in range(1, load_steps + 1)]
     x = jnp.asarray(model.X if x0 is None else x0, model.dtype)
-    scale = float(np.linalg.norm(np.asarray(residual(model.X, 1.0)).reshape(-1)[free])) or 1.0
+    tj = lambda q: jnp.asarray(q, model.dtype)  # noqa: E731
+    scale = float(np.linalg.norm(np.asarray(residual(model.X, 1.0, tj(t))).reshape(-1)[free])) or 1.0
     its, res = [], []
-    for k in range(1, load_steps + 1):
-        s = k / load_steps
+    for k, (s, tk) in enumerate(steps, start=1):
         for it in range(max_iter + 1):
-            r = np.asarray(residual(x, s), np.float64).reshape(-1)[free]
+            r = np.asarray(residual(x, s, tj(tk)), np.float64).reshape(-1)[free]
             rn = float(np.linalg.norm(r))
             if rn <= tol * scale:
                 break
             if it == max_iter or not np.isfinite(rn):
                 raise RuntimeError(
-                    f"static Newton did not converge at load step {k}/{load_steps} (factor {s:.3g}): "
+                    f"static Newton did not converge at load step {k}/{load_steps} (factor {s:.3g}, t = {tk:.6g}): "
                     f"|r| = {rn:.3e} after {it} iterations (target {tol * scale:.3e}); try more load_steps"
                 )
-            dx = spla.spsolve(sp.csc_matrix(tangent(x, s)), -r)
+            J = tangent(x, s, tj(tk))
+            dx = np.linalg.solve(J, -r) if isinstance(J, np.ndarray) else spla.spsolve(sp.csc_matrix(J), -r)
             full = np.zeros(3 * n)
             full[free] = dx
             x = x + jnp.asarray(full.reshape(n, 3), model.dtype)

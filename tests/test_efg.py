@@ -359,3 +359,39 @@ def test_sparse_rows_native_equal_jax_and_are_transposes(x64, rng):
                                np.asarray(Bx), atol=1e-13)
     np.testing.assert_allclose(np.asarray(forces.sparse_rows("spread", y, idx2, val2, N, length=length)),
                                np.asarray(Bty), atol=1e-13)
+
+
+def test_static_indentation_of_a_patch_has_the_jvp_tangent_and_converges_quadratically(x64):
+    """Static equilibrium of a patched column under a tool (contact on the patch's surface points):
+    the tangent — added densely in XLA, and summed sparse from point blocks (the two ways
+    equilibrium_equations builds it) — equals the JVP of the residual (internal + surface-point
+    contact) on the free dofs — frozen FE nodes and unused particle slots excluded — and Newton, stepping
+    the tool along its path, converges quadratically to a state that pushes the top in."""
+    from heartfem.static import equilibrium_equations, solve_static
+
+    tool = hf.SphereTool(radius=0.3, stiffness=50.0, times=(0.0, 1.0), centers=((0.5, 0.5, 4.3), (0.5, 0.5, 4.15)))
+    mesh, model = _coupled_model(effects=(hf.FixedNodes("bottom"), tool), gauss=1)
+    th = hf.Params(250.0, 100.0, 0.0, 0.0)
+    residual, tangent, free = equilibrium_equations(model, th)  # dense, C = ∂P/∂F contracted
+    tangent_blocks = equilibrium_equations(model, th, dense_limit=0)[1]  # summed from point blocks
+    held = model.held().reshape(-1)
+    assert not held[free].any() and held[3 * np.flatnonzero(np.asarray(model.disc.active)[:, 0] == 0)].all()
+    X = model.X
+    x = X + 0.01 * jnp.sin(3 * X[:, ::-1]) * model.disc.active
+    t = jnp.asarray(1.0)
+    J = tangent(x, 1.0, t)
+    J_blocks = tangent_blocks(x, 1.0, t)
+    assert isinstance(J, np.ndarray)
+    np.testing.assert_allclose(J, J_blocks.toarray(), atol=1e-9 * np.abs(J).max())
+    touched = np.asarray(model.disc.surface.positions(x))
+    assert (np.linalg.norm(touched - np.array([0.5, 0.5, 4.15]), axis=1) < 0.3).sum() >= 3  # contact is on
+    f = lambda y: residual(y, 1.0, t).reshape(-1)[free]  # noqa: E731
+    rng = np.random.default_rng(1)
+    for k in rng.choice(len(free), size=8, replace=False):
+        e = jnp.zeros(x.size, x.dtype).at[free[k]].set(1.0).reshape(x.shape)
+        _, jcol = jax.jvp(f, (x,), (e,))
+        np.testing.assert_allclose(J[:, k], np.asarray(jcol), atol=1e-9 * np.abs(jcol).max())
+    res = solve_static(model, th, t=1.0, load_steps=2, ramp="time", tol=1e-11)
+    assert max(res.iterations) <= 6
+    top = np.asarray(model.disc.surface.positions(jnp.asarray(res.x)))[:, 2]
+    assert top.min() < 4.0 - 1e-3  # the surface is pushed in under the tool
