@@ -8,7 +8,8 @@ viscous stress vanishes at rest.  The tangent ``∂r/∂x`` is assembled sparse 
 groups' point blocks (:func:`heartfem.jacobian.disc_force_jacobian`: FE tets and an EFG patch
 alike), from each effect's local terms (follower pressure, tool contact) and, with a patch, from
 the tool's contact at the patch's surface points (``Σ_s N_sᵀ (∂f/∂x_s) N_s``) — all by
-``jax.jacfwd`` — and each Newton step is one ``scipy.sparse.linalg.spsolve``.  The free degrees
+``jax.jacfwd`` — and each Newton step is one ``scipy.sparse.linalg.spsolve`` (a dense solve for a
+coarse mesh with a patch, whose tangent is dense: :func:`equilibrium_equations`).  The free degrees
 of freedom exclude held components and, with a patch, its frozen FE nodes and unused particle
 slots.  Used for verification (Lamé sphere), quasi-static frames and static indentation studies.
 """
