@@ -79,6 +79,7 @@ def equilibrium_equations(model: Model, params, *, dense_limit: int = 4000):
             out.append(s * jnp.einsum("sa,sb,sij->saibj", vals, vals, J).reshape(S, 3 * K, 3 * K))
         return out
 
+    fe_blocks = jax.jit(lambda x: element_jacobians(x, None, p, model.disc, 0, damping=False))
     supports = [sup for sup, _ in terms] + ([np.asarray(surf.nodes)] if contact else [])
 
     def tangent(x, s, t):
@@ -90,7 +91,7 @@ def equilibrium_equations(model: Model, params, *, dense_limit: int = 4000):
                 K = K + assemble_sparse(b, sup, n).toarray()
             return K[np.ix_(free, free)]
         if model.patch is None:
-            K = assemble_sparse(element_jacobians(x, None, p, model.disc, 0, damping=False), model.mesh.tets, n)
+            K = assemble_sparse(fe_blocks(x), model.mesh.tets, n)
         else:
             K = disc_force_jacobian(model.disc, x, p)
         for sup, b in zip(supports, blocks(x, s, t)):
