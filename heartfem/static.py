@@ -83,20 +83,17 @@ def equilibrium_equations(model: Model, params, *, dense_limit: int = 4000):
     supports = [sup for sup, _ in terms] + ([np.asarray(surf.nodes)] if contact else [])
 
     def tangent(x, s, t):
+        ext = sp.csr_matrix((3 * n, 3 * n))
+        for sup, b in zip(supports, blocks(x, s, t)):
+            ext = ext + assemble_sparse(b, sup, n)
         if model.patch is not None and n <= dense_limit:
             # a patch's points couple K² node pairs each (K ≈ 30–70 particles): added into a dense
             # matrix in XLA, not summed as scipy matrices chunk by chunk
-            K = np.asarray(dense_force_jacobian(model.disc, x, p))
-            for sup, b in zip(supports, blocks(x, s, t)):
-                K = K + assemble_sparse(b, sup, n).toarray()
+            K = np.asarray(dense_force_jacobian(model.disc, x, p)) + ext.toarray()
             return K[np.ix_(free, free)]
-        if model.patch is None:
-            K = assemble_sparse(fe_blocks(x), model.mesh.tets, n)
-        else:
-            K = disc_force_jacobian(model.disc, x, p)
-        for sup, b in zip(supports, blocks(x, s, t)):
-            K = K + assemble_sparse(b, sup, n)
-        return K.tocsr()[free][:, free]
+        K = assemble_sparse(fe_blocks(x), model.mesh.tets, n) if model.patch is None else \
+            disc_force_jacobian(model.disc, x, p)
+        return (K + ext).tocsr()[free][:, free]
 
     return residual, tangent, free
 
