@@ -9,7 +9,8 @@ groups' point blocks (:func:`heartfem.jacobian.disc_force_jacobian`: FE tets and
 alike), from each effect's local terms (follower pressure, tool contact) and, with a patch, from
 the tool's contact at the patch's surface points (``Σ_s N_sᵀ (∂f/∂x_s) N_s``) — all by
 ``jax.jacfwd`` — and each Newton step is one ``scipy.sparse.linalg.spsolve`` (a dense solve for a
-coarse mesh with a patch, whose tangent is dense: :func:`equilibrium_equations`).  The free degrees
+coarse mesh with a patch, whose tangent is dense: :func:`equilibrium_equations`), damped by a
+backtracking line search on ``|r|`` (:func:`_backtrack`).  The free degrees
 of freedom exclude held components and, with a patch, its frozen FE nodes and unused particle
 slots.  Used for verification (Lamé sphere), quasi-static frames and static indentation studies.
 """
@@ -131,7 +132,31 @@ def solve_static(model: Model, params, *, t: float = 0.0, load_steps: int = 5, t
             dx = np.linalg.solve(J, -r) if isinstance(J, np.ndarray) else spla.spsolve(sp.csc_matrix(J), -r)
             full = np.zeros(3 * n)
             full[free] = dx
-            x = x + jnp.asarray(full.reshape(n, 3), model.dtype)
+            step = jnp.asarray(full.reshape(n, 3), model.dtype)
+            r_norm = lambda y: np.linalg.norm(np.asarray(residual(y, s, tj(tk))).reshape(-1)[free])  # noqa: E731
+            x = _backtrack(r_norm, x, step, rn)
         its.append(it)
         res.append(rn)
     return StaticResult(np.asarray(x), True, its, res)
+
+
+def _backtrack(norm, x, step, rn: float, *, c: float = 1e-4, halvings: int = 6):
+    """``x + α·step`` for the first ``α = 1, ½, ¼, …`` with ``|r| ≤ (1 − c α)|r₀|`` (Armijo on |r|).
+
+    The Newton step is a descent direction for ``½|r|²``, so a small enough ``α`` decreases
+    ``|r|``; the full step is taken whenever it does (quadratic convergence near the solution is
+    kept).  Contact needs it: a full step far from equilibrium can drive surface nodes deep into
+    the tool, where the penalty force overshoots and Newton diverges.  If no ``α`` down to
+    ``2⁻ʰᵃˡᵛⁱⁿᵍˢ`` decreases ``|r|`` the one with the smallest ``|r|`` is taken (Newton's
+    iteration limit then reports the failure).
+    """
+    best, best_norm, alpha = None, np.inf, 1.0
+    for _ in range(halvings + 1):
+        y = x + alpha * step
+        ny = float(norm(y))
+        if ny <= (1.0 - c * alpha) * rn:
+            return y
+        if ny < best_norm:  # NaN compares False: never kept
+            best, best_norm = y, ny
+        alpha *= 0.5
+    return x + alpha * 2 * step if best is None else best

@@ -361,15 +361,16 @@ def test_sparse_rows_native_equal_jax_and_are_transposes(x64, rng):
                                np.asarray(Bty), atol=1e-13)
 
 
-def test_static_indentation_of_a_patch_has_the_jvp_tangent_and_converges_quadratically(x64):
+def test_static_indentation_of_a_patch_has_the_jvp_tangent_and_damped_newton_takes_one_tool_step(x64):
     """Static equilibrium of a patched column under a tool (contact on the patch's surface points):
     the tangent — added densely in XLA, and summed sparse from point blocks (the two ways
     equilibrium_equations builds it) — equals the JVP of the residual (internal + surface-point
-    contact) on the free dofs — frozen FE nodes and unused particle slots excluded — and Newton, stepping
-    the tool along its path, converges quadratically to a state that pushes the top in."""
+    contact) on the free dofs — frozen FE nodes and unused particle slots excluded — and the damped
+    Newton of solve_static reaches the pushed-in state in one tool step of a stiff penalty (the
+    full-step Newton takes 27 iterations there: its steps drive the surface deep into the tool)."""
     from heartfem.static import equilibrium_equations, solve_static
 
-    tool = hf.SphereTool(radius=0.3, stiffness=50.0, times=(0.0, 1.0), centers=((0.5, 0.5, 4.3), (0.5, 0.5, 4.15)))
+    tool = hf.SphereTool(radius=0.3, stiffness=500.0, times=(0.0, 1.0), centers=((0.5, 0.5, 4.3), (0.5, 0.5, 3.95)))
     mesh, model = _coupled_model(effects=(hf.FixedNodes("bottom"), tool), gauss=1)
     th = hf.Params(250.0, 100.0, 0.0, 0.0)
     residual, tangent, free = equilibrium_equations(model, th)  # dense, C = ∂P/∂F contracted
@@ -384,14 +385,14 @@ def test_static_indentation_of_a_patch_has_the_jvp_tangent_and_converges_quadrat
     assert isinstance(J, np.ndarray)
     np.testing.assert_allclose(J, J_blocks.toarray(), atol=1e-9 * np.abs(J).max())
     touched = np.asarray(model.disc.surface.positions(x))
-    assert (np.linalg.norm(touched - np.array([0.5, 0.5, 4.15]), axis=1) < 0.3).sum() >= 3  # contact is on
+    assert (np.linalg.norm(touched - np.array([0.5, 0.5, 3.95]), axis=1) < 0.3).sum() >= 3  # contact is on
     f = lambda y: residual(y, 1.0, t).reshape(-1)[free]  # noqa: E731
     rng = np.random.default_rng(1)
     for k in rng.choice(len(free), size=8, replace=False):
         e = jnp.zeros(x.size, x.dtype).at[free[k]].set(1.0).reshape(x.shape)
         _, jcol = jax.jvp(f, (x,), (e,))
         np.testing.assert_allclose(J[:, k], np.asarray(jcol), atol=1e-9 * np.abs(jcol).max())
-    res = solve_static(model, th, t=1.0, load_steps=2, ramp="time", tol=1e-11)
-    assert max(res.iterations) <= 6
+    res = solve_static(model, th, t=1.0, load_steps=1, ramp="time", tol=1e-11)
+    assert max(res.iterations) <= 10
     top = np.asarray(model.disc.surface.positions(jnp.asarray(res.x)))[:, 2]
     assert top.min() < 4.0 - 1e-3  # the surface is pushed in under the tool
