@@ -39,24 +39,37 @@ def test_quasistatic_limit_is_the_static_equilibrium():
     assert np.abs(ref.x - model.mesh.points).max() > 1e-3  # and it did move
 
 
-def test_bdf2_converges_at_second_order(loaded):
-    T = 0.2
-    ref = np.asarray(loaded.run(THETA, T / 1280, 1280, 1280).x[-1])
+T_END = 0.2
+
+
+@pytest.fixture(scope="module")
+def reference(loaded):
+    """x(T) of the loaded column with 1280 BDF2 steps (both order tests' reference)."""
+    return np.asarray(loaded.run(THETA, T_END / 1280, 1280, 1280).x[-1])
+
+
+def _at_end(integ, n, n_max):
+    """x(T) from n steps of T/n, for n in (n_max / 4, n_max / 2, n_max). Every n runs the same
+    executable, n_max steps saved every n_max / 4 (n_steps and save_every are static: one compile
+    for the three); its frame 4n / n_max − 1 is the state after exactly n steps, t = T."""
+    every = n_max // 4
+    res = integ.run(THETA, T_END / n, n_max, every)
+    assert np.isclose(float(res.t[n // every - 1]), T_END)
+    return np.asarray(res.x[n // every - 1])
+
+
+def test_bdf2_converges_at_second_order(loaded, reference):
+    ref = reference
     X = loaded.model.mesh.points
     assert np.abs(ref - X).max() > 1e-3
-    errs = []
-    for n in (20, 40, 80):
-        x = np.asarray(loaded.run(THETA, T / n, n, n).x[-1])
-        errs.append(np.abs(x - ref).max())
+    errs = [np.abs(_at_end(loaded, n, 80) - ref).max() for n in (20, 40, 80)]
     rates = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
     assert np.all(rates > 1.7), (errs, rates)  # the backward-Euler start step does not spoil order 2
 
 
-def test_backward_euler_is_first_order(loaded):
+def test_backward_euler_is_first_order(loaded, reference):
     be = Implicit(loaded.model, order=1)
-    T = 0.2
-    ref = np.asarray(loaded.run(THETA, T / 1280, 1280, 1280).x[-1])
-    errs = [np.abs(np.asarray(be.run(THETA, T / n, n, n).x[-1]) - ref).max() for n in (40, 80, 160)]
+    errs = [np.abs(_at_end(be, n, 160) - reference).max() for n in (40, 80, 160)]
     rates = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
     assert np.all((rates > 0.8) & (rates < 1.3)), rates
 
