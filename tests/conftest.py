@@ -1,16 +1,6 @@
 """Strict test settings (STYLE.md habit 7): rank promotion raises; float64 per module on demand."""
 
-import os
-
-# The suite's time is mostly XLA:CPU compiling the implicit steps' derivative graphs (tens of
-# seconds each) that then run for a fraction of a second. LLVM's backend optimisation level
-# changes how fast that code runs, not what it computes (XLA's HLO passes still run), so tests
-# compile at level 0: about a third less compile time. Set before JAX creates its CPU client;
-# subprocesses started by tests inherit it (they append their own flags).
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
-
-import jax  # noqa: E402
+import jax
 import numpy as np
 import pytest
 

@@ -147,7 +147,6 @@ _SHARDED = textwrap.dedent("""
 
 def test_sharded_sweeps_equal_unsharded_on_4_cpu_devices():
     """XLA_FLAGS must be set before JAX initialises, so the check runs in a fresh interpreter."""
-    env = {**os.environ, "XLA_FLAGS": os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4",
-           "JAX_PLATFORMS": "cpu"}
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
     out = subprocess.run([sys.executable, "-c", _SHARDED], env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0 and "SHARDED_OK" in out.stdout, out.stdout + out.stderr[-4000:]
