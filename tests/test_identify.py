@@ -270,7 +270,10 @@ def test_cohort_fit_vmap_sharded_and_one_by_one_agree_on_4_cpu_devices():
     import subprocess
     import sys
 
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4", "JAX_PLATFORMS": "cpu"}
+    # the script is compile-bound (three executables of the cycle's derivatives, each run a few times
+    # on 168 tets): LLVM at optimisation level 0 compiles them faster and computes the same numbers
+    flags = "--xla_force_host_platform_device_count=4 --xla_backend_optimization_level=0"
+    env = {**os.environ, "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip(), "JAX_PLATFORMS": "cpu"}
     out = subprocess.run([sys.executable, "-c", _SHARDED_COHORT], env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0 and "SHARDED_OK" in out.stdout, out.stdout + out.stderr[-4000:]
 
