@@ -109,18 +109,22 @@ def test_diffrax_reference_converges_with_symplectic_first_order(x64):
     model = scene.compile("symplectic")
     th = hf.Params(250.0, 100.0, 0.0, 0.1)
     T = 0.2
+    # one reference at the saved times (every Δt below saves at t = 0, T/4, T/2, 3T/4, T)
+    ts = T * jnp.arange(5) / 4
+    ref = solve_ode(model, model.initial_state(), th, T, ts=ts, rtol=1e-10, atol=1e-12)
+    assert int(ref.first_bad) == -1
     errs = []
     for dt in (1e-3, 5e-4, 2.5e-4):
         n = int(round(T / dt))
         tr = hf.simulate(model, model.initial_state(), th, dt, n, n // 4)
-        ref = solve_ode(model, model.initial_state(), th, float(tr.t[-1]), ts=tr.t, rtol=1e-10, atol=1e-12)
-        assert int(ref.first_bad) == -1
+        np.testing.assert_allclose(np.asarray(tr.t), np.asarray(ts), rtol=1e-12)
         errs.append(float(jnp.abs(tr.x - ref.x).max()))
     rates = np.log2(np.array(errs[:-1]) / np.array(errs[1:]))
     assert abs(rates[-1] - 1.0) < 0.15 and np.all(np.abs(rates - 1.0) < 0.4), rates
-    # an implicit diffrax solver with GMRES runs the same scene and agrees with the reference
-    imp = solve_ode(model, model.initial_state(), th, 0.05, ts=jnp.array([0.0, 0.05]),
+    # an implicit diffrax solver with GMRES runs the same scene and agrees with the reference at
+    # t = 0 and T/4 (the reference's first two saved states; its tolerances are 1e-4 of the imp's)
+    imp = solve_ode(model, model.initial_state(), th, float(ts[1]), ts=ts[:2],
                     solver=implicit_solver("kvaerno3", rtol=1e-7, atol=1e-10), rtol=1e-6, atol=1e-9)
-    ref = solve_ode(model, model.initial_state(), th, 0.05, ts=jnp.array([0.0, 0.05]), rtol=1e-10, atol=1e-12)
     assert int(imp.first_bad) == -1
-    assert float(jnp.abs(imp.x - ref.x).max()) < 1e-4 * float(jnp.abs(ref.x[-1] - ref.x[0]).max()) + 1e-7
+    ref_x = ref.x[:2]
+    assert float(jnp.abs(imp.x - ref_x).max()) < 1e-4 * float(jnp.abs(ref_x[-1] - ref_x[0]).max()) + 1e-7
