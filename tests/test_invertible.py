@@ -81,7 +81,8 @@ def test_force_is_minus_the_energy_gradient(cube, rng, factor):
     s = np.asarray(signed_svd(jnp.asarray(F))[1])
     assert (s.min(axis=1) < LAW.clamp).mean() > 0.5 and (s.max(axis=1) > LAW.clamp).all()  # mixed
     f = np.asarray(hf.internal_force(x, None, TH, disc, damping=False))
-    g = _fd(lambda y: float(hf.elastic_energy(jnp.asarray(y), TH, disc)), x)
+    energy = jax.jit(lambda y: hf.elastic_energy(y, TH, disc))  # one executable for 2 · 60 calls
+    g = _fd(lambda y: float(energy(y)), x)
     np.testing.assert_allclose(f, -g, atol=1e-6 * np.abs(f).max())
 
 
@@ -92,7 +93,7 @@ def test_jacfwd_of_the_force_matches_finite_differences(cube, rng, factor):
     x = _squash(mesh, rng, factor)
     v = jnp.asarray(0.3 * rng.normal(size=mesh.points.shape))
     J = np.asarray(jax.jacfwd(lambda y: hf.internal_force(y, v, TH, disc))(x))
-    Jfd = _fd(lambda y: hf.internal_force(jnp.asarray(y), v, TH, disc), x)
+    Jfd = _fd(jax.jit(lambda y: hf.internal_force(y, v, TH, disc)), x)  # one executable for 2 · 60 calls
     np.testing.assert_allclose(J, Jfd, atol=1e-6 * np.abs(J).max())
 
 
