@@ -110,31 +110,48 @@ def refinement(st, h):
                           min_removed_share=pick("min_removed_share", 0.5))
 
 
-def errors(rows, ref_row, probes):
+def probe_displacements(row, probes, times):
+    """``(frames − 1, P, 3)`` displacements of ``row`` at ``probes`` (coarse nodes, which nested
+    meshes contain), frame 0 (rest) dropped; every variant saves at the same ``times``."""
+    idx = [int(np.argmin(np.linalg.norm(row["_X"] - p, axis=1))) for p in probes]
+    assert np.allclose(row["_X"][idx], probes)
+    assert np.allclose(row["_t"], times)
+    return row["_x"][1:, idx] - probes[None]
+
+
+def richardson(coarse, mid, fine):
+    """Limit of three solutions on nested meshes ``h, h/2, h/4`` (arrays of one shape) and the
+    observed order: ``r = ‖f − m‖ / ‖m − c‖``, ``p = −log₂ r``, ``u∞ = f + (f − m) r / (1 − r)``
+    (the geometric tail of differences shrinking by ``r`` a level; one ``r`` for the whole field,
+    RMS over every entry).  Raises ``ValueError`` unless ``0 < r < 1`` (no convergence to
+    extrapolate)."""
+    c, m, f = (np.asarray(a, np.float64) for a in (coarse, mid, fine))
+    r = float(np.sqrt(((f - m) ** 2).mean() / ((m - c) ** 2).mean()))
+    if not 0.0 < r < 1.0:
+        raise ValueError(f"differences between levels do not shrink (ratio {r:.3g}): nothing to extrapolate")
+    return f + (f - m) * r / (1.0 - r), -np.log2(r)
+
+
+def errors(rows, ref_row, probes, limit=None):
     """Each row (private ``_`` fields dropped) with its errors against ``ref_row``: the RMS over
-    saved frames and ``probes`` (coarse nodes, which nested meshes contain) of the displacement
-    error, and the RMS error of the tool's reaction along the push (``_F``), both relative to the
-    reference's RMS; and the relative error of the final reaction.  Errors over the whole push and
-    hold: a single end-of-run snapshot of a lightly damped body measures the phase of its ringing
-    as much as the resolution near the contact."""
-
-    def at_probes(r):  # (frames, probes, 3) displacements, frame 0 (rest) dropped
-        idx = [int(np.argmin(np.linalg.norm(r["_X"] - p, axis=1))) for p in probes]
-        assert np.allclose(r["_X"][idx], probes)
-        assert np.allclose(r["_t"], ref_row["_t"])  # every variant saves at the same times
-        return r["_x"][1:, idx] - probes[None]
-
-    u_ref = at_probes(ref_row)
-    scale = np.sqrt((u_ref**2).sum(axis=-1).mean())
-    F_scale = np.sqrt((ref_row["_F"] ** 2).mean())
+    saved frames and ``probes`` of the displacement error, and the RMS error of the tool's
+    reaction along the push (``_F``), both relative to the reference's RMS; and the relative error
+    of the final reaction.  Errors over the whole push and hold: a single end-of-run snapshot of a
+    lightly damped body measures the phase of its ringing as much as the resolution near the
+    contact.  ``limit``: ``(u, F)`` — probe displacements and reaction of a Richardson limit
+    (:func:`richardson`); the same two errors against it are added (``*_vs_limit``)."""
+    u_ref = probe_displacements(ref_row, probes, ref_row["_t"])
+    refs = [("", u_ref, ref_row["_F"])] + ([("_vs_limit", *limit)] if limit is not None else [])
     table = []
     for r in rows + [ref_row]:
-        e = np.sqrt(((at_probes(r) - u_ref) ** 2).sum(axis=-1).mean()) / scale
+        u = probe_displacements(r, probes, ref_row["_t"])
         r2 = {k: v for k, v in r.items() if not k.startswith("_")}
         r2["n_probes"] = len(probes)
-        r2["disp_error_near_contact"] = float(e)
-        r2["reaction_error"] = float(np.sqrt(((r["_F"] - ref_row["_F"]) ** 2).mean()) / F_scale)
-        r2["reaction_end_error"] = abs(r["reaction"] - ref_row["reaction"]) / abs(ref_row["reaction"])
+        for tag, u0, F0 in refs:
+            r2["disp_error_near_contact" + tag] = float(np.sqrt(((u - u0) ** 2).sum(-1).mean() / (u0**2).sum(-1).mean()))
+            r2["reaction_error" + tag] = float(np.sqrt(((r["_F"] - F0) ** 2).mean() / (F0**2).mean()))
+            if not tag:
+                r2["reaction_end_error"] = abs(r["reaction"] - ref_row["reaction"]) / abs(ref_row["reaction"])
         table.append(r2)
     return table
 
@@ -202,6 +219,16 @@ def run_variant(label, mesh, cfg, refinement=None, centre=None, repeats=None, dt
     }
 
 
+def open_study(config, out):
+    """``(cfg, out, name)``: the parsed TOML ``config``, the output folder ``out`` (created) and
+    the study's name; float64 switched on (every variant runs in it)."""
+    jax.config.update("jax_enable_x64", True)
+    cfg = tomllib.loads(Path(config).read_text())
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return cfg, out, cfg.get("name", "multiresolution")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("config", nargs="?", default=str(ROOT / "configs" / "multiresolution.toml"))
@@ -209,12 +236,8 @@ def main(argv=None):
     ap.add_argument("--reference-only", action="store_true",
                     help="compute (or find) the cached reference, then stop")
     args = ap.parse_args(argv)
-    jax.config.update("jax_enable_x64", True)
-    cfg = tomllib.loads(Path(args.config).read_text())
+    cfg, out, name = open_study(args.config, args.out)
     st = cfg["study"]
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    name = cfg.get("name", "multiresolution")
     coarse, uniform, reference = meshes(st)
     key = {"body": st.get("body", "block"), "mesh": [int(reference.n_tets), int(reference.n_nodes)],
            "points_sum": float(np.asarray(reference.points).sum()), "material": cfg["material"], "tool": cfg["tool"],
@@ -238,10 +261,22 @@ def main(argv=None):
     c = np.asarray(cfg["tool"]["centers"][-1])
     Xc = coarse.points
     probes = Xc[np.linalg.norm(Xc - c, axis=1) < st["probe_radius"]]
-    table = errors(rows, ref_row, probes)
+    limit = None
+    if st.get("extrapolate", False):  # Richardson limit of the two finest uniform meshes and the reference
+        fine = [r for r in rows if r["label"].startswith("uniform FE")][-2:] + [ref_row]
+        u_lim, p_u = richardson(*(probe_displacements(r, probes, ref_row["_t"]) for r in fine))
+        F_lim, p_F = richardson(*(r["_F"] for r in fine))
+        print(f"Richardson limit from {[r['label'] for r in fine]}: observed order {p_u:.2f} (displacements), "
+              f"{p_F:.2f} (reaction)", flush=True)
+        limit = (u_lim, F_lim)
+        (out / f"{name}-limit.json").write_text(json.dumps({"from": [r["label"] for r in fine],
+                                                             "order_displacement": p_u, "order_reaction": p_F}))
+    table = errors(rows, ref_row, probes, limit)
     for r2 in table:
+        vs_lim = (f" (limit: {r2['disp_error_near_contact_vs_limit']:.3g} / {r2['reaction_error_vs_limit']:.3g})"
+                  if limit is not None else "")
         print(f"{r2['label']:26s} tets={r2['n_tets']:6d} particles={r2['n_particles']:4d} dt={r2['dt']:.3g} "
-              f"err_u={r2['disp_error_near_contact']:.3g} err_F={r2['reaction_error']:.3g} "
+              f"err_u={r2['disp_error_near_contact']:.3g} err_F={r2['reaction_error']:.3g}{vs_lim} "
               f"wall/sim-s={r2['wall_per_sim_second']:.3g}", flush=True)
     with open(out / f"{name}.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(table[0]))

@@ -4,6 +4,7 @@ EPI node under the tool, and the error metric is zero for the reference and scal
 import tomllib
 
 import numpy as np
+import pytest
 
 from experiments import multiresolution as mr
 from experiments.multiresolution import ROOT
@@ -38,6 +39,25 @@ def test_errors_metric():
     np.testing.assert_allclose([rows[0]["disp_error_near_contact"], rows[0]["reaction_error"],
                                 rows[0]["reaction_end_error"]], 0.1, rtol=1e-12)
     assert "_x" not in rows[0] and rows[0]["n_probes"] == 5
+    # against a limit: the same metric, relative to the limit's RMS (here the offset row itself)
+    lim = mr.errors([off], ref, X[:5], limit=(1.1 * u[1:, :5], 1.1 * F))
+    assert lim[0]["disp_error_near_contact_vs_limit"] < 1e-15 and lim[0]["reaction_error_vs_limit"] < 1e-15
+    np.testing.assert_allclose([lim[1]["disp_error_near_contact_vs_limit"], lim[1]["reaction_error_vs_limit"]],
+                               0.1 / 1.1, rtol=1e-12)
+
+
+def test_richardson_recovers_the_limit_and_order_of_a_geometric_sequence():
+    """u_k = u∞ + C·2^(−p k)·g (nested meshes h, h/2, h/4): the limit and the order come back exactly;
+    a sequence whose differences grow is refused."""
+    rng = np.random.default_rng(3)
+    u_inf, g = rng.normal(size=(5, 4, 3)), rng.normal(size=(5, 4, 3))
+    for p in (0.6, 1.0, 2.0):
+        seq = [u_inf + 0.3 * 2.0 ** (-p * k) * g for k in range(3)]
+        lim, order = mr.richardson(*seq)
+        np.testing.assert_allclose(lim, u_inf, atol=1e-12)
+        assert abs(order - p) < 1e-12
+    with pytest.raises(ValueError, match="do not shrink"):
+        mr.richardson(u_inf, u_inf + g, u_inf - g)
 
 
 def test_cached_reference_reused_only_for_the_same_inputs(tmp_path):
