@@ -26,3 +26,14 @@ def pytest_collection_modifyitems(config, items):
     then start at once on both workers instead of one of them landing last (the suite's wall time
     on CI is the longer worker's)."""
     items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+    # tests sharing an expensive module fixture (its residual Jacobian compiles for ~60 s) run on
+    # one worker (``--dist loadgroup``, pyproject.toml), instead of each worker compiling it again
+    for item in items:
+        for name in _SHARED_COMPILES.get(item.path.name, ()):
+            if name in item.fixturenames:
+                item.add_marker(pytest.mark.xdist_group(f"{item.path.stem}-{name}"))
+                break
+
+
+#: module-scoped fixtures whose compiled functions the tests using them share
+_SHARED_COMPILES = {"test_identify.py": ("small", "scar")}
