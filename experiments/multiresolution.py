@@ -165,7 +165,7 @@ def cached_reference(path: Path, key: dict, compute):
     if path.exists():
         with np.load(path, allow_pickle=False) as z:
             if str(z["key"]) == tag:
-                print(f"reference from {path}", flush=True)
+                print(f"cached: {path}", flush=True)
                 row = json.loads(str(z["row"]))
                 row.update({k: z[k] for k in ("_x", "_X", "_F", "_t")})
                 return row
