@@ -93,7 +93,7 @@ def main(argv=None):
         print(f"{r['label']:26s} reaction={r['reaction']:.4g} err_u={r['disp_error_near_contact']:.3g} "
               f"err_F={r['reaction_error']:.3g} (limit: {r['disp_error_near_contact_vs_limit']:.3g} / "
               f"{r['reaction_error_vs_limit']:.3g}) newton={r['newton_iterations']} wall={r['wall_s']:.0f}s", flush=True)
-    for r in table:  # the finest level is the reference of the plain columns; the limit is in the json
+    for r in table:  # one saved state: the end-of-run reaction error is the reaction error again
         r.pop("reaction_end_error")
     with open(out / f"{name}-static.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(table[0]))

@@ -159,4 +159,4 @@ def _backtrack(norm, x, step, rn: float, *, c: float = 1e-4, halvings: int = 6):
         if ny < best_norm:  # NaN compares False: never kept
             best, best_norm = y, ny
         alpha *= 0.5
-    return x + alpha * 2 * step if best is None else best
+    return y if best is None else best  # every |r| NaN: the shortest step, whose NaN Newton reports
