@@ -110,6 +110,20 @@ def refinement(st, h):
                           min_removed_share=pick("min_removed_share", 0.5))
 
 
+def probe_nodes(coarse, cfg):
+    """``(P, 3)`` the coarse nodes within ``study.probe_radius`` of the tool's final centre (nested
+    meshes contain them: the points where every variant is compared)."""
+    X = np.asarray(coarse.points)
+    return X[np.linalg.norm(X - np.asarray(cfg["tool"]["centers"][-1]), axis=1) < cfg["study"]["probe_radius"]]
+
+
+def sizes(label, mesh, model):
+    """A row's label and sizes: tets, particles, active degrees of freedom."""
+    active = np.asarray(model.disc.active).sum() if model.disc.active is not None else mesh.n_nodes
+    return {"label": label, "n_tets": int(mesh.n_tets),
+            "n_particles": int(model.patch.n_particles) if model.patch else 0, "dofs": int(3 * active)}
+
+
 def probe_displacements(row, probes, times):
     """``(frames − 1, P, 3)`` displacements of ``row`` at ``probes`` (coarse nodes, which nested
     meshes contain), frame 0 (rest) dropped; every variant saves at the same ``times``."""
@@ -210,8 +224,7 @@ def run_variant(label, mesh, cfg, refinement=None, centre=None, repeats=None, dt
         xs = jax.vmap(lambda x, v: efg.release(hf.State(x, v), model.patch).x)(traj.x, traj.v)
     x_fe = np.asarray(xs)[:, : mesh.n_nodes]
     return {
-        "label": label, "n_tets": int(mesh.n_tets), "n_particles": int(model.patch.n_particles) if model.patch else 0,
-        "dofs": int(3 * (np.asarray(model.disc.active).sum() if model.disc.active is not None else mesh.n_nodes)),
+        **sizes(label, mesh, model),
         "dt": dt, "dt_limit": limit, "courant_dt": courant, "stable_dt": stable, "steps": n,
         "omega_elastic": model.omega_max(th), "omega_penalty": model.penalty_omega(),
         "wall_per_sim_second": float(np.median(times)) / t_end, "reaction": float(F[-1]),
@@ -258,9 +271,7 @@ def main(argv=None):
     for h in st.get("extra_spacings", []):  # patches finer than every affordable uniform mesh
         rows.append(run_variant(f"coarse FE + EFG h={h:g}", coarse, cfg, refinement(st, h)))
     # probes: coarse nodes near the contact; nested meshes contain them
-    c = np.asarray(cfg["tool"]["centers"][-1])
-    Xc = coarse.points
-    probes = Xc[np.linalg.norm(Xc - c, axis=1) < st["probe_radius"]]
+    probes = probe_nodes(coarse, cfg)
     limit = None
     if st.get("extrapolate", False):  # Richardson limit of the two finest uniform meshes and the reference
         fine = [r for r in rows if r["label"].startswith("uniform FE")][-2:] + [ref_row]

@@ -32,7 +32,7 @@ from heartfem import efg
 from heartfem.static import solve_static
 
 from .multiresolution import (ROOT, _scene, cached_reference, errors, meshes, open_study, patch_centre,
-                              probe_displacements, refinement, richardson)
+                              probe_displacements, probe_nodes, refinement, richardson, sizes)
 
 
 def solve_variant(label, mesh, cfg, ref=None):
@@ -54,9 +54,7 @@ def solve_variant(label, mesh, cfg, ref=None):
     if model.patch is not None:
         x = efg.release(hf.State(x, jnp.zeros_like(x)), model.patch).x
     X = np.asarray(mesh.points)
-    return {"label": label, "n_tets": int(mesh.n_tets), "n_particles": int(model.patch.n_particles) if model.patch else 0,
-            "dofs": int(3 * np.asarray(model.disc.active).sum()) if model.disc.active is not None else 3 * mesh.n_nodes,
-            "newton_iterations": int(sum(res.iterations)), "wall_s": wall, "reaction": F,
+    return {**sizes(label, mesh, model), "newton_iterations": int(sum(res.iterations)), "wall_s": wall, "reaction": F,
             "_x": np.stack([X, np.asarray(x)[: mesh.n_nodes]]), "_X": X, "_F": np.array([F]),
             "_t": np.array([0.0, t_end])}
 
@@ -80,8 +78,7 @@ def main(argv=None):
 
     levels = [cached("coarse FE", coarse)] + [cached(f"uniform FE h={h:g}", m) for h, m in zip(st["spacings"], uniform)]
     patches = [cached(f"coarse FE + EFG h={h:g}", coarse, refinement(st, h)) for h in st["spacings"]]
-    Xc = coarse.points
-    probes = Xc[np.linalg.norm(Xc - np.asarray(cfg["tool"]["centers"][-1]), axis=1) < st["probe_radius"]]
+    probes = probe_nodes(coarse, cfg)
     seq = levels[-3:]
     u_lim, p_u = richardson(*(probe_displacements(r, probes, r["_t"]) for r in seq))
     F_lim, p_F = richardson(*(r["_F"] for r in seq))

@@ -118,8 +118,9 @@ def solve_static(model: Model, params, *, t: float = 0.0, load_steps: int = 5, t
     scale = float(np.linalg.norm(np.asarray(residual(model.X, 1.0, tj(t))).reshape(-1)[free])) or 1.0
     its, res = [], []
     for k, (s, tk) in enumerate(steps, start=1):
+        r_free = lambda y: np.asarray(residual(y, s, tj(tk)), np.float64).reshape(-1)[free]  # noqa: E731
+        r = r_free(x)
         for it in range(max_iter + 1):
-            r = np.asarray(residual(x, s, tj(tk)), np.float64).reshape(-1)[free]
             rn = float(np.linalg.norm(r))
             if rn <= tol * scale:
                 break
@@ -132,16 +133,16 @@ def solve_static(model: Model, params, *, t: float = 0.0, load_steps: int = 5, t
             dx = np.linalg.solve(J, -r) if isinstance(J, np.ndarray) else spla.spsolve(sp.csc_matrix(J), -r)
             full = np.zeros(3 * n)
             full[free] = dx
-            step = jnp.asarray(full.reshape(n, 3), model.dtype)
-            r_norm = lambda y: np.linalg.norm(np.asarray(residual(y, s, tj(tk))).reshape(-1)[free])  # noqa: E731
-            x = _backtrack(r_norm, x, step, rn)
+            x, r = _backtrack(r_free, x, jnp.asarray(full.reshape(n, 3), model.dtype), rn)
         its.append(it)
         res.append(rn)
     return StaticResult(np.asarray(x), True, its, res)
 
 
-def _backtrack(norm, x, step, rn: float, *, c: float = 1e-4, halvings: int = 6):
-    """``x + α·step`` for the first ``α = 1, ½, ¼, …`` with ``|r| ≤ (1 − c α)|r₀|`` (Armijo on |r|).
+def _backtrack(resid, x, step, rn: float, *, c: float = 1e-4, halvings: int = 6):
+    """``(y, resid(y))`` for ``y = x + α·step`` at the first ``α = 1, ½, ¼, …`` with
+    ``|r| ≤ (1 − c α)|r₀|`` (Armijo on |r|; ``rn = |r₀|``), so Newton's next iteration reuses the
+    residual.
 
     The Newton step is a descent direction for ``½|r|²``, so a small enough ``α`` decreases
     ``|r|``; the full step is taken whenever it does (quadratic convergence near the solution is
@@ -153,10 +154,11 @@ def _backtrack(norm, x, step, rn: float, *, c: float = 1e-4, halvings: int = 6):
     best, best_norm, alpha = None, np.inf, 1.0
     for _ in range(halvings + 1):
         y = x + alpha * step
-        ny = float(norm(y))
+        ry = resid(y)
+        ny = float(np.linalg.norm(ry))
         if ny <= (1.0 - c * alpha) * rn:
-            return y
+            return y, ry
         if ny < best_norm:  # NaN compares False: never kept
-            best, best_norm = y, ny
+            best, best_norm = (y, ry), ny
         alpha *= 0.5
-    return y if best is None else best  # every |r| NaN: the shortest step, whose NaN Newton reports
+    return (y, ry) if best is None else best  # every |r| NaN: the shortest step, whose NaN Newton reports
