@@ -226,6 +226,7 @@ class Implicit:
         sup0 = np.asarray(model.disc.supports[0])
         diag = np.arange(n)[:, None]
         self.pattern = _pattern([sup0] + [s for s, _ in self.terms] + [diag], n, self.free)
+        self._csr_rows = np.repeat(np.arange(self.pattern.n), np.diff(self.pattern.indptr)).astype(np.int32)
         pts = np.asarray(model.mesh.points)
         self.xtol = float(tol) * float(np.linalg.norm(pts.max(0) - pts.min(0)))
         self._mass = jnp.asarray(np.repeat(np.asarray(model.disc.mass, np.float64), 3).reshape(n, 3), dtype)
@@ -310,15 +311,14 @@ class Implicit:
 
         def cond(c):
             _, res, k = c
-            return (k < self.max_refine) & (jnp.max(jnp.abs(res)) > tol)
+            return (k == 0) | ((k <= self.max_refine) & (jnp.max(jnp.abs(res)) > tol))
 
-        def body(c):
+        def body(c):  # the first pass is the plain solve y = A⁻¹b: op is traced once
             y, res, k = c
             y = y + solve(res)
             return y, b - op(y), k + 1
 
-        y0 = solve(b)
-        y, _, _ = jax.lax.while_loop(cond, body, (y0, b - op(y0), jnp.asarray(0, jnp.int32)))
+        y, _, _ = jax.lax.while_loop(cond, body, (jnp.zeros_like(b), b, jnp.asarray(0, jnp.int32)))
         return y
 
     # ------------------------------------------------------------------ one step
@@ -361,12 +361,18 @@ class Implicit:
             return self._free_vec(self.residual(x, hx, hv, p, t, dt, alpha))
 
         _, dr = jax.jvp(r_in, (hx, hv, p, t, dt), (dhx, dhv, dp, dt_t, ddt))
-        if self.exact_tangent:  # factorise ∂R/∂x at x* itself: the refinement then ends at once
-            m = self.factor(self.tangent_values(x, hx, p, t, dt, alpha))
+        if self.exact_tangent:  # factorise ∂R/∂x at x* itself: the refinement then ends at once,
+            vals = self.tangent_values(x, hx, p, t, dt, alpha)  # and its matvec is the CSR product
+            m = self.factor(vals)
+            rows, cols = jnp.asarray(self._csr_rows), jnp.asarray(self.pattern.indices, jnp.int32)
 
-        def matvec(u):
-            return jax.jvp(lambda y: self._free_vec(self.residual(self._embed(x, y), hx, hv, p, t, dt, alpha)),
-                           (xf,), (u,))[1]
+            def matvec(u):  # = the jvp of R in x (the same jacfwd blocks), a few ops instead of R's graph
+                return jax.ops.segment_sum(vals * u[cols], rows, num_segments=self.pattern.n,
+                                           indices_are_sorted=True)
+        else:
+            def matvec(u):
+                return jax.jvp(lambda y: self._free_vec(self.residual(self._embed(x, y), hx, hv, p, t, dt, alpha)),
+                               (xf,), (u,))[1]
 
         du = jax.lax.custom_linear_solve(
             matvec, -dr,
