@@ -110,11 +110,32 @@ def refinement(st, h):
                           min_removed_share=pick("min_removed_share", 0.5))
 
 
+def based_patches(st):
+    """``[(label, base mesh, Refinement)]`` of ``study.based_patches``: each entry a table with
+    ``spacing``, ``base_level`` (the LV level the patch sits on: the body's global motion from the
+    finer base, the contact from the particles) and any of :func:`refinement`'s keys as scalars."""
+    out = []
+    for i, e in enumerate(st.get("based_patches", [])):
+        if st.get("body") != "lv" or "spacing" not in e or "base_level" not in e:
+            raise ValueError(f"study.based_patches[{i}]: needs body = 'lv', 'spacing' and 'base_level', got {e}")
+        h, lev = float(e["spacing"]), int(e["base_level"])
+        keys = {k: v for k, v in e.items() if k not in ("spacing", "base_level")}
+        out.append((f"level {lev} FE + EFG h={h:g}", hf.shapes.lv_ellipsoid(level=lev),
+                    refinement({**st, **keys, "spacings": [h]}, h)))
+    return out
+
+
 def probe_nodes(coarse, cfg):
     """``(P, 3)`` the coarse nodes within ``study.probe_radius`` of the tool's final centre (nested
     meshes contain them: the points where every variant is compared)."""
     X = np.asarray(coarse.points)
     return X[np.linalg.norm(X - np.asarray(cfg["tool"]["centers"][-1]), axis=1) < cfg["study"]["probe_radius"]]
+
+
+def push_direction(cfg):
+    """``(3,)`` the unit direction of the tool's push: its first two key centres."""
+    c = np.asarray(cfg["tool"]["centers"], float)
+    return (c[1] - c[0]) / np.linalg.norm(c[1] - c[0])
 
 
 def sizes(label, mesh, model):
@@ -216,8 +237,7 @@ def run_variant(label, mesh, cfg, refinement=None, centre=None, repeats=None, dt
     reaction = -np.asarray(f_tool.sum(axis=1))
     # the reaction along the push direction: for the block (push along −z) its −z component
     # would flip the sign of the old reaction_z, so the block keeps z
-    c = np.asarray(cfg["tool"]["centers"], float)
-    push = (c[1] - c[0]) / np.linalg.norm(c[1] - c[0])
+    push = push_direction(cfg)
     F = reaction @ push if st.get("body", "block") == "lv" else reaction[:, 2]
     xs = traj.x
     if model.patch is not None:  # FE nodes under the patch take the particles' field (MLS at rest)
@@ -270,6 +290,8 @@ def main(argv=None):
         rows.append(run_variant(f"uniform FE h={h:g}", fine, cfg))
     for h in st.get("extra_spacings", []):  # patches finer than every affordable uniform mesh
         rows.append(run_variant(f"coarse FE + EFG h={h:g}", coarse, cfg, refinement(st, h)))
+    for label, base, ref in based_patches(st):  # patches on a refined base mesh
+        rows.append(run_variant(label, base, cfg, ref))
     # probes: coarse nodes near the contact; nested meshes contain them
     probes = probe_nodes(coarse, cfg)
     limit = None

@@ -31,8 +31,8 @@ import heartfem as hf
 from heartfem import efg
 from heartfem.static import solve_static
 
-from .multiresolution import (ROOT, _scene, cached_reference, errors, meshes, open_study, patch_centre,
-                              probe_displacements, probe_nodes, refinement, richardson, sizes)
+from .multiresolution import (ROOT, _scene, based_patches, cached_reference, errors, meshes, open_study, patch_centre,
+                              probe_displacements, probe_nodes, push_direction, refinement, richardson, sizes)
 
 
 def solve_variant(label, mesh, cfg, ref=None):
@@ -43,8 +43,7 @@ def solve_variant(label, mesh, cfg, ref=None):
     st, m, sc = cfg["study"], cfg["material"], cfg.get("static", {})
     th = hf.Params(m["lam"], m["mu"], m["phi"], m["psi"])
     model = _scene(mesh, cfg, ref, patch_centre(mesh, cfg) if ref else None).compile(st["integrator"])
-    c = np.asarray(cfg["tool"]["centers"], float)
-    push = (c[1] - c[0]) / np.linalg.norm(c[1] - c[0])
+    push = push_direction(cfg)
     t_end = float(cfg["tool"]["times"][1])
     tic = time.perf_counter()
     res = solve_static(model, th, t=t_end, load_steps=int(sc.get("steps", 4)), ramp="time", tol=float(sc.get("tol", 1e-8)))
@@ -82,7 +81,9 @@ def main(argv=None):
     seq = levels[-3:]
     u_lim, p_u = richardson(*(probe_displacements(r, probes, r["_t"]) for r in seq))
     F_lim, p_F = richardson(*(r["_F"] for r in seq))
+    based = [cached(label, base, ref) for label, base, ref in based_patches(st)]
     rows = [levels[0]] + [r for pair in zip(patches, levels[1:]) for r in pair]
+    rows = rows[:-1] + based + rows[-1:]
     table = errors(rows[:-1], rows[-1], probes, limit=(u_lim, F_lim))
     print(f"Richardson limit of {[r['label'] for r in seq]}: observed order {p_u:.2f} (displacements), "
           f"{p_F:.2f} (reaction); reaction limit {F_lim[0]:.4g}")

@@ -11,7 +11,7 @@ from .jacobian import element_jacobians, force_jacobian, nodal_blocks
 from .material import SVK, Params, get_law, lame_from_young, young_poisson
 from .invertible import ClampedSVK
 from .mesh import MeshError, MeshQuality, TetMesh, cavity_volume, read_mesh, write_mesh
-from .scene import Model, Scene, StabilityError, Trajectory, simulate
+from .scene import Model, Modes, Scene, StabilityError, Trajectory, simulate
 from . import shapes
 from .config import ConfigError, RunConfig, load_config
 from .io import read_hdf5, write_hdf5, write_xdmf
@@ -26,6 +26,6 @@ __all__ = [
     "element_jacobians", "nodal_blocks", "force_jacobian",
     "State", "ForwardEuler", "SymplecticEuler", "SemiImplicit", "courant_dt", "get_integrator",
     "Gravity", "FixedNodes", "NodalLoad", "Pressure", "SphereTool",
-    "Scene", "Model", "Trajectory", "simulate", "StabilityError",
+    "Scene", "Model", "Modes", "Trajectory", "simulate", "StabilityError",
     "ConfigError", "RunConfig", "load_config", "write_xdmf", "write_hdf5", "read_hdf5",
 ]

@@ -28,7 +28,7 @@ from .integrators import Integrator, State, courant_dt, get_integrator
 from .jacobian import nodal_blocks
 from .material import Params, get_law
 
-__all__ = ["Scene", "Model", "Trajectory", "simulate", "StabilityError", "DtLimit"]
+__all__ = ["Scene", "Model", "Trajectory", "simulate", "StabilityError", "DtLimit", "Modes"]
 
 
 class StabilityError(ValueError):
@@ -45,6 +45,22 @@ class DtLimit(NamedTuple):
     stable: float
     damped: float
     binding: str
+
+
+class Modes(NamedTuple):
+    """:meth:`Model.modes`: the ``k`` lowest undamped natural modes at rest, ascending.
+
+    ``omega (k,)`` angular frequencies [1/time]; ``shapes (k, n, 3)`` mode shapes over the model's
+    nodes (FE nodes, then particle slots with a patch; zero on held and frozen dofs), mass-normalised
+    (``φᵀ M φ = 1``, M the lumped mass)."""
+
+    omega: np.ndarray
+    shapes: np.ndarray
+
+    @property
+    def periods(self) -> np.ndarray:
+        """``2π/ω (k,)`` [time]."""
+        return 2 * np.pi / self.omega
 
 
 OK, NONFINITE, INVERTED = 0, 1, 2
@@ -286,6 +302,12 @@ class Model:
             self._omega_cache[key] = (K, self.held())
         return self._omega_cache[key]
 
+    def rest_stiffness(self, params):
+        """``(K, held)``: the sparse ``(3n, 3n)`` stiffness ``K = −∂f/∂x`` of the internal force at
+        rest (jacfwd point blocks, float64, node-major) and the ``(n, 3)`` mask of held or frozen
+        components (:meth:`held`); cached per (λ, μ)."""
+        return self._stiffness(params.lam, params.mu)
+
     def held(self) -> np.ndarray:
         """``(n, 3)`` bool: components held by an effect (FixedNodes) or frozen by a patch (the FE
         nodes under it and the unused particle slots) — the degrees of freedom that do not move."""
@@ -323,6 +345,28 @@ class Model:
         if not self.damping or (float(params.phi) == 0.0 and float(params.psi) == 0.0):
             return 0.0
         return self._top("omega", params.phi, params.psi) ** 2
+
+    def modes(self, params, k: int = 6) -> Modes:
+        """The ``k`` lowest natural modes of ``K φ = ω² M φ`` at rest over the free dofs (held and
+        frozen ones excluded): K = −∂f/∂x of the internal force (the sparse jacfwd stiffness, with a
+        patch its point blocks), M the lumped mass; shift-invert Lanczos about 0 (``eigsh``, one
+        sparse LU), float64.  Effects add no stiffness here (a tool at rest is not in contact).
+        Without enough held dofs the rigid motions are the lowest modes (ω ≈ 0)."""
+        import scipy.sparse as sp
+        import scipy.sparse.linalg as spla
+
+        K, fixed = self.rest_stiffness(params)
+        free = np.flatnonzero(~fixed.reshape(-1))
+        if not 0 < k < len(free):
+            raise ValueError(f"modes: k must be between 1 and {len(free) - 1} (free dofs), got {k}")
+        m = np.repeat(np.asarray(self.disc.mass, np.float64), 3)[free]
+        Kf = sp.csc_matrix(K)[free][:, free]
+        v0 = np.random.default_rng(0).standard_normal(len(free))  # ARPACK's default start is random
+        w2, V = spla.eigsh(Kf, k=k, M=sp.diags(m).tocsc(), sigma=0.0, which="LM", v0=v0)
+        order = np.argsort(w2)
+        shapes = np.zeros((k, 3 * self.disc.n_nodes))
+        shapes[:, free] = (V[:, order] / np.sqrt((m[:, None] * V[:, order] ** 2).sum(0))).T
+        return Modes(np.sqrt(np.clip(w2[order], 0.0, None)), shapes.reshape(k, -1, 3))
 
     def spectrum(self, params):
         """:class:`~heartfem.integrators.Spectrum` of this scene at rest (what :meth:`dt_limit` uses)."""

@@ -85,3 +85,29 @@ def test_refinement_takes_per_spacing_quadrature_and_radius():
     assert (mr.refinement(st, 1.5).radius, mr.refinement(st, 0.75).radius) == (5.0, 6.0)
     assert (mr.refinement(st, 1.5).min_removed_share, mr.refinement(st, 0.75).min_removed_share) == (0.1, 0.5)
     assert mr.refinement(dict(st, patch_radius=4.0), 0.75).radius == 4.0  # a scalar serves every spacing
+
+
+def test_based_patches_take_their_own_keys_and_refuse_an_incomplete_entry():
+    st = _lv_cfg()["study"]
+    (label, base, ref), = mr.based_patches(dict(st, based_patches=[
+        {"spacing": 0.75, "base_level": 1, "patch_radius": 4.0, "subdivisions": 0, "min_removed_share": 0.1}]))
+    assert label == "level 1 FE + EFG h=0.75" and base.n_tets == 10920
+    assert (ref.spacing, ref.radius, ref.subdivisions, ref.min_removed_share) == (0.75, 4.0, 0, 0.1)
+    assert ref.gauss == st["gauss"]  # what the entry leaves out comes from the study
+    with pytest.raises(ValueError, match=r"based_patches\[0\].*base_level"):
+        mr.based_patches(dict(st, based_patches=[{"spacing": 0.75}]))
+
+
+def test_mode_clusters_and_mac_see_through_a_rotated_degenerate_pair():
+    from experiments.multiresolution_modes import clusters, mac
+
+    assert clusters([1.0, 1.005, 2.0, 3.0, 3.01]) == [[0, 1], [2], [3, 4]]
+    rng = np.random.default_rng(0)
+    psi = np.linalg.qr(rng.normal(size=(30, 3)))[0].T.reshape(3, 10, 3)  # three orthonormal modes
+    c, s = np.cos(0.7), np.sin(0.7)
+    phi = np.stack([c * psi[0] + s * psi[1], -s * psi[0] + c * psi[1], -2.0 * psi[2]])  # the pair rotated
+    idx = (np.arange(10), np.arange(10))
+    M = mac(phi, psi, idx)
+    np.testing.assert_allclose(M[:2, :2].sum(axis=1), 1.0, atol=1e-12)  # each lies in the pair's plane
+    assert M[0, 0] < 0.7 and M[2, 2] == pytest.approx(1.0) and M[2, :2].max() < 1e-12  # scale-free
+    np.testing.assert_allclose(mac(psi, psi, idx), np.eye(3), atol=1e-12)

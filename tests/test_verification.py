@@ -2,29 +2,20 @@
 
 import numpy as np
 import pytest
-import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 import heartfem as hf
-from heartfem.discretize import lumped_masses
 from heartfem.static import solve_static
 
 
 def _first_longitudinal_frequency(mesh, lam, mu, rho=1.0):
     """Lowest mode of K φ = ω² M φ (lumped M, clamped bottom) whose kinetic energy is mostly axial (> 90 %)."""
-    K = -hf.force_jacobian(mesh, hf.Params(lam, mu))
-    m = np.repeat(lumped_masses(mesh.points, mesh.tets, rho), 3)
-    fixed = np.repeat(np.isin(np.arange(mesh.n_nodes), mesh.node_set("bottom")), 3)
-    free = ~fixed
-    w2, V = spla.eigsh(K[free][:, free].tocsc(), k=12, M=sp.diags(m[free]).tocsc(), sigma=0, which="LM")
-    order = np.argsort(w2)
-    for i in order:
-        u = np.zeros(3 * mesh.n_nodes)
-        u[free] = V[:, i]
-        u3, mm = u.reshape(-1, 3), m.reshape(-1, 3)
-        axial = (mm[:, 2] * u3[:, 2] ** 2).sum() / (mm * u3**2).sum()
-        if axial > 0.9:
-            return np.sqrt(w2[i]) / (2 * np.pi)
+    model = hf.Scene(mesh, (hf.FixedNodes("bottom"),), density=rho, damping=False, dtype="float64").compile()
+    modes = model.modes(hf.Params(lam, mu), k=12)
+    m = np.asarray(model.disc.mass)[:, None]
+    for w, u in zip(modes.omega, modes.shapes):
+        assert np.isclose((m * u**2).sum(), 1.0)  # mass-normalised
+        if (m[:, 0] * u[:, 2] ** 2).sum() > 0.9:
+            return w / (2 * np.pi)
     raise AssertionError("no longitudinal mode among the 12 lowest")
 
 
@@ -36,6 +27,14 @@ def test_clamped_free_column_first_longitudinal_frequency(x64):
     assert abs(errs[-1]) < 0.02
     assert all(e < 0 for e in errs)  # lumped mass converges from below (MODEL.md §8)
     assert abs(errs[-1]) < abs(errs[0])
+
+
+def test_modes_refuse_a_count_outside_the_free_dofs(x64):
+    model = hf.Scene(hf.shapes.column(1), (hf.FixedNodes("bottom"),), damping=False, dtype="float64").compile()
+    n_free = int((~model.held()).sum())
+    for k in (0, n_free):
+        with pytest.raises(ValueError, match=f"k must be between 1 and {n_free - 1}"):
+            model.modes(hf.Params(1.0, 1.0), k=k)
 
 
 def _lame_sphere(level, a=1.0, b=2.0, E=1000.0, nu=0.3, p=1.0, **kw):
