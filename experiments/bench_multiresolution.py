@@ -3,7 +3,8 @@
     python -m experiments.bench_multiresolution [configs/multiresolution_lv.toml] [--rounds 7] [--steps 300]
 
 For each particle spacing of the multiresolution study's config (``study.spacings``): the patched
-coarse model and the uniformly refined one at the same spacing (``study.levels`` for the LV,
+coarse model (and each ``study.based_patches`` entry of that spacing: a patch on a refined base)
+and the uniformly refined one at the same spacing (``study.levels`` for the LV,
 column(1/h) for the block), each at the study's Δt (``dt_fraction`` × its Δt limit).  A round
 times ``steps`` steps of every model once (``heartfem.simulate``, one save, after compilation),
 in turn, so that a drifting, shared machine favours none; the median over ``rounds`` rounds of
@@ -32,14 +33,19 @@ from experiments import multiresolution as mr
 
 
 def models(cfg):
-    """[(spacing, label, model)] — per spacing the patched coarse model, then the uniform one."""
+    """[(spacing, kind, model)] — per spacing the patched coarse model ("patch"), the uniform one
+    ("uniform"), and each of ``study.based_patches`` at that spacing (kind: its label)."""
     st = cfg["study"]
     coarse, uniform, _ = mr.meshes(st)
+    based = mr.based_patches(st)
     out = []
     for h, mesh in zip(st["spacings"], uniform):
         ref = mr.refinement(st, h)
         out.append((h, "patch", mr._scene(coarse, cfg, ref, mr.patch_centre(coarse, cfg)).compile(st["integrator"])))
         out.append((h, "uniform", mr._scene(mesh, cfg).compile(st["integrator"])))
+        for label, base, bref in based:
+            if bref.spacing == float(h):
+                out.append((h, label, mr._scene(base, cfg, bref, mr.patch_centre(base, cfg)).compile(st["integrator"])))
     return out
 
 
@@ -68,20 +74,22 @@ def main(argv=None):
             r["step_s"].append((time.perf_counter() - tic) / args.steps)
     rows = []
     for h in st["spacings"]:
-        p, u = [r for r in runs if r["spacing"] == h]
-        cost = {r["kind"]: float(np.median(r["step_s"])) / r["dt"] for r in (p, u)}
-        per_round = np.asarray(p["step_s"]) / p["dt"] / (np.asarray(u["step_s"]) / u["dt"])
-        rows.append({
-            "spacing": h,
-            "patch_step_us": 1e6 * float(np.median(p["step_s"])), "uniform_step_us": 1e6 * float(np.median(u["step_s"])),
-            "patch_dt": p["dt"], "uniform_dt": u["dt"],
-            "patch_wall_per_sim_second": cost["patch"], "uniform_wall_per_sim_second": cost["uniform"],
-            "cost_ratio": cost["patch"] / cost["uniform"],
-            "cost_ratio_per_round": [float(q) for q in per_round],
-        })
-        print(f"h={h:g}: patch {rows[-1]['patch_step_us']:.0f} us/step at dt {p['dt']:.3g}, uniform "
-              f"{rows[-1]['uniform_step_us']:.0f} us/step at dt {u['dt']:.3g}: cost ratio {rows[-1]['cost_ratio']:.3f} "
-              f"(rounds {per_round.min():.3f}-{per_round.max():.3f})", flush=True)
+        here = [r for r in runs if r["spacing"] == h]
+        u = next(r for r in here if r["kind"] == "uniform")
+        for p in (r for r in here if r["kind"] != "uniform"):
+            cost = {k: float(np.median(r["step_s"])) / r["dt"] for k, r in (("patch", p), ("uniform", u))}
+            per_round = np.asarray(p["step_s"]) / p["dt"] / (np.asarray(u["step_s"]) / u["dt"])
+            rows.append({
+                "spacing": h, "patch": p["kind"],
+                "patch_step_us": 1e6 * float(np.median(p["step_s"])), "uniform_step_us": 1e6 * float(np.median(u["step_s"])),
+                "patch_dt": p["dt"], "uniform_dt": u["dt"],
+                "patch_wall_per_sim_second": cost["patch"], "uniform_wall_per_sim_second": cost["uniform"],
+                "cost_ratio": cost["patch"] / cost["uniform"],
+                "cost_ratio_per_round": [float(q) for q in per_round],
+            })
+            print(f"h={h:g} {p['kind']}: {rows[-1]['patch_step_us']:.0f} us/step at dt {p['dt']:.3g}, uniform "
+                  f"{rows[-1]['uniform_step_us']:.0f} us/step at dt {u['dt']:.3g}: cost ratio {rows[-1]['cost_ratio']:.3f} "
+                  f"(rounds {per_round.min():.3f}-{per_round.max():.3f})", flush=True)
     out = Path(args.out) if args.out else mr.ROOT / "results" / cfg.get("name", "multiresolution")
     out.mkdir(parents=True, exist_ok=True)
     doc = {"config": args.config, "rounds": args.rounds, "steps": args.steps, "machine": platform.processor() or
