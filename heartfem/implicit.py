@@ -19,7 +19,10 @@ Derivatives. A step is a ``jax.custom_jvp``: its tangent is the implicit-functio
 per tangent, no differentiation through the Newton iterations. So ``jax.jacfwd`` of anything
 computed from a trajectory with respect to four parameters costs about one extra Newton iteration
 per step, and stores no trajectory. The solve is a ``lax.custom_linear_solve`` whose transpose
-is the SuperLU solve with ``trans="T"``, so reverse mode (``jax.grad``) works too.
+is the SuperLU solve with ``trans="T"``, so reverse mode (``jax.grad``) works too; its matvec is
+the CSR product with the tangent assembled at x* (the same jacfwd blocks), not a jvp of R —
+which would put R's whole graph into every derivative twice more (identify's residual Jacobian:
+18.4 k → 10.4 k HLO lines, 19 → 10 s of XLA compile).
 
 Failure is a status, not an exception, inside jit (STYLE.md, after diffrax): each saved frame
 reports the most Newton iterations a step in it used (``max_iter + 1`` means a step did not
@@ -331,39 +334,56 @@ class Implicit:
         within a step, and from one step to the next, the tangent changes little, so most
         iterations cost one residual and one solve with a memoised factorisation.
         """
+        return self._chord_newton(guess, mat, hx, hv, p, t, dt, alpha, tangent_at_end=False)
 
-        def cond(c):
-            _, _, it, step, _ = c
+    def _chord_newton(self, guess, mat, hx, hv, p, t, dt, alpha, *, tangent_at_end: bool):
+        """:meth:`_newton`; with ``tangent_at_end`` one more pass of the loop assembles (and
+        factorises) ∂R/∂x at x* and returns it as the matrix, x and the iteration count unchanged —
+        the derivative's exact tangent from the loop's own assembly, so the graph holds one copy
+        of the jacfwd blocks, not two."""
+
+        def going(it, step):
             return (it < self.max_iter) & (step > self.xtol)
 
+        def cond(c):
+            _, _, it, step, _, ended = c
+            return going(it, step) | (tangent_at_end & ~ended)
+
         def body(c):
-            x, m, it, step_prev, slow = c
-            m = jax.lax.cond(slow, lambda: self.factor(self.tangent_values(x, hx, p, t, dt, alpha)), lambda: m)
-            r = self._free_vec(self.residual(x, hx, hv, p, t, dt, alpha))
-            dx = self._linear_solve(m, -r)
+            x, m, it, step_prev, slow, _ = c
+            ending = ~going(it, step_prev)  # only reached with tangent_at_end: assemble at x*, do not step
+            m = jax.lax.cond(slow | ending, lambda: self.factor(self.tangent_values(x, hx, p, t, dt, alpha)), lambda: m)
+
+            def newton_step():
+                return self._linear_solve(m, -self._free_vec(self.residual(x, hx, hv, p, t, dt, alpha)))
+
+            dx = jax.lax.cond(ending, lambda: jnp.zeros(self.free.size, x.dtype), newton_step) if tangent_at_end \
+                else newton_step()
             step = jnp.max(jnp.abs(dx))
             step = jnp.where(jnp.isfinite(step), step, 0.0)  # a NaN ends the loop; the caller sees it
-            return self._embed(x, self._free_vec(x) + dx), m, it + 1, step, step > self.contraction * step_prev
+            x_new = self._embed(x, self._free_vec(x) + dx)
+            return (jnp.where(ending, x, x_new), m, jnp.where(ending, it, it + 1), jnp.where(ending, step_prev, step),
+                    step > self.contraction * step_prev, ending)
 
         inf = jnp.asarray(jnp.inf, guess.dtype)
         fresh = ~jnp.all(jnp.isfinite(mat[0]))
-        x, m, it, step, _ = jax.lax.while_loop(cond, body, (guess, mat, jnp.asarray(0, jnp.int32), inf, fresh))
+        init = (guess, mat, jnp.asarray(0, jnp.int32), inf, fresh, jnp.asarray(False))
+        x, m, it, step, _, _ = jax.lax.while_loop(cond, body, init)
         bad = (step > self.xtol) | ~jnp.all(jnp.isfinite(x))
         return x, jnp.where(bad, self.max_iter + 1, it).astype(x.dtype), m
 
     def _newton_jvp(self, primals, tangents):
         guess, mat, hx, hv, p, t, dt, alpha = primals  # guess, chord matrix and α carry no tangent
         _, _, dhx, dhv, dp, dt_t, ddt, _ = tangents
-        x, it, m = self._solve(*primals)
+        x, it, m = self._chord_newton(*primals, tangent_at_end=self.exact_tangent)
         xf = self._free_vec(x)
 
         def r_in(hx, hv, p, t, dt):
             return self._free_vec(self.residual(x, hx, hv, p, t, dt, alpha))
 
         _, dr = jax.jvp(r_in, (hx, hv, p, t, dt), (dhx, dhv, dp, dt_t, ddt))
-        if self.exact_tangent:  # factorise ∂R/∂x at x* itself: the refinement then ends at once,
-            vals = self.tangent_values(x, hx, p, t, dt, alpha)  # and its matvec is the CSR product
-            m = self.factor(vals)
+        if self.exact_tangent:  # m is ∂R/∂x at x* itself: the refinement then ends at once,
+            vals = m[0]  # and its matvec is the CSR product
             rows, cols = jnp.asarray(self._csr_rows), jnp.asarray(self.pattern.indices, jnp.int32)
 
             def matvec(u):  # = the jvp of R in x (the same jacfwd blocks), a few ops instead of R's graph
