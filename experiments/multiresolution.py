@@ -262,6 +262,16 @@ def open_study(config, out):
     return cfg, out, cfg.get("name", "multiresolution")
 
 
+def lv_study(doc: str, argv=None):
+    """``open_study`` from the command line of a study on the LV config (``config`` positional,
+    default configs/multiresolution_lv.toml; ``--out``, default results/multiresolution_lv)."""
+    ap = argparse.ArgumentParser(description=doc.splitlines()[0])
+    ap.add_argument("config", nargs="?", default=str(ROOT / "configs" / "multiresolution_lv.toml"))
+    ap.add_argument("--out", default="results/multiresolution_lv")
+    args = ap.parse_args(argv)
+    return open_study(args.config, args.out)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("config", nargs="?", default=str(ROOT / "configs" / "multiresolution.toml"))

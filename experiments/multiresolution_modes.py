@@ -21,7 +21,6 @@ LU).  Writes ``<name>-modes.csv`` and ``<name>-modes.json``.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import time
@@ -34,7 +33,7 @@ import scipy.sparse.linalg as spla
 import heartfem as hf
 from heartfem import efg
 
-from .multiresolution import ROOT, _scene, based_patches, open_study, patch_centre, push_direction, refinement, sizes
+from .multiresolution import _scene, based_patches, lv_study, patch_centre, push_direction, refinement, sizes
 
 
 def variant_modes(label, mesh, cfg, ref=None, k=6):
@@ -106,11 +105,7 @@ def clusters(omega, rel=0.02):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("config", nargs="?", default=str(ROOT / "configs" / "multiresolution_lv.toml"))
-    ap.add_argument("--out", default="results/multiresolution_lv")
-    args = ap.parse_args(argv)
-    cfg, out, name = open_study(args.config, args.out)
+    cfg, out, name = lv_study(__doc__, argv)
     st, mc = cfg["study"], cfg.get("modes", {})
     k = int(mc.get("k", 6))
     lv = hf.shapes.lv_ellipsoid

@@ -19,7 +19,6 @@ Writes ``<name>-static.csv`` and ``<name>-static.json``.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import time
@@ -31,7 +30,7 @@ import heartfem as hf
 from heartfem import efg
 from heartfem.static import solve_static
 
-from .multiresolution import (ROOT, _scene, based_patches, cached_reference, errors, meshes, open_study, patch_centre,
+from .multiresolution import (_scene, based_patches, cached_reference, errors, meshes, lv_study, patch_centre,
                               probe_displacements, probe_nodes, push_direction, refinement, richardson, sizes)
 
 
@@ -59,11 +58,7 @@ def solve_variant(label, mesh, cfg, ref=None):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("config", nargs="?", default=str(ROOT / "configs" / "multiresolution_lv.toml"))
-    ap.add_argument("--out", default="results/multiresolution_lv")
-    args = ap.parse_args(argv)
-    cfg, out, name = open_study(args.config, args.out)
+    cfg, out, name = lv_study(__doc__, argv)
     st = cfg["study"]
     coarse, uniform, _ = meshes(st)
     common = {"material": cfg["material"], "tool": cfg["tool"], "fixed": st.get("fixed", "bottom"),
