@@ -161,6 +161,23 @@ def test_coupled_scene_energy_bounded_below_stability_limit(x64):
     assert e[-fifth:].max() < 1.1 * e[:fifth].max() and e.max() < 3 * e[0]
 
 
+def test_coupled_scene_has_no_spurious_low_modes(x64):
+    """The patch (one Gauss point a cell: the under-integrated case) adds no soft, zero-energy
+    modes: none of the coupled column's 6 lowest modes is below 0.9× the twice finer FE column's
+    (0.94× at the closest), and its two bending modes stay the coarse column's (the particles
+    refine the top, not the bending; 1.5 % stiffer)."""
+    _, model = _coupled_model(effects=(hf.FixedNodes("bottom"),), gauss=1)
+    th = hf.Params(250.0, 100.0, 0.0, 0.0)
+
+    def fe_omega(n):
+        return hf.Scene(hf.shapes.column(n), (hf.FixedNodes("bottom"),), damping=False,
+                        dtype="float64").compile().modes(th, k=6).omega
+
+    w, coarse, fine = model.modes(th, k=6).omega, fe_omega(2), fe_omega(4)
+    assert np.all(w > 0.9 * fine), (w, fine)
+    np.testing.assert_allclose(w[:2], coarse[:2], rtol=0.03)
+
+
 def test_moving_the_patch_reuses_the_compiled_step_and_round_trips_fields(x64, rng):
     tool = hf.SphereTool(radius=0.3, stiffness=50.0, times=(0.0, 1.0), centers=((0.5, 0.5, 4.3), (0.5, 0.5, 3.9)))
     mesh, model = _coupled_model(damping=True, effects=(hf.FixedNodes("bottom"), tool))
