@@ -19,10 +19,11 @@ Derivatives. A step is a ``jax.custom_jvp``: its tangent is the implicit-functio
 per tangent, no differentiation through the Newton iterations. So ``jax.jacfwd`` of anything
 computed from a trajectory with respect to four parameters costs about one extra Newton iteration
 per step, and stores no trajectory. The solve is a ``lax.custom_linear_solve`` whose transpose
-is the SuperLU solve with ``trans="T"``, so reverse mode (``jax.grad``) works too; its matvec is
-the CSR product with the tangent assembled at x* (the same jacfwd blocks), not a jvp of R —
-which would put R's whole graph into every derivative twice more (identify's residual Jacobian:
-18.4 k → 10.4 k HLO lines, 19 → 10 s of XLA compile).
+is the SuperLU solve with ``trans="T"``, so reverse mode (``jax.grad``) works too.  That tangent
+at x* is assembled by one more pass of the Newton loop (the loop's own jacfwd blocks, not a second
+copy of them), and the solve's matvec is its CSR product, not a jvp of R (which would put R's whole
+graph into every derivative twice more): identify's residual Jacobian went from 18.4 k to 7.9 k
+HLO lines and from 19 to 8 s of XLA compile.
 
 Failure is a status, not an exception, inside jit (STYLE.md, after diffrax): each saved frame
 reports the most Newton iterations a step in it used (``max_iter + 1`` means a step did not
