@@ -33,7 +33,8 @@ import scipy.sparse.linalg as spla
 import heartfem as hf
 from heartfem import efg
 
-from .multiresolution import _scene, based_patches, lv_study, patch_centre, push_direction, refinement, sizes
+from .multiresolution import (_scene, based_patches, lv_study, patch_centre, push_direction, refinement, richardson,
+                              sizes)
 
 
 def variant_modes(label, mesh, cfg, ref=None, k=6):
@@ -108,10 +109,10 @@ def main(argv=None):
     cfg, out, name = lv_study(__doc__, argv)
     st, mc = cfg["study"], cfg.get("modes", {})
     k = int(mc.get("k", 6))
-    lv = hf.shapes.lv_ellipsoid
-    coarse = lv(**st.get("lv_options", {})) if st.get("body") == "lv" else None
-    if coarse is None:
+    if st.get("body") != "lv":
         raise SystemExit("multiresolution_modes: study.body must be 'lv'")
+    lv = hf.shapes.lv_ellipsoid
+    coarse = lv(**st.get("lv_options", {}))
     levels = [int(q) for q in mc.get("levels", st["levels"])]
     rows = [variant_modes("coarse FE", coarse, cfg, k=k)]
     for h in st["spacings"]:
@@ -141,12 +142,16 @@ def main(argv=None):
     if len(fe) == 3:  # per mode, where the three levels' modes are the finest's (MAC ≥ 0.9): mode crossings are not
         w = np.array([r["omega"] for r in fe])
         same = np.all(np.array([r["mac_vs_finest"] for r in fe]) >= 0.9, axis=0)
-        ratio = np.abs(w[2] - w[1]) / np.abs(w[1] - w[0])
-        ok = same & (ratio > 0) & (ratio < 1)
-        lim = np.where(ok, w[2] + (w[2] - w[1]) * ratio / np.where(ok, 1 - ratio, 1.0), np.nan)
+        lim, order = [], []
+        for i in range(k):
+            try:
+                wi, pi = richardson(*w[:, i]) if same[i] else (None, None)
+            except ValueError:  # not converging monotonically: no limit
+                wi, pi = None, None
+            lim.append(None if wi is None else float(2 * np.pi / wi))
+            order.append(None if pi is None else float(pi))
         result["limit_from"] = [r["label"] for r in fe]
-        result["period_limit"] = [None if not q else float(2 * np.pi / v) for q, v in zip(ok, lim)]
-        result["omega_order"] = [None if not q else float(-np.log2(v)) for q, v in zip(ok, ratio)]
+        result["period_limit"], result["omega_order"] = lim, order
         print(f"Richardson limit of the periods ({result['limit_from']}): {result['period_limit']}, "
               f"orders {result['omega_order']}")
     (out / f"{name}-modes.json").write_text(json.dumps(result, indent=1))
