@@ -35,8 +35,10 @@ paper gives its results as figures and as solution files on its online tools, no
 digits.  Problem 1: the 23 tip positions of the paper's results figure (all codes, all
 resolutions), as a published benchmark collection keeps them — median 4.1681 mm, range 4.0247 to
 4.1889 (the low ones coarse); 4.17 mm is used, and Thunderbolt.jl's Land 2015 test asserts the
-same (u_z = 3.17 ± 0.02).  Problems 2–3: no digits were found (figures only); their entries are
-``None`` and the script reports heartfem's values and Richardson limits without an error.
+same (u_z = 3.17 ± 0.02).  Problems 2–3: the Simula-FEniCS submission to the benchmark (Taylor–Hood,
+incompressible, axisymmetric, converged to every printed digit), as filed in the benchmark's own
+repository with the other codes' results, which agree on problem 2 within 0.2 % (endo −26.612,
+epi −28.279 mm; problem 3: −12.347, −15.452 mm, where the codes of the earlier round spread 2–3 %).
 
 Every discretization (problem, order, mesh, κ) is one row of ``runs``: mesh size h [mm], tets,
 degrees of freedom, κ, the reported values, Newton iterations and wall time.  For each problem and
@@ -81,12 +83,29 @@ CONSENSUS = {
                   "(referenceData/land1Data.csv, land_problem1_reference_stats.gp: minimum 4.0247, median 4.1681, "
                   "maximum 4.1889 mm; the low values are coarse solutions); Thunderbolt.jl's own Land 2015 test "
                   "(test/validation/land2015.jl) asserts u_z = 3.17 ± 0.02 mm, z = 4.17"},
-    "p2_endo_apex_z": {"value": None, "source": "not found as digits: Land et al. 2015 give the apex positions "
-                                                "of problems 2–3 in figures only (deformed midline, apex zoom); "
-                                                "docs/land2015.md"},
-    "p2_epi_apex_z": {"value": None, "source": "not found as digits (as p2_endo_apex_z)"},
-    "p3_endo_apex_z": {"value": None, "source": "not found as digits (as p2_endo_apex_z)"},
-    "p3_epi_apex_z": {"value": None, "source": "not found as digits (as p2_endo_apex_z)"},
+    # Problems 2–3: the Simula-FEniCS submission to the benchmark (Pezzuto; Taylor–Hood P2/P1, fully
+    # incompressible, axisymmetric, converged to the digits shown from ndiv = 8 to 64), as filed in
+    # the benchmark's own repository (OpenHeartDevelopers/vgurev-mechbench, "problem 2/Simula-FEniCS/
+    # info.txt", "problem 3/Simula-FEniCS/info.txt"; the same tables in finsberg/mechbench,
+    # summary_results.txt).  Other codes of the benchmark's earlier round ("old_results/problem 2/
+    # Summary" there) agree on problem 2 within 0.2 %: Cardioid −26.608 / −28.2766, Johns Hopkins
+    # −26.6186 / −28.3311, the isochoric Q2 runs −26.60 / −28.28 (endo / epi).
+    "p2_endo_apex_z": {
+        "value": -26.612, "others": {"Cardioid": -26.608, "JohnsHopkins": -26.6186, "Sander_N8_isochoric": -26.6023},
+        "source": "Land et al. 2015 problem 2, Simula-FEniCS submission (Taylor–Hood P2/P1, incompressible, "
+                  "axisymmetric, ndiv 16–64): OpenHeartDevelopers/vgurev-mechbench, 'problem 2/Simula-FEniCS/info.txt' "
+                  "(= finsberg/mechbench summary_results.txt); other codes in 'old_results/problem 2/Summary'"},
+    "p2_epi_apex_z": {
+        "value": -28.279, "others": {"Cardioid": -28.2766, "JohnsHopkins": -28.3311, "Sander_N8_isochoric": -28.2805},
+        "source": "as p2_endo_apex_z"},
+    "p3_endo_apex_z": {
+        "value": -12.347,
+        "source": "Land et al. 2015 problem 3, Simula-FEniCS submission (Taylor–Hood P2/P1, incompressible, "
+                  "axisymmetric, ndiv 32–64): OpenHeartDevelopers/vgurev-mechbench, 'problem 3/Simula-FEniCS/info.txt'. "
+                  "The earlier round ('old_results/problem 3/Summary') spread more: Cardioid −12.6466, Johns Hopkins "
+                  "−12.2896 (2–3 % of the apex displacement)"},
+    "p3_epi_apex_z": {"value": -15.452, "source": "as p3_endo_apex_z (Cardioid −15.5465, Johns Hopkins −15.2207 in the "
+                                                  "earlier round)"},
 }
 
 #: Guccione constants of each problem [kPa, -]; pressures [kPa]; active tension [kPa].
@@ -152,19 +171,29 @@ def lv_mesh(level: int, n_trans: int = 1, order: int = 1):
 
 def probe(mesh, x, point) -> np.ndarray:
     """Deformed position [mm] of the material point at rest position ``point``: the positions ``x
-    (N, 3)`` interpolated linearly in the first tet (its four vertices) that contains it (a node,
-    an edge or a face point of these meshes: exact for linear tets)."""
+    (N, 3)`` interpolated with the element's own shape functions in the first tet that contains it
+    (barycentric λ from its four vertices; linear tets: λ; quadratic tets: λ_i(2λ_i − 1) at the
+    vertices and 4 λ_i λ_j at the mid-edge nodes, meshio order 01, 12, 02, 03, 13, 23).  The probed
+    points of the benchmark are nodes, edge points or face points of straight-sided tets, where the
+    vertex λ are exact."""
     P = np.asarray(mesh.points, np.float64)
-    T = np.asarray(mesh.tets)[:, :4]
+    T = np.asarray(mesh.tets)
+    V = T[:, :4]
     q = np.asarray(point, np.float64)
-    A = np.transpose(P[T[:, 1:]] - P[T[:, :1]], (0, 2, 1))  # (E, 3, 3): columns x_k − x_0
-    lam = np.linalg.solve(A, (q - P[T[:, 0]])[..., None])[..., 0]
+    A = np.transpose(P[V[:, 1:]] - P[V[:, :1]], (0, 2, 1))  # (E, 3, 3): columns x_k − x_0
+    lam = np.linalg.solve(A, (q - P[V[:, 0]])[..., None])[..., 0]
     bary = np.concatenate([1.0 - lam.sum(axis=1, keepdims=True), lam], axis=1)
     inside = np.flatnonzero((bary >= -1e-9).all(axis=1))
     if inside.size == 0:
         raise ValueError(f"the point {tuple(point)} lies in no tet of the mesh")
     e = inside[0]
-    return bary[e] @ np.asarray(x, np.float64)[T[e]]
+    b = bary[e]
+    if T.shape[1] == 4:
+        w = b
+    else:
+        edges = ((0, 1), (1, 2), (0, 2), (0, 3), (1, 3), (2, 3))
+        w = np.concatenate([b * (2.0 * b - 1.0), [4.0 * b[i] * b[j] for i, j in edges]])
+    return w @ np.asarray(x, np.float64)[T[e]]
 
 
 def mesh_size(mesh) -> float:
