@@ -55,6 +55,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import anp
 from .elements import p2_jacobians, p2_shape, p2_shape_grad, tet_rule
 from .laws import SVK
 from .rows import sparse_rows
@@ -358,6 +359,7 @@ class Discretization:
     surface: SurfacePoints | None = None
     law: object = dataclasses.field(default=SVK, metadata=dict(static=True))
     frames: tuple = ()
+    nodal: object = None  # heartfem.anp.NodalAverage: the locking-free linear tet (formulation "anp")
 
     @property
     def dtype(self):
@@ -403,6 +405,7 @@ class Discretization:
             active=cast(self.active),
             rest=cast(self.rest),
             frames=tuple(f.astype(dtype) for f in self.frames),
+            nodal=None if self.nodal is None else self.nodal.astype(dtype),
         )
 
 
@@ -470,12 +473,20 @@ def _surface_points(surface, dtype) -> SurfacePoints:
                          length=jnp.asarray((values != 0).sum(axis=1), jnp.int32))
 
 
-def from_mesh(mesh, density: float = 1.0, dtype=jnp.float32, *, quadrature_degree: int = 2) -> Discretization:
+def from_mesh(mesh, density: float = 1.0, dtype=jnp.float32, *, quadrature_degree: int = 2,
+              formulation: str = "standard") -> Discretization:
     """The discretization of a :class:`~heartfem.mesh.TetMesh`: linear tets (one point each, rest
     volumes, β) or quadratic tets (:func:`p2_group` with a rule of ``quadrature_degree``, HRZ
-    masses; module docstring), with lumped masses."""
+    masses; module docstring), with lumped masses.  ``formulation="anp"``: linear tets whose
+    volumetric energy is averaged at the nodes (locking-free, :mod:`heartfem.anp`; pure-JAX force)."""
     if not np.isfinite(density) or density <= 0:
         raise ValueError(f"density must be a positive number, got {density!r}")
+    if formulation not in anp.FORMULATIONS:
+        raise ValueError(f"unknown formulation {formulation!r}; choose one of {list(anp.FORMULATIONS)}")
     tets = np.asarray(mesh.tets)
     group = p2_group(mesh.points, tets, quadrature_degree) if tets.shape[1] == 10 else tet_group(mesh.points, tets)
-    return discretize([group], lumped_masses(mesh.points, tets, density), dtype)
+    disc = discretize([group], lumped_masses(mesh.points, tets, density), dtype)
+    if formulation == "anp":
+        disc = dataclasses.replace(disc, native=None, native_groups=(),
+                                   nodal=anp.build(tets, group.weight, mesh.n_nodes, dtype))
+    return disc

@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from . import _native
+from . import _native, anp
 from .discretize import Discretization, NativeGroup, NativeTets
 from .rows import use_native
 from .laws import Params
@@ -179,6 +179,8 @@ def internal_force(
     """
     if damping and v is None:
         raise ValueError("damping=True needs velocities v")
+    if disc.nodal is not None:  # the locking-free linear tet (heartfem.anp)
+        return anp.internal_force(x, v, params, disc, damping)
     total = None
     groups = list(zip(disc.supports, disc.grads, disc.weights))
     scalar = all(jnp.ndim(q) == 0 for q in params)  # per-element θ (arrays over group 0) take the XLA path
@@ -200,7 +202,9 @@ def internal_force(
 
 def elastic_energy(x: Float[Array, "N 3"], params: Params, disc: Discretization) -> Float[Array, ""]:
     """Total elastic energy ``Σ_q w_q W(F_q)`` [energy] of ``disc.law`` (default St Venant–Kirchhoff,
-    MODEL.md §2)."""
+    MODEL.md §2); of :mod:`heartfem.anp` for its formulation."""
+    if disc.nodal is not None:
+        return anp.energy(x, params, disc)
     total = 0.0
     for g, (sup, grad, w) in enumerate(zip(disc.supports, disc.grads, disc.weights)):
         F = jnp.einsum("qki,qkj->qij", x[sup], grad)

@@ -22,6 +22,7 @@ import numpy as np
 import scipy.sparse as sp
 from jaxtyping import Array, Float
 
+from . import anp
 from .discretize import Discretization, from_mesh
 from .forces import point_forces
 from .laws import Params, elastic_stress, params_like, strain, strain_rate, viscous_stress
@@ -173,13 +174,17 @@ def force_jacobian(mesh, params: Params, density: float = 1.0, x=None, *, v=None
 def disc_force_jacobian(disc: Discretization, x, params: Params, *, chunk: int = 256) -> sp.csr_matrix:
     """Global sparse ``∂f/∂x`` of every quadrature group of ``disc`` (FE and EFG), float64.
 
-    Element blocks come from :func:`element_jacobians` (``jax.jacfwd``), ``chunk`` points at a
+    Element blocks come from :func:`element_jacobians` (``jax.jacfwd``; the ANP formulation's
+    from :func:`heartfem.anp.tangent_blocks`), ``chunk`` points at a
     time so an EFG group's large supports never sit in memory at once.  Zero-weight points
     (switched-off cells, padding) contribute nothing.
     """
     X = jnp.asarray(x, jnp.float64)
     p = params_like(params, (jnp.asarray(q, jnp.float64) for q in params))
     d64 = disc.astype(jnp.float64)
+    if d64.nodal is not None:  # the locking-free tet: its local and star blocks (heartfem.anp)
+        blocks = jax.jit(anp.tangent_blocks, static_argnames=("damping",))(X, p, d64, damping=False)
+        return sum(assemble_sparse(b, sup, disc.n_nodes) for sup, b in blocks).tocsr()
     fn = jax.jit(lambda xg, g, w, *fr: local_jacobians(
         lambda xe, ge, we, *f: point_forces(xe, None, ge, we, p, False, disc.law, *f), xg, g, w, *fr))
     n = 3 * disc.n_nodes

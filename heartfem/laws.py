@@ -224,6 +224,15 @@ class StVenantKirchhoff:
     def piola_correction(self, F: Mat3, params: Params):
         return None
 
+    # the volumetric split W = W_dev(F) + W_vol(m(F)) the locking-free tet averages (heartfem.anp)
+    def volumetric_measure(self, F: Mat3) -> Float[Array, "..."]:
+        """``m = tr E`` (E = ½(FᵀF − I)): the volumetric strain of W's ``(λ/2)(tr E)²`` term."""
+        return 0.5 * (jnp.sum(F * F, axis=(-2, -1)) - 3.0)
+
+    def volumetric_density(self, m, params: Params) -> Float[Array, "..."]:
+        """``W_vol(m) = (λ/2) m²`` — so ``W − W_vol = μ E:E``."""
+        return 0.5 * _p(params.lam) * m * m
+
 
 SVK = StVenantKirchhoff()
 
@@ -493,6 +502,14 @@ class EnergyLaw:
         """First Piola stress ``P = ∂W/∂F (…, 3, 3)`` by ``jax.grad`` (each point's W depends on
         its own F only, so the gradient of the sum is the pointwise gradient)."""
         return jax.grad(lambda G: jnp.sum(self.energy_density(G, params, frame)))(F)
+
+    def volumetric_measure(self, F: Mat3) -> Float[Array, "..."]:
+        """``m = J = det F``: every energy law here is ``W_iso(C̄) + U(J)``."""
+        return jnp.linalg.det(F)
+
+    def volumetric_density(self, m, params) -> Float[Array, "..."]:
+        """``W_vol(J) = U(J)`` (:func:`volumetric_energy`, bulk penalty κ)."""
+        return volumetric_energy(m, _p(params.kappa))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -51,6 +51,10 @@ class Scene:
     linear tets, :func:`heartfem.discretize.quadrature_points` for quadratic ones) — a ``(Q, 3, 3)``
     array (rows f₀, s₀, n₀), ``"lv"`` for the rule-based LV field of :func:`heartfem.fibres.lv_fibres`
     (ENDO/EPI face sets, +60° → −60°), or a mapping of its options (``{"helix_endo": 50, ...}``).
+
+    ``formulation``: ``"standard"`` (one point per linear tet, or the P2 rule), or ``"anp"`` — linear
+    tets whose volumetric energy is averaged at the nodes, locking-free near incompressibility
+    (:mod:`heartfem.anp`; pure-JAX force, FE scenes without a refinement patch).
     """
 
     mesh: object
@@ -62,6 +66,7 @@ class Scene:
     refinement_centre: tuple | None = None
     law: object = "svk"
     fibres: object = None
+    formulation: str = "standard"
 
     def compile(self, integrator="symplectic") -> "Model":
         """A :class:`Model` stepped by ``integrator`` (an :class:`~heartfem.stepping.Integrator` or a
@@ -81,7 +86,9 @@ class Model:
         mesh = scene.mesh
         self.mesh = mesh
         self.n_fe = mesh.n_nodes
-        fe_disc = from_mesh(mesh, scene.density, self.dtype).with_law(self.law)
+        if scene.formulation != "standard" and scene.refinement is not None:
+            raise ValueError(f"formulation {scene.formulation!r} is for FE scenes: this scene has an EFG refinement")
+        fe_disc = from_mesh(mesh, scene.density, self.dtype, formulation=scene.formulation).with_law(self.law)
         if scene.fibres is not None:
             fe_disc = fe_disc.with_frames((frames_from_spec(mesh, scene.fibres, "Scene.fibres",
                                                             quadrature_points(mesh)),))

@@ -47,6 +47,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from .. import anp
 from ..forces import internal_force, point_forces
 from ..jacobian import local_jacobians
 from ..laws import Params, params_like
@@ -233,9 +234,11 @@ class _BoundBDF2(Integrator):
         self.fixed = fixed
         self.free = np.flatnonzero(~fixed.reshape(-1))
         self.terms = [(np.asarray(s), fn, d) for b in model.bound for s, fn, d in b.local_terms() if fn is not None]
-        sup0 = np.asarray(model.disc.supports[0])
+        sup0 = [np.asarray(model.disc.supports[0])]
+        if model.disc.nodal is not None:  # the locking-free tet couples each node's star (heartfem.anp)
+            sup0.append(np.asarray(model.disc.nodal.star))
         diag = np.arange(n)[:, None]
-        self.pattern = _pattern([sup0] + [s for s, _, _ in self.terms] + [diag], n, self.free)
+        self.pattern = _pattern(sup0 + [s for s, _, _ in self.terms] + [diag], n, self.free)
         self._csr_rows = np.repeat(np.arange(self.pattern.n), np.diff(self.pattern.indptr)).astype(np.int32)
         pts = np.asarray(model.mesh.points)
         self.xtol = float(tol) * float(np.linalg.norm(pts.max(0) - pts.min(0)))
@@ -284,7 +287,9 @@ class _BoundBDF2(Integrator):
 
         frame = disc.frame(0)
         fr = () if frame is None else (frame,)  # an anisotropic law's fibre frames, mapped with the elements
-        if all(jnp.ndim(q) == 0 for q in p):
+        if disc.nodal is not None:  # the locking-free tet: local and star blocks of ∂f/∂x, v tied to x
+            blocks = [-b.reshape(-1) for _, b in anp.tangent_blocks(x, p, disc, m.damping, tie=(hx, alpha, dt))]
+        elif all(jnp.ndim(q) == 0 for q in p):
             def elem(xe, he, g, we, *f):
                 return point_forces(xe, (alpha * xe + he) / dt, g, we, p, m.damping, disc.law, *f)
 

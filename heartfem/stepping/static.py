@@ -91,8 +91,11 @@ def equilibrium_equations(model, params, *, dense_limit: int = 4000):
             # matrix in XLA, not summed as scipy matrices chunk by chunk
             K = np.asarray(dense_force_jacobian(model.disc, x, p)) + ext.toarray()
             return K[np.ix_(free, free)]
-        K = assemble_sparse(fe_blocks(x), model.disc.supports[0], n) if model.patch is None else \
-            disc_force_jacobian(model.disc, x, p)
+        if model.disc.nodal is not None:  # the locking-free tet (heartfem.anp): local + star blocks
+            K = disc_force_jacobian(model.disc, x, p)
+        else:
+            K = assemble_sparse(fe_blocks(x), model.disc.supports[0], n) if model.patch is None else \
+                disc_force_jacobian(model.disc, x, p)
         return (K + ext).tocsr()[free][:, free]
 
     return residual, tangent, free
