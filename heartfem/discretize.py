@@ -74,6 +74,7 @@ __all__ = [
     "from_mesh",
     "NativeTets",
     "NativeGroup",
+    "NativeP2",
     "SurfacePoints",
 ]
 
@@ -224,7 +225,8 @@ def consistent_mass(mesh, density: float = 1.0, *, vector: bool = False):
 
 
 def _slot_incidence(support: np.ndarray, n_nodes: int) -> tuple[np.ndarray, np.ndarray]:
-    """CSR incidence of a K=4 group in the native kernel's slot-major numbering.
+    """CSR incidence of a group's slots in the native kernels' slot-major numbering (K = 4: the
+    linear-tet kernel's points; K = 10: the P2 element kernel's tets).
 
     Node a's entries are ``idx[ptr[a]:ptr[a+1]]``, each ``k*Q + q`` for a point q whose slot k
     holds node a.  CSR, not a padded table: an LV apex node sits in hundreds of tets while the
@@ -271,6 +273,37 @@ class NativeGroup:
     offsets: jax.Array
     slot_support: jax.Array
     slot_grad: jax.Array
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class NativeP2:
+    """A quadratic-tet group (``n`` consecutive points per 10-node tet, :func:`p2_group`) for the
+    native element kernel, which gathers a tet's nodes once for all its points.
+
+    ``tets (10, E)`` int32 slot-major (tetra10 order); ``jinv (n, 9, E)``: ``(J⁻¹)_jm`` of the
+    isoparametric map ``J = ∂X/∂ξ`` at point q of tet e in row ``3j + m`` (from it and the rule's
+    ``bary (n, 4)`` the kernel forms ``∇N_k = J⁻ᵀ ∂N_k/∂ξ``: 9 values a point instead of 30);
+    ``wt (n, E)`` the points' rest volumes; slot-major CSR incidence ``inc_ptr (N+1,)``,
+    ``inc_idx (10E,)`` (entries ``k·E + e``, the nodal gather).  ``support (Q,10)``, ``grad (Q,10,3)``,
+    ``weight (Q,)``: the group as the pure-JAX formula (derivatives, non-CPU backends) runs it.
+    ``assembly`` (static): ``"gather"`` (element forces to slot planes, then the CSR node gather,
+    deterministic) or ``"scatter"`` (added straight into the nodal forces)."""
+
+    support: jax.Array
+    grad: jax.Array
+    weight: jax.Array
+    tets: jax.Array
+    jinv: jax.Array
+    wt: jax.Array
+    bary: jax.Array
+    inc_ptr: jax.Array
+    inc_idx: jax.Array
+    assembly: str = dataclasses.field(default="gather", metadata=dict(static=True))
+
+    def astype(self, dtype) -> "NativeP2":
+        return dataclasses.replace(self, grad=self.grad.astype(dtype), weight=self.weight.astype(dtype),
+                                   jinv=self.jinv.astype(dtype), wt=self.wt.astype(dtype), bary=self.bary.astype(dtype))
 
 
 @jax.tree_util.register_dataclass
@@ -331,9 +364,10 @@ class Discretization:
 
     ``supports[g] (Q_g, K_g)`` int32, ``grads[g] (Q_g, K_g, 3)``, ``weights[g] (Q_g,)``;
     ``mass (N,)`` lumped nodal masses; ``native``: group 0 again in the native CPU kernel's layout
-    when it is a linear-tet group (else None); ``native_groups``: the :class:`NativeGroup` layout
-    for the K-slot kernel of each following group — groups 1, 2, … after a linear-tet group 0,
-    else groups 0, 1, … (e.g. quadratic tets, K = 10).  ``n_nodes`` is static.
+    when it is a linear-tet group (else None); ``native_groups``: the native layout of each
+    following group — groups 1, 2, … after a linear-tet group 0, else groups 0, 1, … —
+    :class:`NativeP2` for a quadratic-tet group (the element kernel), else :class:`NativeGroup`
+    (the K-slot kernel, e.g. EFG points).  ``n_nodes`` is static.
 
     Scenes with an EFG patch (:mod:`heartfem.efg`) also carry ``active (N,1)`` — 1 for nodes that
     move, 0 for FE nodes under the patch and unused particle slots, which are frozen — and
@@ -391,7 +425,8 @@ class Discretization:
         if nat is not None:
             nat = dataclasses.replace(nat, grad=nat.grad.astype(dtype), weight=nat.weight.astype(dtype))
         cast = lambda a: None if a is None else a.astype(dtype)  # noqa: E731
-        ngs = tuple(dataclasses.replace(g, grad=g.grad.astype(dtype), weight=g.weight.astype(dtype),
+        ngs = tuple(g.astype(dtype) if isinstance(g, NativeP2) else
+                    dataclasses.replace(g, grad=g.grad.astype(dtype), weight=g.weight.astype(dtype),
                                         slot_grad=g.slot_grad.astype(dtype)) for g in self.native_groups)
         return dataclasses.replace(
             self,
@@ -409,12 +444,65 @@ class Discretization:
         )
 
 
+def _p2_rule_of(g: QuadratureGroup):
+    """``(bary (n,4), jinv (E,n,3,3))`` when ``g`` is a quadratic-tet group of :func:`p2_group` —
+    n consecutive points per tet sharing one support of 10 nodes, whose gradients are
+    ``∇N_k = J⁻ᵀ ∂N_k/∂ξ(λ_q)`` at the points of a :func:`~heartfem.elements.tet_rule` — else None.
+    ``J⁻¹`` is recovered from the gradients by least squares (∂N/∂ξ has rank 3) and the group is
+    taken only when that reproduces every gradient to 1e-10."""
+    Q, K = g.support.shape
+    if K != 10 or Q == 0 or np.any(g.support < 0):
+        return None
+    for degree in (2, 1, 3, 5, 7):
+        bary, _ = tet_rule(degree)
+        n = len(bary)
+        if Q % n:
+            continue
+        E = Q // n
+        sup = g.support.reshape(E, n, 10)
+        if not np.all(sup == sup[:, :1]):
+            continue
+        dN = p2_shape_grad(bary)  # (n,10,3)
+        grad = g.grad.reshape(E, n, 10, 3)
+        jinv = np.einsum("qjk,eqkm->eqjm", np.linalg.pinv(dN), grad)
+        err = np.abs(np.einsum("qkj,eqjm->eqkm", dN, jinv) - grad).max()
+        if err <= 1e-10 * max(np.abs(grad).max(), 1e-300):
+            return bary, jinv
+    return None
+
+
+def _native_p2(g: QuadratureGroup, n_nodes: int, dtype) -> NativeP2 | None:
+    """The :class:`NativeP2` layout of a quadratic-tet group, or None for any other group."""
+    rule = _p2_rule_of(g)
+    if rule is None:
+        return None
+    bary, jinv = rule
+    E, n = jinv.shape[:2]
+    tets = g.support[::n]  # (E,10)
+    ptr, idx = _slot_incidence(tets, n_nodes)
+    return NativeP2(
+        support=jnp.asarray(g.support, jnp.int32),
+        grad=jnp.asarray(g.grad, dtype),
+        weight=jnp.asarray(g.weight, dtype),
+        tets=jnp.asarray(tets.T, jnp.int32),
+        jinv=jnp.asarray(jinv.reshape(E, n, 9).transpose(1, 2, 0), dtype),
+        wt=jnp.asarray(g.weight.reshape(E, n).T, dtype),
+        bary=jnp.asarray(bary, dtype),
+        inc_ptr=jnp.asarray(ptr),
+        inc_idx=jnp.asarray(idx),
+    )
+
+
 def discretize(groups: Sequence[QuadratureGroup], mass: np.ndarray, dtype=jnp.float32, *, active=None,
-               rest=None, surface=None) -> Discretization:
+               rest=None, surface=None, p2_kernel: str = "element") -> Discretization:
     """Stack host groups and masses into a :class:`Discretization` of ``dtype``.
 
     ``active (N,)``, ``rest (N,3)`` and ``surface`` (host ``(nodes (S,K), values (S,K), valid (S,))``,
-    see :class:`SurfacePoints`): optional, for scenes with an EFG patch."""
+    see :class:`SurfacePoints`): optional, for scenes with an EFG patch.  ``p2_kernel``: the native
+    kernel of a quadratic-tet group — ``"element"`` (:class:`NativeP2`, the default) or ``"slots"``
+    (the K-slot group kernel, point by point; kept for comparison, docs/step_cost.md)."""
+    if p2_kernel not in ("element", "slots"):
+        raise ValueError(f"p2_kernel must be 'element' or 'slots', got {p2_kernel!r}")
     mass = np.asarray(mass, dtype=np.float64)
     n_nodes = int(len(mass))
     for g in groups:
@@ -438,6 +526,10 @@ def discretize(groups: Sequence[QuadratureGroup], mass: np.ndarray, dtype=jnp.fl
         )
     native_groups = []
     for g in (groups[1:] if native is not None else groups):
+        p2 = _native_p2(g, n_nodes, dtype) if p2_kernel == "element" else None
+        if p2 is not None:
+            native_groups.append(p2)
+            continue
         sup = np.maximum(g.support, 0)
         off, slot_sup, slot_grad = _ragged_live(sup, g.grad, g.weight)
         native_groups.append(NativeGroup(

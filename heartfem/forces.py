@@ -11,9 +11,10 @@ Two implementations of the same formula:
 * :func:`point_forces` — pure JAX, written component by component so XLA fuses the point
   computation into one loop; it is the reference, works for any group and any backend, and is
   what every derivative (``jax.grad``, ``jax.jacfwd``) goes through.
-* the native CPU kernels (:mod:`heartfem._native`) for the linear-tet group and for K-slot groups
-  (EFG points, quadratic tets with K = 10), used for the primal value on CPU; their ``custom_jvp`` rules differentiate the
-  JAX reference, so derivatives are exactly those of :func:`point_forces`.
+* the native CPU kernels (:mod:`heartfem._native`) for the linear-tet group, for quadratic tets
+  (element by element, :class:`~heartfem.discretize.NativeP2`) and for K-slot groups (EFG
+  points), used for the primal value on CPU; their ``custom_jvp`` rules differentiate the JAX
+  reference, so derivatives are exactly those of :func:`point_forces`.
 
 ``damping`` is a static switch: without it the viscous stress is never traced (DESIGN.md
 decision 3).
@@ -28,7 +29,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from . import _native, anp
-from .discretize import Discretization, NativeGroup, NativeTets
+from .discretize import Discretization, NativeGroup, NativeP2, NativeTets
 from .rows import use_native
 from .laws import Params
 
@@ -126,19 +127,26 @@ def _group_force_xla(x, v, params, support, grad, weight, n_nodes, damping, law=
     return jnp.zeros((n_nodes, 3), fk.dtype).at[support].add(fk)
 
 
-def _native_primal(x, v, p, nat: NativeTets | NativeGroup, damping: bool):
-    """The native kernel of ``nat``'s layout: linear tets, or a K-slot group (EFG points)."""
-    tets = isinstance(nat, NativeTets)
-    name = (_native.TARGETS if tets else _native.GROUP_TARGETS)[jnp.dtype(x.dtype).name]
-    call = jax.ffi.ffi_call(name, jax.ShapeDtypeStruct(x.shape, x.dtype), vmap_method="sequential")
-    if tets:
-        args = (x, v, nat.tets, nat.grad, nat.weight, p, nat.inc_ptr, nat.inc_idx)
+_P2_ASSEMBLY = {"gather": 0, "scatter": 1}
+
+
+def _native_primal(x, v, p, nat: NativeTets | NativeP2 | NativeGroup, damping: bool):
+    """The native kernel of ``nat``'s layout: linear tets, quadratic tets, or a K-slot group."""
+    dt = jnp.dtype(x.dtype).name
+    attrs = dict(damping=damping, min_parallel=_NATIVE_MIN_PARALLEL)
+    if isinstance(nat, NativeTets):
+        name, args = _native.TARGETS[dt], (x, v, nat.tets, nat.grad, nat.weight, p, nat.inc_ptr, nat.inc_idx)
+    elif isinstance(nat, NativeP2):
+        name = _native.P2_TARGETS[dt]
+        args = (x, v, nat.tets, nat.jinv, nat.wt, nat.bary, p, nat.inc_ptr, nat.inc_idx)
+        attrs["assembly"] = _P2_ASSEMBLY[nat.assembly]
     else:
-        args = (x, v, nat.offsets, nat.slot_support, nat.slot_grad, nat.weight, p)
-    return call(*args, damping=damping, min_parallel=_NATIVE_MIN_PARALLEL)
+        name, args = _native.GROUP_TARGETS[dt], (x, v, nat.offsets, nat.slot_support, nat.slot_grad, nat.weight, p)
+    call = jax.ffi.ffi_call(name, jax.ShapeDtypeStruct(x.shape, x.dtype), vmap_method="sequential")
+    return call(*args, **attrs)
 
 
-def _native_reference(x, v, p, nat: NativeTets | NativeGroup, damping: bool):
+def _native_reference(x, v, p, nat: NativeTets | NativeP2 | NativeGroup, damping: bool):
     """The XLA formula on the native layout (for derivatives and non-CPU backends)."""
     if isinstance(nat, NativeTets):
         support, grad = nat.tets.T, nat.grad.T.reshape(nat.weight.shape[0], 4, 3)
@@ -189,7 +197,7 @@ def internal_force(
         p = jnp.stack([jnp.asarray(q, x.dtype) for q in params])
         if disc.native is not None:
             total = _native_force(x, v if damping else x, p, disc.native, damping)
-        for nat in disc.native_groups:  # K-slot groups (EFG points, quadratic tets) on the group kernel
+        for nat in disc.native_groups:  # quadratic tets (element kernel), K-slot groups (EFG points)
             f = _native_force(x, v if damping else x, p, nat, damping)
             total = f if total is None else total + f
         groups = groups[(disc.native is not None) + len(disc.native_groups):]

@@ -1,6 +1,7 @@
 """Native (C++) XLA FFI kernels on the CPU backend: internal forces of linear tets (K = 4,
-slot-major) and of K-slot groups (EFG points, ragged live slots), and the sparse interpolation
-rows of an EFG patch's contact points (interpolate, spread).
+slot-major), of quadratic tets (element by element: 10 nodes gathered once for the element's
+quadrature points), and of K-slot groups (EFG points, ragged live slots), and the sparse
+interpolation rows of an EFG patch's contact points (interpolate, spread).
 
 XLA's CPU backend gathers and scatters element by element (≈1–2 ns per value here) and re-emits a
 fused expression once per output of a concatenation, so the pure-JAX kernel costs 60–170 ns per
@@ -25,7 +26,7 @@ import tempfile
 import warnings
 from pathlib import Path
 
-__all__ = ["available", "load", "TARGETS", "GROUP_TARGETS", "ROW_TARGETS"]
+__all__ = ["available", "load", "TARGETS", "GROUP_TARGETS", "P2_TARGETS", "ROW_TARGETS"]
 
 _SRC = Path(__file__).with_name("tet_forces.cc")
 _FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-ffp-contract=fast", "-fopenmp-simd", "-std=c++17", "-shared",
@@ -33,6 +34,8 @@ _FLAGS = ["-O3", "-march=native", "-fno-math-errno", "-ffp-contract=fast", "-fop
 TARGETS = {"float32": "heartfem_tet_forces_f32", "float64": "heartfem_tet_forces_f64"}
 #: the K-slot (EFG) group kernel, same formula, ragged layout of the live slots
 GROUP_TARGETS = {"float32": "heartfem_group_forces_f32", "float64": "heartfem_group_forces_f64"}
+#: quadratic (10-node) tets element by element: gather once, all the element's points, assemble once
+P2_TARGETS = {"float32": "heartfem_p2_forces_f32", "float64": "heartfem_p2_forces_f64"}
 #: sparse interpolation rows and their transpose (an EFG patch's contact points)
 ROW_TARGETS = {op: {"float32": f"heartfem_{op}_f32", "float64": f"heartfem_{op}_f64"} for op in ("interpolate", "spread")}
 
@@ -74,7 +77,7 @@ def load() -> bool:
     try:
         lib = ctypes.cdll.LoadLibrary(str(_build()))
         rows = [n for t in ROW_TARGETS.values() for n in t.values()]
-        for name in (*TARGETS.values(), *GROUP_TARGETS.values(), *rows):
+        for name in (*TARGETS.values(), *GROUP_TARGETS.values(), *P2_TARGETS.values(), *rows):
             jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, name)), platform="cpu")
     except Exception as exc:  # no compiler, old jaxlib headers...: fall back, loudly
         warnings.warn(f"heartfem native CPU kernel unavailable, using the pure-JAX kernel: {exc}", stacklevel=2)

@@ -9,7 +9,9 @@
 // gather, no scatter conflicts, so node ranges split across threads).
 // Both passes split over XLA's intra-op thread pool when the mesh is large enough.
 //
-// A second entry point, group_forces, runs the same formula on a group with K slots per point
+// p2_forces: quadratic tets element by element (gather 10 nodes once, n points, 30 forces), see
+// p2_block.
+// A further entry point, group_forces, runs the same formula on a group with K slots per point
 // (EFG points: MLS supports of any size) in a ragged layout, see ragged_pass.
 #include <algorithm>
 #include <atomic>
@@ -210,6 +212,97 @@ void ragged_pass(int64_t q0, int64_t q1, const T* __restrict x, const T* __restr
   }
 }
 
+
+// Quadratic (10-node, tetra10 order) tets, one element at a time: gather the element's 10 nodes
+// once, evaluate its n quadrature points, accumulate its 30 force components, assemble once.
+// The rest gradients are not stored per (point, node) (30 values a point) but as J^-1 of the
+// isoparametric map at each point (9 values): dN_k/dX = J^-T dN_k/dxi, and with barycentric
+// coordinates lam (lam_0 = 1 - xi - eta - zeta)
+//   G_a = dx/dlam_a = (4 lam_a - 1) x_a + sum_{b != a} 4 lam_b x_ab      (x_ab: mid node of ab)
+//   F = Fxi J^-1,  Fxi[:, j] = G_j - G_0                                 (= sum_k x_k (x) dN_k/dX)
+//   B = P J^-T,  b_j = B[:, j], b_0 = -(b_1 + b_2 + b_3)
+//   f_a += (4 lam_a - 1) b_a,  f_ab += 4 lam_b b_a + 4 lam_a b_b          (= P dN_k/dX)
+// which is exact for curved tets too (J^-1 is that of the curved map at the point), and reads a
+// third of the data of the stored gradients.  Elements go in blocks of kBlock: a block's nodes are
+// gathered into local structure-of-arrays buffers, then each point is one vectorised loop over
+// the block's elements.
+constexpr int kBlock = 32;
+// mid-edge nodes 4..9 of tetra10 (meshio/VTK): edges 01, 12, 02, 03, 13, 23
+constexpr int kEdge[6][2] = {{0, 1}, {1, 2}, {0, 2}, {0, 3}, {1, 3}, {2, 3}};
+
+// F = (G_{1..3} - G_0) J^-1 of the nodal values u (30 rows of a block: node k, component i at
+// row 3k + i) for element e of the block.
+template <typename T>
+__attribute__((always_inline)) inline void p2_deformation(const T (*__restrict u)[kBlock], int64_t e,
+                                                          const T (&c)[4], const T (&d)[4], const T (&Ji)[3][3],
+                                                          T (&Fo)[3][3]) {
+  T G[4][3];
+  for (int a = 0; a < 4; ++a)
+    for (int i = 0; i < 3; ++i) G[a][i] = c[a] * u[3 * a + i][e];
+  for (int m = 0; m < 6; ++m) {
+    const int a = kEdge[m][0], b = kEdge[m][1];
+    for (int i = 0; i < 3; ++i) {
+      const T um = u[3 * (4 + m) + i][e];
+      G[a][i] += d[b] * um;
+      G[b][i] += d[a] * um;
+    }
+  }
+  for (int i = 0; i < 3; ++i)
+    for (int mm = 0; mm < 3; ++mm) {
+      T s = 0;
+      for (int j = 0; j < 3; ++j) s += (G[j + 1][i] - G[0][i]) * Ji[j][mm];
+      Fo[i][mm] = s;
+    }
+}
+
+// Element forces fl[3k + i][e] of the elements [e0, e0 + nb) (nb <= kBlock).
+template <typename T, bool DAMP>
+void p2_block(int64_t e0, int64_t nb, int64_t E, int64_t n, const T* __restrict x, const T* __restrict v,
+              const int32_t* __restrict tets, const T* __restrict jinv, const T* __restrict wt,
+              const T* __restrict bary, T lam, T mu, T phi, T psi, T (&fl)[30][kBlock]) {
+  T xl[30][kBlock], vl[DAMP ? 30 : 1][kBlock];
+  for (int k = 0; k < 10; ++k) {
+    const int32_t* tk = tets + k * E + e0;
+    for (int64_t e = 0; e < nb; ++e) {
+      const int64_t a = 3 * int64_t(tk[e]);
+      for (int i = 0; i < 3; ++i) {
+        xl[3 * k + i][e] = x[a + i];
+        if (DAMP) vl[3 * k + i][e] = v[a + i];
+      }
+    }
+  }
+  for (int r = 0; r < 30; ++r)
+    for (int64_t e = 0; e < nb; ++e) fl[r][e] = T(0);
+  for (int64_t q = 0; q < n; ++q) {
+    T c[4], d[4];
+    for (int a = 0; a < 4; ++a) d[a] = T(4) * bary[4 * q + a], c[a] = d[a] - T(1);
+    const T* J = jinv + q * 9 * E + e0;
+    const T* W = wt + q * E + e0;
+#pragma GCC ivdep
+    for (int64_t e = 0; e < nb; ++e) {
+      T Ji[3][3];
+      for (int j = 0; j < 3; ++j)
+        for (int m = 0; m < 3; ++m) Ji[j][m] = J[(3 * j + m) * E + e];
+      T F[3][3], Fd[3][3] = {};
+      p2_deformation<T>(xl, e, c, d, Ji, F);
+      if (DAMP) p2_deformation<T>(vl, e, c, d, Ji, Fd);
+      T P[3][3];
+      point_stress<T, DAMP>(F, Fd, lam, mu, phi, psi, W[e], P);
+      T b[4][3];
+      for (int i = 0; i < 3; ++i) {
+        for (int j = 0; j < 3; ++j) b[j + 1][i] = P[i][0] * Ji[j][0] + P[i][1] * Ji[j][1] + P[i][2] * Ji[j][2];
+        b[0][i] = -(b[1][i] + b[2][i] + b[3][i]);
+      }
+      for (int a = 0; a < 4; ++a)
+        for (int i = 0; i < 3; ++i) fl[3 * a + i][e] += c[a] * b[a][i];
+      for (int m = 0; m < 6; ++m) {
+        const int a = kEdge[m][0], bb = kEdge[m][1];
+        for (int i = 0; i < 3; ++i) fl[3 * (4 + m) + i][e] += d[bb] * b[a][i] + d[a] * b[bb][i];
+      }
+    }
+  }
+}
+
 // Run body(lo, hi) over [0, n) split into `parts` chunks on the pool; the caller runs one chunk.
 template <typename Body>
 void parallel_for(ffi::ThreadPool& pool, int64_t n, int64_t parts, Body body) {
@@ -309,6 +402,84 @@ ffi::Error GroupForcesImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<
   return ffi::Error::Success();
 }
 
+
+// Quadratic tets (p2_block): x, v (N, 3); tets (10, E) slot-major; jinv (n, 9, E) with
+// jinv[q][3j + m][e] = (J^-1)_jm at point q of element e; wt (n, E) the points' rest volumes;
+// bary (n, 4) the rule's barycentric points; params; the slot-major CSR incidence of the
+// element slots (inc_ptr (N+1,), inc_idx (10E,), entry k*E + e).  assembly 0: element forces
+// into slot planes, then the conflict-free node gather (node ranges split across threads);
+// assembly 1: element forces added straight into f (threads add into private copies).
+template <typename T, ffi::DataType DT>
+ffi::Error P2ForcesImpl(ffi::ThreadPool pool, ffi::Buffer<DT> x, ffi::Buffer<DT> v, ffi::Buffer<ffi::S32> tets,
+                        ffi::Buffer<DT> jinv, ffi::Buffer<DT> wt, ffi::Buffer<DT> bary, ffi::Buffer<DT> params,
+                        ffi::Buffer<ffi::S32> inc_ptr, ffi::Buffer<ffi::S32> inc_idx, ffi::ResultBuffer<DT> out,
+                        bool damping, int64_t min_parallel, int64_t assembly) {
+  const int64_t N = x.dimensions()[0];
+  const int64_t E = tets.element_count() / 10;
+  const int64_t n = bary.element_count() / 4;
+  if (tets.element_count() != 10 * E || bary.element_count() != 4 * n || jinv.element_count() != 9 * n * E ||
+      wt.element_count() != n * E || inc_ptr.element_count() != N + 1 || inc_idx.element_count() != 10 * E)
+    return ffi::Error::InvalidArgument("p2_forces: inconsistent shapes");
+  if (assembly != 0 && assembly != 1) return ffi::Error::InvalidArgument("p2_forces: assembly must be 0 or 1");
+  const T* p = params.typed_data();
+  const T lam = p[0], mu = p[1], phi = p[2], psi = p[3];
+  const int64_t threads = std::max<int64_t>(1, pool.num_threads());
+  const int64_t parts = (n * E >= min_parallel) ? std::min<int64_t>(threads, 8) : 1;
+  const int64_t chunk = (E + parts - 1) / parts;
+  T* f = out->typed_data();
+  const int64_t plane = 10 * E + 1;
+  thread_local std::vector<T> buf;  // assembly 0: slot planes; 1: private nodal copies
+  const size_t need = assembly == 0 ? size_t(3 * plane) : size_t(parts > 1 ? 3 * N * (parts - 1) : 0);
+  if (buf.size() < need) buf.resize(need);
+  T* const bufp = buf.data();  // a lambda names the *running* thread's thread_local: pass the pointer
+  if (assembly == 1) std::fill(f, f + 3 * N, T(0));
+  auto body = [&](int64_t lo, int64_t hi) {
+    if (lo >= hi) return;
+    const int64_t part = lo / chunk;
+    T* dst = nullptr;
+    if (assembly == 1) {
+      dst = part == 0 ? f : bufp + 3 * N * (part - 1);
+      if (part > 0) std::fill(dst, dst + 3 * N, T(0));
+    }
+    const int32_t* tt = tets.typed_data();
+    T fl[30][kBlock];
+    for (int64_t e0 = lo; e0 < hi; e0 += kBlock) {
+      const int64_t nb = std::min<int64_t>(kBlock, hi - e0);
+      if (damping)
+        p2_block<T, true>(e0, nb, E, n, x.typed_data(), v.typed_data(), tt, jinv.typed_data(), wt.typed_data(),
+                          bary.typed_data(), lam, mu, phi, psi, fl);
+      else
+        p2_block<T, false>(e0, nb, E, n, x.typed_data(), v.typed_data(), tt, jinv.typed_data(), wt.typed_data(),
+                           bary.typed_data(), lam, mu, phi, psi, fl);
+      if (assembly == 0) {
+        for (int k = 0; k < 10; ++k)
+          for (int i = 0; i < 3; ++i) {
+            T* dstp = bufp + i * plane + k * E + e0;
+            for (int64_t e = 0; e < nb; ++e) dstp[e] = fl[3 * k + i][e];
+          }
+      } else {
+        for (int64_t e = 0; e < nb; ++e)
+          for (int k = 0; k < 10; ++k) {
+            const int64_t a = 3 * int64_t(tt[k * E + e0 + e]);
+            for (int i = 0; i < 3; ++i) dst[a + i] += fl[3 * k + i][e];
+          }
+      }
+    }
+  };
+  parallel_for(pool, E, parts, body);
+  if (assembly == 0) {
+    for (int c = 0; c < 3; ++c) bufp[c * plane + 10 * E] = T(0);
+    auto npass = [&](int64_t lo, int64_t hi) { node_pass<T>(lo, hi, plane, inc_ptr.typed_data(), inc_idx.typed_data(), bufp, f); };
+    parallel_for(pool, N, parts, npass);
+  } else {
+    for (int64_t part = 1; part < parts && part * chunk < E; ++part) {
+      const T* src = bufp + 3 * N * (part - 1);
+      for (int64_t i = 0; i < 3 * N; ++i) f[i] += src[i];
+    }
+  }
+  return ffi::Error::Success();
+}
+
 // Sparse interpolation rows (contact points of an EFG patch): y_s = sum_k val[s,k] x[idx[s,k]]
 // (S, Kc), row s's len[s] entries first (the rest is padding, never read), and its transpose
 // f_a = sum_{(s,k): idx[s,k] = a} val[s,k] fs_s.
@@ -394,6 +565,27 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(heartfem_tet_forces_f32, (TetForcesImpl<float, ffi
 XLA_FFI_DEFINE_HANDLER_SYMBOL(heartfem_tet_forces_f64, (TetForcesImpl<double, ffi::F64>), HEARTFEM_BIND(ffi::F64));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(heartfem_group_forces_f32, (GroupForcesImpl<float, ffi::F32>), HEARTFEM_BIND_GROUP(ffi::F32));
 XLA_FFI_DEFINE_HANDLER_SYMBOL(heartfem_group_forces_f64, (GroupForcesImpl<double, ffi::F64>), HEARTFEM_BIND_GROUP(ffi::F64));
+
+// the quadratic-tet kernel: x, v, tets, jinv, wt, bary, params, inc_ptr, inc_idx
+#define HEARTFEM_BIND_P2(DT)                   \
+  ffi::Ffi::Bind()                             \
+      .Ctx<ffi::ThreadPool>()                  \
+      .Arg<ffi::Buffer<DT>>()                  \
+      .Arg<ffi::Buffer<DT>>()                  \
+      .Arg<ffi::Buffer<ffi::S32>>()            \
+      .Arg<ffi::Buffer<DT>>()                  \
+      .Arg<ffi::Buffer<DT>>()                  \
+      .Arg<ffi::Buffer<DT>>()                  \
+      .Arg<ffi::Buffer<DT>>()                  \
+      .Arg<ffi::Buffer<ffi::S32>>()            \
+      .Arg<ffi::Buffer<ffi::S32>>()            \
+      .Ret<ffi::Buffer<DT>>()                  \
+      .Attr<bool>("damping")                   \
+      .Attr<int64_t>("min_parallel")           \
+      .Attr<int64_t>("assembly")
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(heartfem_p2_forces_f32, (P2ForcesImpl<float, ffi::F32>), HEARTFEM_BIND_P2(ffi::F32));
+XLA_FFI_DEFINE_HANDLER_SYMBOL(heartfem_p2_forces_f64, (P2ForcesImpl<double, ffi::F64>), HEARTFEM_BIND_P2(ffi::F64));
 
 #define HEARTFEM_BIND_ROWS(DT) \
   ffi::Ffi::Bind()                   \
