@@ -128,6 +128,8 @@ def nodal_blocks(
     """
     out = jnp.zeros((disc.n_nodes, 3, 3), x.dtype)
     vv = jnp.zeros_like(x) if v is None else v
+    if disc.nodal is not None:  # the locking-free tet: the diagonal of its local + star blocks
+        return _anp_nodal_blocks(x, vv, params, disc, damping, wrt)
     for g in range(len(disc.supports)):
         if disc.supports[g].shape[1] <= 4:
             blocks = element_jacobians(x, v, params, disc, g, damping=damping, wrt=wrt)
@@ -138,6 +140,21 @@ def nodal_blocks(
             out = out + _diag_blocks_by_tangent(x, vv, params, disc.supports[g], disc.grads[g], disc.weights[g],
                                                 disc.n_nodes, damping, wrt, disc.law, disc.frame(g))
     return out
+
+
+def _anp_nodal_blocks(x, v, params, disc, damping, wrt):
+    """Own-node blocks of :func:`heartfem.anp.tangent_blocks`; ``∂f/∂v`` as the difference of the
+    tangent with v tied to x (``v = x + (v − x)``) and with v held (``v = 0·x + v``)."""
+    def diag(tie, damp):
+        return sum(_diag_blocks(b, sup, disc.n_nodes) for sup, b in anp.tangent_blocks(x, params, disc, damp, tie=tie))
+
+    if wrt == "x":
+        return diag((v, 0.0, 1.0), damping)
+    if wrt != "v":
+        raise ValueError(f"wrt must be 'x' or 'v', got {wrt!r}")
+    if not damping:
+        return jnp.zeros((disc.n_nodes, 3, 3), x.dtype)
+    return diag((v - x, 1.0, 1.0), True) - diag((v, 0.0, 1.0), True)
 
 
 def assemble_sparse(blocks, support, n_nodes: int) -> sp.csr_matrix:

@@ -364,7 +364,7 @@ def _stiffness(model, key: tuple):
         X = model.X
         if key[0] == "lame":
             th = Params(key[1], key[2], 0.0, 0.0)
-            if model.patch is None:
+            if model.patch is None and model.disc.nodal is None:
                 K = -force_jacobian(model.mesh, th)
             else:
                 disc = model.disc if not _energy_law(model) else model.disc.with_law(SVK)

@@ -105,7 +105,9 @@ def solve_static(model, params, *, t: float = 0.0, load_steps: int = 5, tol: flo
                  max_iter: int = 30, x0=None, ramp: str = "load", t_start: float = 0.0) -> StaticResult:
     """Equilibrium of ``model`` under its effects evaluated at time ``t`` (see module docstring).
 
-    ``tol`` is relative to the norm of the full external load at the rest position; ``ramp``
+    ``tol`` is relative to the norm of the full external load at the rest position; a step also
+    ends when Newton's increment falls below ``1e-10`` × the largest displacement (the round-off
+    floor of a near-incompressible tangent, whose residual cannot reach ``tol``); ``ramp``
     "load" (scale the load at ``t``) or "time" (step the effects from ``t_start`` to ``t``).
     Raises ``RuntimeError`` naming the load step if Newton does not converge there.
     """
@@ -122,9 +124,11 @@ def solve_static(model, params, *, t: float = 0.0, load_steps: int = 5, tol: flo
     for k, (s, tk) in enumerate(steps, start=1):
         r_free = lambda y: np.asarray(residual(y, s, tj(tk)), np.float64).reshape(-1)[free]  # noqa: E731
         r = r_free(x)
+        last = np.inf
         for it in range(max_iter + 1):
             rn = float(np.linalg.norm(r))
-            if rn <= tol * scale:
+            moved = float(np.max(np.abs(np.asarray(x) - np.asarray(model.X)), initial=0.0))
+            if rn <= tol * scale or (np.isfinite(rn) and last <= 1e-10 * moved):
                 break
             if it == max_iter or not np.isfinite(rn):
                 raise RuntimeError(
@@ -135,6 +139,7 @@ def solve_static(model, params, *, t: float = 0.0, load_steps: int = 5, tol: flo
             dx = np.linalg.solve(J, -r) if isinstance(J, np.ndarray) else spla.spsolve(sp.csc_matrix(J), -r)
             full = np.zeros(3 * n)
             full[free] = dx
+            last = float(np.max(np.abs(dx), initial=0.0))
             x, r = _backtrack(r_free, x, jnp.asarray(full.reshape(n, 3), model.dtype), rn)
         its.append(it)
         res.append(rn)
