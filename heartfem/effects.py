@@ -103,6 +103,11 @@ class Effect:
     def bind(self, mesh, mass: np.ndarray, dtype) -> Bound:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def for_scene(self, scene) -> "Effect":
+        """This effect as ``scene`` binds it (an effect that takes a default from its scene, e.g.
+        :class:`ActiveStress`'s fibres, returns a copy with it filled in)."""
+        return self
+
 
 def _scatter(support, n_nodes, fn, data=()):
     """Nodal forces ``(n_nodes,3)`` of local terms ``fn(x[support] (M,K,3), t) → (M,K,3)``, summed.
@@ -300,19 +305,26 @@ class ActiveStress(Effect):
     usual driver of systole in place of a suction.  ``times``, ``values``: the tension curve T_a(t)
     [stress], piecewise linear; ``fibres``: the frames per quadrature point — ``"lv"`` (the
     rule-based field of :func:`heartfem.fibres.lv_fibres`), a mapping of its options, or a
-    ``(Q, 3, 3)`` array (rows f₀, s₀, n₀; only f₀ acts).  The mesh's own quadrature (one point per
+    ``(Q, 3, 3)`` array (rows f₀, s₀, n₀; only f₀ acts); None (the default): the Scene's own
+    ``fibres`` (those its law reads), or ``"lv"`` when the Scene has none.  The mesh's own quadrature (one point per
     linear tet; the P2 rule of :func:`heartfem.discretize.p2_group` for quadratic tets).  At fixed
     t the force is conservative (energy ½ T (I₄f − 1) per rest volume), so implicit and static
     solvers get its tangent from ``jax.jacfwd`` of the local term."""
 
     times: tuple[float, ...] = (0.0,)
     values: tuple[float, ...] = (0.0,)
-    fibres: object = "lv"
+    fibres: object = None
+
+    def for_scene(self, scene) -> "ActiveStress":
+        if self.fibres is not None:
+            return self
+        return dataclasses.replace(self, fibres="lv" if scene.fibres is None else scene.fibres)
 
     def bind(self, mesh, mass, dtype):
         pts, tets = np.asarray(mesh.points, np.float64), np.asarray(mesh.tets)
         group = tet_group(pts, tets) if tets.shape[1] == 4 else p2_group(pts, tets)
-        frames = frames_from_spec(mesh, self.fibres, "ActiveStress.fibres", quadrature_points(mesh))
+        frames = frames_from_spec(mesh, "lv" if self.fibres is None else self.fibres, "ActiveStress.fibres",
+                                  quadrature_points(mesh))
         tension = waveform(self.times, self.values, dtype)
         data = (jnp.asarray(group.grad, dtype), jnp.asarray(group.weight, dtype), jnp.asarray(frames[:, 0], dtype))
         fn = lambda xl, t, g, w, f: _active_forces(xl, t, g, w, f, tension)  # noqa: E731

@@ -247,22 +247,27 @@ def dense_force_jacobian(disc: Discretization, x, params: Params, *, chunk: int 
 @functools.partial(jax.jit, static_argnames=("n", "chunk"))
 def _dense_jacobian(X, p, disc, n, chunk):
     A = jnp.zeros((n, n), X.dtype)
-    for sup, grad, w in zip(disc.supports, disc.grads, disc.weights):
+    for gi, (sup, grad, w) in enumerate(zip(disc.supports, disc.grads, disc.weights)):
         Q, K = sup.shape
         pad = (-Q) % chunk
+        frame = disc.frame(gi)
+        frame = jnp.broadcast_to(jnp.eye(3, dtype=X.dtype), (Q, 3, 3)) if frame is None else frame
         sup = jnp.concatenate([sup, jnp.zeros((pad, K), sup.dtype)]).reshape(-1, chunk, K)
         grad = jnp.concatenate([grad, jnp.zeros((pad, K, 3), grad.dtype)]).reshape(-1, chunk, K, 3)
         w = jnp.concatenate([w, jnp.zeros(pad, w.dtype)]).reshape(-1, chunk)
+        fr = jnp.concatenate([frame, jnp.broadcast_to(jnp.eye(3, dtype=X.dtype), (pad, 3, 3))]).reshape(-1, chunk, 3, 3)
+        with_frame = disc.frame(gi) is not None
 
-        def add(A, blk):
-            s, g, wq = blk
+        def add(A, blk, with_frame=with_frame):
+            s, g, wq, r = blk
             F = jnp.einsum("qki,qkj->qij", X[s], g)
-            C = jax.vmap(jax.jacfwd(lambda f: _piola(f, f, p, False, disc.law)))(F)  # (q,3,3,3,3)
+            F = jnp.where((wq > 0)[:, None, None], F, jnp.eye(3, dtype=F.dtype))  # padding: finite (ln J of an energy law)
+            C = jax.vmap(jax.jacfwd(lambda f, rr: _piola(f, f, p, False, disc.law, rr if with_frame else None)))(F, r)
             B = -wq[:, None, None, None, None] * jnp.einsum("qiajb,qka,qlb->qkilj", C, g, g)
             dof = (3 * s[:, :, None] + jnp.arange(3)[None, None, :]).reshape(chunk, 3 * K)
             rows = jnp.broadcast_to(dof[:, :, None], (chunk, 3 * K, 3 * K))
             cols = jnp.broadcast_to(dof[:, None, :], (chunk, 3 * K, 3 * K))
             return A.at[rows, cols].add(B.reshape(chunk, 3 * K, 3 * K)), None
 
-        A = jax.lax.scan(add, A, (sup, grad, w))[0]
+        A = jax.lax.scan(add, A, (sup, grad, w, fr))[0]
     return A

@@ -96,7 +96,7 @@ class Model:
             raise ValueError(f"the {self.law.name!r} law is anisotropic: give the Scene fibres "
                              "(\"lv\" for the rule-based LV field, or a (Q, 3, 3) array of frames, one per quadrature point)")
         mass = np.asarray(fe_disc.mass, np.float64)
-        self.bound: list[Bound] = [e.bind(mesh, mass, self.dtype) for e in scene.effects]
+        self.bound: list[Bound] = [e.for_scene(scene).bind(mesh, mass, self.dtype) for e in scene.effects]
         self._forces = [b.force for b in self.bound if b.force is not None]
         self._constraints = [b.constrain for b in self.bound if b.constrain is not None]
         self.patch = None

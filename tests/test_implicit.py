@@ -165,3 +165,16 @@ def test_newton_failure_is_reported_without_the_monitor_and_disc_is_refused(load
     other = dataclasses.replace(loaded.disc, mass=2.0 * loaded.disc.mass)
     with pytest.raises(ValueError, match="own discretization"):
         hf.simulate(loaded, loaded.initial_state(), THETA, 0.01, 2, 1, disc=other)
+
+
+def test_continuing_with_another_dt_restarts_the_history(loaded):
+    """A solver state handed back by a run at Δt continues BDF2 at the same Δt (its history), and
+    restarts with backward Euler at another Δt — exactly what a fresh start from that state does."""
+    first, solver = hf.simulate(loaded, loaded.initial_state(), THETA, 0.01, 6, 6, return_solver_state=True)
+    state = hf.State(first.x[-1], first.v[-1])
+
+    def go(dt, solver_state):
+        return np.asarray(hf.simulate(loaded, state, THETA, dt, 4, 4, t0=0.06, solver_state=solver_state).x[-1])
+
+    assert np.abs(go(0.005, solver) - go(0.005, None)).max() < 1e-13 * np.abs(go(0.005, None)).max()
+    assert np.abs(go(0.01, solver) - go(0.01, None)).max() > 1e-8  # same Δt: the BDF2 history is used

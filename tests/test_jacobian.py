@@ -60,3 +60,22 @@ def test_nodal_blocks_are_the_diagonal_of_the_sparse_jacobian(x64, rng):
     B0 = np.asarray(hf.nodal_blocks(jnp.asarray(mesh.points), th, disc))
     np.testing.assert_allclose(B0, np.swapaxes(B0, 1, 2), atol=1e-15)
     assert np.all(np.linalg.eigvalsh(B0) < 0)
+
+
+def test_dense_jacobian_reads_the_fibre_frames(x64):
+    """The dense (coarse mesh + patch) assembly equals the sparse one for an anisotropic law: both
+    evaluate the law in each point's own fibre frame."""
+    from heartfem import laws
+    from heartfem.discretize import from_mesh
+    from heartfem.jacobian import dense_force_jacobian, disc_force_jacobian
+
+    mesh = hf.shapes.column(1)
+    rng = np.random.default_rng(5)
+    q, _ = np.linalg.qr(rng.standard_normal((mesh.n_tets, 3, 3)))
+    law = laws.get_law("guccione")
+    th = laws.GuccioneParams(C=2.0, bf=8.0, bt=2.0, bfs=4.0, kappa=50.0)
+    disc = from_mesh(mesh, 1.0, jnp.float64).with_law(law).with_frames((jnp.asarray(q),))
+    x = jnp.asarray(mesh.points + 0.05 * rng.standard_normal(mesh.points.shape))
+    dense = np.asarray(dense_force_jacobian(disc, x, th, chunk=16))
+    sparse = disc_force_jacobian(disc, x, th).toarray()
+    assert np.abs(dense - sparse).max() < 1e-10 * np.abs(sparse).max()

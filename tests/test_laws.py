@@ -286,3 +286,21 @@ def test_review_fixes_zero_exponents_theta_types_and_keyword_params():
     model = hf.Scene(hf.shapes.column(1), (), law="neo_hookean", dtype="float64").compile()
     with pytest.raises(TypeError, match="NeoHookeanParams"):
         model.params(hf.Params(1.0, 2.0))
+
+
+def test_active_stress_reads_the_scenes_fibres_by_default(x64):
+    """ActiveStress without fibres contracts along the Scene's own field (the law's), not the rule's."""
+    mesh = hf.shapes.lv_ellipsoid(n_circ=8, n_long=5, n_trans=1)
+    frames = np.broadcast_to(np.eye(3), (mesh.n_tets, 3, 3)).copy()  # fibres along x everywhere
+    x = jnp.asarray(mesh.points * np.array([1.05, 0.98, 1.01]))
+
+    def active_force(effect, **scene):
+        model = hf.Scene(mesh, (effect,), dtype="float64", **scene).compile("symplectic")
+        return np.asarray(model.external_force(x, jnp.zeros_like(x), 0.0))
+
+    plain = hf.effects.ActiveStress(values=(1e-3,))
+    own = active_force(plain, fibres=frames, law="neo_hookean")
+    np.testing.assert_allclose(own, active_force(hf.effects.ActiveStress(values=(1e-3,), fibres=frames)), atol=1e-15)
+    rule = active_force(plain)  # no Scene fibres: the rule-based LV field
+    np.testing.assert_allclose(rule, active_force(hf.effects.ActiveStress(values=(1e-3,), fibres="lv")), atol=1e-15)
+    assert np.abs(own - rule).max() > 1e-3 * np.abs(rule).max()

@@ -437,14 +437,18 @@ class _BoundBDF2(Integrator):
 
     # ------------------------------------------------------------------ the driver's protocol
     def init(self, model, state0, params, dt, t0):
-        """``(x_prev, v_prev, chord matrix, first)``: no history yet, and no chord matrix (NaN data
-        makes the first iteration assemble one)."""
+        """``(x_prev, v_prev, chord matrix, first, Δt of the history)``: no history yet, and no chord
+        matrix (NaN data makes the first iteration assemble one)."""
         x0 = state0.x
         mat0 = (jnp.full(self.pattern.nnz, jnp.nan, x0.dtype), jnp.zeros(2, x0.dtype))
-        return (x0, state0.v, mat0, jnp.asarray(True))
+        return (x0, state0.v, mat0, jnp.asarray(True), jnp.asarray(dt, x0.dtype))
 
     def step(self, model, state, solver_state, params, dt, t):
-        xp, vp, mat, first = solver_state
+        """One step; a history made with another Δt (a run continued with a new step) restarts
+        with backward Euler — the fixed-step BDF2 formula would be wrong there."""
+        xp, vp, mat, first, dt_hist = solver_state
+        first = first | (jnp.asarray(dt, dt_hist.dtype) != dt_hist)
         xn, vn, it, mat = self.newton_step(state.x, xp, state.v, vp, mat, params, t + dt, dt, first)
         status = jnp.where(it > self.max_iter, NOT_CONVERGED, OK).astype(jnp.int32)
-        return State(xn, vn), (state.x, state.v, mat, jnp.asarray(False)), StepInfo(status, it)
+        return (State(xn, vn), (state.x, state.v, mat, jnp.asarray(False), jnp.asarray(dt, dt_hist.dtype)),
+                StepInfo(status, it))
