@@ -46,9 +46,10 @@ order the Richardson limit (:func:`experiments.multiresolution.richardson`) over
 nested meshes is given beside the consensus.  Keys ``p1_deflection_z``, ``p2_endo_apex_z``,
 ``p2_epi_apex_z``, ``p3_endo_apex_z``, ``p3_epi_apex_z`` hold the finest discretization's values.
 
-``orders = [1]``: linear tets only today; an order-2 entry asks the shapes for quadratic meshes
-(``order=2``) and slots in unchanged once :mod:`heartfem.shapes` provides them (until then it is
-reported as skipped, with the reason).
+Discretizations: ``orders`` (1: linear tets, 2: 10-node tets from the shapes' ``order=2``) times
+``formulations`` (``"standard"``; ``"anp"``, the locking-free average-nodal-pressure linear tet of
+:mod:`heartfem.anp`), each with its own mesh series (``[series.p2]`` …).  The Richardson limit
+(:func:`richardson_h`) allows any mesh ratios (the P2 beam runs n = 1, 2, 3, 4).
 """
 
 from __future__ import annotations
@@ -70,7 +71,6 @@ from heartfem.app.schema import Strict
 from heartfem.stepping.static import equilibrium_equations
 
 from ._cli import Outputs, parser, read_study, run_options
-from .multiresolution import richardson
 
 ROOT = source_root()
 
@@ -118,31 +118,66 @@ KEYS = {1: ("p1_deflection_z",), 2: ("p2_endo_apex_z", "p2_epi_apex_z"), 3: ("p3
 
 
 class Sweep(Strict):
-    """κ/C values run on one mesh of one problem (``mesh``: an entry of that problem's list)."""
+    """κ/C values run on one mesh of one problem (``mesh``: an entry of that discretization's
+    list) with one discretization (``order``, ``formulation``)."""
 
     problem: int = Field(1, ge=1, le=3)
     mesh: int = Field(0, ge=0)
+    order: int = Field(1, ge=1, le=2)
+    formulation: str = "standard"
     kappa_over_C: list[float] = Field(default_factory=lambda: [10.0, 100.0, 1000.0])
 
 
+class Series(Strict):
+    """One discretization's own mesh series and settings (``[series.p2]``, ``[series.p1_anp]``),
+    over the top-level keys of the same names; ``None``: the top-level value."""
+
+    beam_n: list[int] | None = None
+    lv_levels: list[int] | None = None
+    lv_n_trans: int | None = Field(None, ge=1)
+    kappa_over_C: dict[str, float] | None = None
+    load_steps: dict[str, int] | None = None
+
+
 class Config(ExperimentConfig):
-    """``problems``: which of 1, 2, 3; ``orders``: element orders (1 today; 2 once the shapes make
-    quadratic tets); ``beam_n``: problem 1 meshes, cells per mm (nested: each twice the last; even,
-    (10, 0.5, 1) interpolated on the tip's top edge); ``lv_levels``: problems 2–3 meshes, ``lv_ellipsoid(n_trans, level)``
+    """``problems``: which of 1, 2, 3; ``orders``: element orders (1: linear tets, 2: quadratic);
+    ``formulations``: ``"standard"`` and/or ``"anp"`` (the locking-free average-nodal-pressure
+    linear tet, :mod:`heartfem.anp`; linear tets only — with order 2 it is reported as skipped);
+    each (order, formulation) is one discretization named ``p1``, ``p2``, ``p1_anp``;
+    ``beam_n``: problem 1 meshes, cells per mm (the point (10, 0.5, 1) is a node for even n, a
+    mid-edge point for odd n); ``lv_levels``: problems 2–3 meshes, ``lv_ellipsoid(n_trans, level)``
     levels (nested); ``lv_n_trans``: transmural cells at level 0; ``kappa_over_C``: κ/C of each
-    problem's mesh series (``{"1": 1000, ...}``); ``load_steps``: load increments per problem (``{"1": 4, ...}``); ``kappa_sweep``;
-    ``quick``: the keys ``--quick`` puts over these (read by the command line only); ``out``: the JSON file (its folder also receives the run record)."""
+    problem's mesh series (``{"1": 1000, ...}``); ``load_steps``: initial load increments per
+    problem (``{"1": 4, ...}``); ``series``: per-discretization overrides of those five keys
+    (:class:`Series`); ``report``: the discretization whose finest converged mesh fills the
+    top-level keys (default: the first of p2, p1_anp, p1 that ran); ``kappa_sweep``; ``quick``:
+    the keys ``--quick`` puts over these (read by the command line only); ``out``: the JSON file
+    (its folder also receives the run record)."""
 
     problems: list[int] = Field(default_factory=lambda: [1, 2, 3], min_length=1)
     orders: list[int] = Field(default_factory=lambda: [1], min_length=1)
+    formulations: list[str] = Field(default_factory=lambda: ["standard"], min_length=1)
     beam_n: list[int] = Field(default_factory=lambda: [2, 4, 8], min_length=1)
     lv_levels: list[int] = Field(default_factory=lambda: [0, 1, 2], min_length=1)
     lv_n_trans: int = Field(1, ge=1)
     kappa_over_C: dict[str, float] = Field(default_factory=lambda: {"1": 1000.0, "2": 100.0, "3": 100.0})
     load_steps: dict[str, int] = Field(default_factory=lambda: {"1": 4, "2": 5, "3": 10})
+    series: dict[str, Series] = Field(default_factory=dict)
+    report: str | None = None
     kappa_sweep: list[Sweep] = Field(default_factory=list)
     quick: dict = Field(default_factory=dict)
     out: str | None = None
+
+    def setting(self, name: str, disc: str):
+        """The value of ``name`` for discretization ``disc``: its series' override, else the top level."""
+        own = self.series.get(disc)
+        value = getattr(own, name) if own is not None else None
+        return getattr(self, name) if value is None else value
+
+
+def disc_name(order: int, formulation: str = "standard") -> str:
+    """``p1``, ``p2``, ``p1_anp``: the discretization's name in the config and the results."""
+    return f"p{order}" + ("" if formulation == "standard" else f"_{formulation}")
 
 
 # ------------------------------------------------------------------------------------------ meshes
@@ -158,7 +193,9 @@ def _shape(fn, order: int, *args, **kw):
 
 def beam_mesh(n: int, order: int = 1):
     """Problem 1's box, ``n`` cells per mm (Kuhn-split cubes: 60 n³ tets); its clamp (x = 0)
-    nodes.  :func:`heartfem.shapes.column` names z = 0 "bottom" — the benchmark's pressure face."""
+    nodes.  :func:`heartfem.shapes.column` names z = 0 "bottom" — the benchmark's pressure face.
+    (Cells twice as long along the beam are no bargain: P2 at n = 2 gives z = 3.81 mm on them
+    against 4.04 on cubes, measured.)"""
     mesh = _shape(hf.shapes.column, order, n, size=(10.0, 1.0, 1.0))
     clamp = np.flatnonzero(np.abs(mesh.points[:, 0]) < 1e-9)
     return mesh, clamp
@@ -263,9 +300,10 @@ def _params(problem: int, kappa_over_C: float) -> laws.GuccioneParams:
     return laws.GuccioneParams(kappa=kappa_over_C * m["C"], **m)
 
 
-def solve_problem(problem: int, mesh, *, kappa_over_C: float, load_steps: int, clamp=None) -> dict:
-    """One discretization of ``problem`` on ``mesh``: the reported z positions [mm], Newton
-    iterations and wall time (compilation included)."""
+def solve_problem(problem: int, mesh, *, kappa_over_C: float, load_steps: int, clamp=None,
+                  formulation: str = "standard") -> dict:
+    """One discretization of ``problem`` on ``mesh`` (``formulation``: of :class:`heartfem.Scene`):
+    the reported z positions [mm], Newton iterations and wall time (compilation included)."""
     t0 = time.perf_counter()
     if problem == 1:
         effects = (hf.FixedNodes(clamp), hf.Pressure("bottom", values=(PRESSURE[1],)))
@@ -279,7 +317,8 @@ def solve_problem(problem: int, mesh, *, kappa_over_C: float, load_steps: int, c
         effects = tuple(effects)
         k = f"p{problem}"
         probes = {f"{k}_endo_apex_z": (0.0, 0.0, -17.0), f"{k}_epi_apex_z": (0.0, 0.0, -20.0)}
-    scene = hf.Scene(mesh, effects, law="guccione", fibres=frames, dtype="float64", damping=False)
+    scene = hf.Scene(mesh, effects, law="guccione", fibres=frames, dtype="float64", damping=False,
+                     formulation=formulation)
     model = scene.compile(hf.BDF2(inertia=False))
     try:
         x, iterations = newton(model, _params(problem, kappa_over_C), load_steps)
@@ -291,7 +330,8 @@ def solve_problem(problem: int, mesh, *, kappa_over_C: float, load_steps: int, c
     return row
 
 
-def newton(model, params, load_steps: int, *, tol: float = 1e-8, max_iter: int = 25, min_increment: float = 1e-4):
+def newton(model, params, load_steps: int, *, tol: float = 1e-8, max_iter: int = 25, min_increment: float = 1e-4,
+           predictor: bool = True):
     """Equilibrium positions ``(N, 3)`` [mm] under the full load and the Newton iterations it took.
 
     The load factor goes 0 → 1 in increments that start at ``1/load_steps`` and adapt: an increment
@@ -309,8 +349,26 @@ def newton(model, params, load_steps: int, *, tol: float = 1e-8, max_iter: int =
     import jax.numpy as jnp
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
 
     residual, tangent, free = equilibrium_equations(model, params)
+    order = []  # the tangent's reverse Cuthill–McKee permutation, found once (its pattern is fixed)
+
+    def _solve(K, b):
+        """K⁻¹ b by SuperLU on the band-ordered tangent.  scipy's spsolve (COLAMD) fills a P2
+        tangent ~4× more and is ~12× slower (8820 dofs: 14.5 M factor entries, 8.7 s, against
+        4.0 M and 0.7 s banded, measured on the 2-core VM)."""
+        K = sp.csr_matrix(K)
+        if not order:
+            order.append(reverse_cuthill_mckee(K, symmetric_mode=False))
+        p = order[0]
+        y = np.empty_like(b)
+        try:
+            y[p] = spla.splu(K[p][:, p].tocsc(), permc_spec="NATURAL").solve(b[p])
+        except RuntimeError:  # an exactly singular tangent: the increment fails and is halved
+            y[:] = np.nan
+        return y
+
     n = model.disc.n_nodes
     t = jnp.asarray(0.0, model.dtype)
     X = jnp.asarray(model.X, model.dtype)
@@ -327,7 +385,7 @@ def newton(model, params, load_steps: int, *, tol: float = 1e-8, max_iter: int =
             if rn <= tol * scale or (rn <= 1e-6 * scale and rn >= 0.5 * best):
                 return x, it  # converged, or stalled at round-off well below the load
             best = min(best, rn)
-            dx = spla.spsolve(sp.csc_matrix(tangent(x, s, t)), -r)
+            dx = _solve(tangent(x, s, t), -r)
             if not np.all(np.isfinite(dx)):
                 return None, it
             full = np.zeros(3 * n)
@@ -338,36 +396,75 @@ def newton(model, params, load_steps: int, *, tol: float = 1e-8, max_iter: int =
 
     x, s, ds0 = X, 0.0, 1.0 / load_steps
     ds, total = ds0, 0
+    prev = None  # the equilibrium before the last one and its load factor: the secant predictor's
     import warnings
 
     while s < 1.0 - 1e-12:
         ds = min(ds, 1.0 - s)
+        y = None
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", spla.MatrixRankWarning)
-            y, its = increment(x, s + ds)
-        total += its
+            if predictor and prev is not None:  # start from the path extrapolated linearly in the load
+                guess = x + (x - prev[0]) * (ds / (s - prev[1]))
+                y, its = increment(guess, s + ds)
+                total += its
+            if y is None:
+                y, its = increment(x, s + ds)
+                total += its
         if y is None:
             ds *= 0.5
             if ds < min_increment:
                 raise RuntimeError(f"Newton failed at load factor {s:.4g}: the increment fell below {min_increment:g}")
             continue
-        x, s = y, s + ds
+        prev, x, s = (x, s), y, s + ds
         if its <= 6:
             ds = min(1.5 * ds, ds0)
     return np.asarray(x), total
 
 
-def _meshes(cfg: Config, problem: int, order: int):
-    """``[(label, mesh, clamp)]`` of one problem's series, coarse to fine."""
+def _meshes(cfg: Config, problem: int, order: int, disc: str):
+    """``[(label, mesh, clamp)]`` of one problem's series for discretization ``disc``, coarse to fine."""
     if problem == 1:
-        return [(f"n={n}", *beam_mesh(n, order)) for n in cfg.beam_n]
-    return [(f"level={lv}", lv_mesh(lv, cfg.lv_n_trans, order), None) for lv in cfg.lv_levels]
+        return [(f"n={n}", *beam_mesh(n, order)) for n in cfg.setting("beam_n", disc)]
+    n_trans = cfg.setting("lv_n_trans", disc)
+    return [(f"level={lv}", lv_mesh(lv, n_trans, order), None) for lv in cfg.setting("lv_levels", disc)]
 
 
-def _row(problem, order, label, mesh, kappa_over_C, values) -> dict:
-    return {"problem": problem, "order": order, "mesh": label, "h_mm": mesh_size(mesh), "tets": int(mesh.n_tets),
+def _spacing(problem: int, label: str) -> float:
+    """The series' nominal mesh size [mm]: 1/n for the beam, 2^−level × level 0's for the LV."""
+    n = float(label.split("=")[1])
+    return 1.0 / n if problem == 1 else 2.0 ** (-n)
+
+
+def _row(problem, order, formulation, label, mesh, kappa_over_C, values) -> dict:
+    return {"problem": problem, "order": order, "formulation": formulation, "discretization": disc_name(order, formulation),
+            "mesh": label, "h_mm": mesh_size(mesh), "tets": int(mesh.n_tets), "nodes": int(mesh.n_nodes),
             "dofs": int(3 * mesh.n_nodes), "kappa_over_C": kappa_over_C,
-            "kappa_kPa": kappa_over_C * MATERIAL[problem]["C"], **values}
+            "kappa_kPa": kappa_over_C * MATERIAL[problem]["C"], **values,
+            **{f"{k}_error_pct": error_pct(k, values.get(k)) for k in KEYS[problem]}}
+
+
+def richardson_h(h, values) -> tuple[float, float]:
+    """Limit and observed order of three solutions ``values`` on meshes of sizes ``h`` (coarse to
+    fine, any ratios): p solves (f₂ − f₁)/(f₃ − f₂) = (h₁ᵖ − h₂ᵖ)/(h₂ᵖ − h₃ᵖ) (bisection over
+    p ∈ [0.05, 12]), u∞ = f₃ + (f₃ − f₂) h₃ᵖ/(h₂ᵖ − h₃ᵖ).  With h halving each level this is
+    :func:`experiments.multiresolution.richardson`.  Raises ``ValueError`` when the differences
+    do not shrink monotonically (change sign, or no p in the bracket)."""
+    h1, h2, h3 = (float(v) for v in h)
+    f1, f2, f3 = (float(v) for v in values)
+    d1, d2 = f2 - f1, f3 - f2
+    if d1 == 0.0 or d2 == 0.0 or d1 * d2 < 0.0:
+        raise ValueError(f"differences between levels {d1:.3g}, {d2:.3g}: not a monotone sequence to extrapolate")
+    target = d1 / d2
+    g = lambda p: (h1**p - h2**p) / (h2**p - h3**p) - target  # noqa: E731  increasing in p
+    lo, hi = 0.05, 12.0
+    if g(lo) > 0.0 or g(hi) < 0.0:
+        raise ValueError(f"differences between levels do not shrink like h^p (ratio {1 / target:.3g}): nothing to extrapolate")
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if g(mid) < 0.0 else (lo, mid)
+    p = 0.5 * (lo + hi)
+    return f3 + d2 * h3**p / (h2**p - h3**p), p
 
 
 def _limits(rows) -> dict:
@@ -377,49 +474,71 @@ def _limits(rows) -> dict:
     if len(rows) < 3:
         return out
     for key in KEYS[rows[0]["problem"]]:
-        c, m, f = (r[key] for r in rows[-3:])
+        last = rows[-3:]
+        meshes = [r["mesh"] for r in last]
         try:
-            lim, p = richardson([c], [m], [f])
-            out[key] = {"limit": float(lim[0]), "order": float(p), "meshes": [r["mesh"] for r in rows[-3:]]}
+            lim, p = richardson_h([_spacing(r["problem"], r["mesh"]) for r in last], [r[key] for r in last])
+            out[key] = {"limit": float(lim), "order": float(p), "meshes": meshes}
         except ValueError as exc:
-            out[key] = {"limit": None, "order": None, "why": str(exc), "meshes": [r["mesh"] for r in rows[-3:]]}
+            out[key] = {"limit": None, "order": None, "why": str(exc), "meshes": meshes}
     return out
+
+
+def _discretizations(cfg: Config):
+    """``[(order, formulation)]`` in config order, and the skipped pairs with the reason."""
+    out, skipped = [], []
+    for order in cfg.orders:
+        for form in cfg.formulations:
+            if form != "standard" and order != 1:
+                skipped.append((order, form, f"formulation {form!r} is a linear-tet formulation (heartfem.anp)"))
+            else:
+                out.append((order, form))
+    return out, skipped
 
 
 def run(cfg: Config, ctx) -> dict:
     outputs = Outputs(ctx, str(Path(cfg.out).parent) if cfg.out else None)
     runs, limits, skipped = [], {}, []
-    steps = {int(k): v for k, v in cfg.load_steps.items()}
+    discs, why = _discretizations(cfg)
+    for order, form, reason in why:
+        skipped.append({"order": order, "formulation": form, "why": reason})
     for problem in cfg.problems:
-        for order in cfg.orders:
+        for order, form in discs:
+            name = disc_name(order, form)
             try:
-                series = _meshes(cfg, problem, order)
+                series = _meshes(cfg, problem, order, name)
             except NotImplementedError as exc:
-                skipped.append({"problem": problem, "order": order, "why": str(exc)})
-                ctx.log(f"problem {problem} order {order}: skipped ({exc})")
+                skipped.append({"problem": problem, "order": order, "formulation": form, "why": str(exc)})
+                ctx.log(f"problem {problem} {name}: skipped ({exc})")
                 continue
+            ratio = cfg.setting("kappa_over_C", name).get(str(problem), 1000.0)
+            steps = cfg.setting("load_steps", name).get(str(problem), 5)
             rows = []
             for label, mesh, clamp in series:
-                ratio = cfg.kappa_over_C.get(str(problem), 1000.0)
-                vals = solve_problem(problem, mesh, kappa_over_C=ratio, load_steps=steps.get(problem, 5), clamp=clamp)
-                rows.append(_row(problem, order, label, mesh, ratio, vals))
+                vals = solve_problem(problem, mesh, kappa_over_C=ratio, load_steps=steps, clamp=clamp, formulation=form)
+                rows.append(_row(problem, order, form, label, mesh, ratio, vals))
                 ctx.log(_describe(rows[-1]))
             runs += rows
-            limits[f"p{problem}_order{order}"] = _limits(rows)
+            limits[f"p{problem}_{name}"] = _limits(rows)
     sweeps = []
     for sw in cfg.kappa_sweep:
-        order = cfg.orders[0]
-        label, mesh, clamp = _meshes(cfg, sw.problem, order)[sw.mesh]
+        name = disc_name(sw.order, sw.formulation)
+        label, mesh, clamp = _meshes(cfg, sw.problem, sw.order, name)[sw.mesh]
+        steps = cfg.setting("load_steps", name).get(str(sw.problem), 5)
         for ratio in sw.kappa_over_C:
-            vals = solve_problem(sw.problem, mesh, kappa_over_C=ratio, load_steps=steps.get(sw.problem, 5), clamp=clamp)
-            sweeps.append(_row(sw.problem, order, label, mesh, ratio, vals))
+            vals = solve_problem(sw.problem, mesh, kappa_over_C=ratio, load_steps=steps, clamp=clamp,
+                                 formulation=sw.formulation)
+            sweeps.append(_row(sw.problem, sw.order, sw.formulation, label, mesh, ratio, vals))
             ctx.log("κ sweep: " + _describe(sweeps[-1]))
+    ran = [disc_name(o, f) for o, f in discs]
+    report = cfg.report or next((d for d in ("p2", "p1_anp", "p1") if d in ran), ran[0])
     result = {k: None for p in (1, 2, 3) for k in KEYS[p]}
-    for r in runs:  # the finest discretization of each problem that converged (last order, last mesh)
-        for k in KEYS[r["problem"]]:
-            if r[k] is not None:
-                result[k] = r[k]
-    result.update(runs=runs, richardson=limits, kappa_sweep=sweeps, skipped=skipped,
+    for r in runs:  # the finest converged mesh of the reported discretization
+        if r["discretization"] == report:
+            for k in KEYS[r["problem"]]:
+                if r[k] is not None:
+                    result[k] = r[k]
+    result.update(reported_discretization=report, runs=runs, richardson=limits, kappa_sweep=sweeps, skipped=skipped,
                   consensus={k: v for k, v in CONSENSUS.items()},
                   errors_vs_consensus=_errors(result, limits), units="mm, kPa")
     text = json.dumps(result, indent=1)
@@ -430,11 +549,23 @@ def run(cfg: Config, ctx) -> dict:
     return {k: result[k] for p in (1, 2, 3) for k in KEYS[p]}
 
 
+REST_Z = {"p1_deflection_z": 1.0, "p2_endo_apex_z": -17.0, "p2_epi_apex_z": -20.0,
+          "p3_endo_apex_z": -17.0, "p3_epi_apex_z": -20.0}
+
+
+def error_pct(key: str, z) -> float | None:
+    """Error [%] of the reported z against the consensus, relative to the consensus displacement
+    (z − z_rest): the beam's deflection, the apex's descent."""
+    ref = CONSENSUS[key]["value"]
+    if ref is None or z is None:
+        return None
+    return 100.0 * (z - ref) / abs(ref - REST_Z[key])
+
+
 def _errors(result, limits) -> dict:
     """Relative errors [%] of the finest values and of the Richardson limits against the consensus;
     for problem 1 of the deflection (z − 1), for the LV of the apex displacement (z − z_rest)."""
-    rest = {"p1_deflection_z": 1.0, "p2_endo_apex_z": -17.0, "p2_epi_apex_z": -20.0,
-            "p3_endo_apex_z": -17.0, "p3_epi_apex_z": -20.0}
+    rest = REST_Z
     out = {}
     for k, ref in CONSENSUS.items():
         if ref["value"] is None:
@@ -454,7 +585,7 @@ def _errors(result, limits) -> dict:
 def _describe(r) -> str:
     vals = "  ".join(f"{k}={r[k]:.4f}" for k in KEYS[r["problem"]]) if "failed" not in r else \
         f"FAILED ({r['failed']})"
-    return (f"P{r['problem']} order {r['order']} {r['mesh']:9s} h={r['h_mm']:.3f} tets={r['tets']:6d} "
+    return (f"P{r['problem']} {r['discretization']:6s} {r['mesh']:9s} h={r['h_mm']:.3f} tets={r['tets']:6d} "
             f"dofs={r['dofs']:6d} κ/C={r['kappa_over_C']:g}  {vals}  newton={r['newton_iterations']} "
             f"{r['wall_s']:.1f}s")
 
