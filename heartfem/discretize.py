@@ -70,6 +70,7 @@ __all__ = [
     "quadrature_points",
     "lumped_masses",
     "consistent_mass",
+    "element_masses",
     "discretize",
     "from_mesh",
     "NativeTets",
@@ -203,6 +204,17 @@ def lumped_masses(points: np.ndarray, tets: np.ndarray, density: float) -> np.nd
     return m
 
 
+def element_masses(mesh, density: float = 1.0) -> np.ndarray:
+    """Consistent element masses ``(E, K, K)``, ``ρ ∫_e N_a N_b dV`` in the order of ``mesh.tets``:
+    ``ρ V_e (1 + δ_ab) / 20`` for linear tets, :func:`_p2_element_mass` for quadratic ones."""
+    tets = np.asarray(mesh.tets)
+    pts = np.asarray(mesh.points, np.float64)
+    if tets.shape[1] == 10:
+        return density * _p2_element_mass(pts, tets)
+    _, vol = tet_gradients(pts, tets)
+    return density * vol[:, None, None] * (np.ones((4, 4)) + np.eye(4))[None] / 20.0
+
+
 def consistent_mass(mesh, density: float = 1.0, *, vector: bool = False):
     """The consistent mass matrix ``M_ab = ρ ∫ N_a N_b dV`` as ``scipy.sparse`` CSR, (N, N); with
     ``vector=True`` the (3N, 3N) node-major ``M ⊗ I₃`` (dofs x0, y0, z0, x1, …) the force
@@ -211,11 +223,7 @@ def consistent_mass(mesh, density: float = 1.0, *, vector: bool = False):
 
     tets = np.asarray(mesh.tets)
     pts = np.asarray(mesh.points, np.float64)
-    if tets.shape[1] == 10:
-        Me = density * _p2_element_mass(pts, tets)
-    else:
-        _, vol = tet_gradients(pts, tets)
-        Me = density * vol[:, None, None] * (np.ones((4, 4)) + np.eye(4))[None] / 20.0
+    Me = element_masses(mesh, density)
     K = tets.shape[1]
     rows = np.broadcast_to(tets[:, :, None], (len(tets), K, K)).reshape(-1)
     cols = np.broadcast_to(tets[:, None, :], (len(tets), K, K)).reshape(-1)

@@ -98,7 +98,12 @@ class Bound:
 
 
 class Effect:
-    """Abstract effect; subclasses are frozen dataclasses and implement :meth:`bind`."""
+    """Abstract effect; subclasses are frozen dataclasses and implement :meth:`bind`.
+
+    ``bind(mesh, mass, dtype)`` gets the lumped nodal masses; a ``body_force`` (gravity) gets the
+    masses its integrator's mass matrix implies (the row sums ρ ∫ N_a of a consistent one)."""
+
+    body_force = False
 
     def bind(self, mesh, mass: np.ndarray, dtype) -> Bound:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -138,6 +143,8 @@ class Gravity(Effect):
     """Body force ``f_a = m_a g`` (g [length/time²])."""
 
     g: tuple[float, float, float] = (0.0, 0.0, -9.81)
+
+    body_force = True
 
     def bind(self, mesh, mass, dtype):
         mg = jnp.asarray(np.asarray(mass)[:, None] * np.asarray(self.g)[None, :], dtype)

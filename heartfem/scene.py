@@ -21,7 +21,7 @@ import numpy as np
 
 from . import stability
 from ._compat import moved_names
-from .discretize import Discretization, from_mesh, quadrature_points
+from .discretize import Discretization, consistent_mass, from_mesh, quadrature_points
 from .effects import Bound, Effect
 from .efg import build_patch
 from .fibres import frames_from_spec
@@ -96,7 +96,11 @@ class Model:
             raise ValueError(f"the {self.law.name!r} law is anisotropic: give the Scene fibres "
                              "(\"lv\" for the rule-based LV field, or a (Q, 3, 3) array of frames, one per quadrature point)")
         mass = np.asarray(fe_disc.mass, np.float64)
-        self.bound: list[Bound] = [e.for_scene(scene).bind(mesh, mass, self.dtype) for e in scene.effects]
+        body = mass  # what a body force (gravity) loads with: the consistent ρ ∫ N_a for a consistent mass matrix
+        if getattr(integrator, "mass_matrix", "lumped") == "consistent":
+            body = np.asarray(consistent_mass(mesh, scene.density).sum(axis=1), np.float64).reshape(-1)
+        self.bound: list[Bound] = [e.for_scene(scene).bind(mesh, body if e.body_force else mass, self.dtype)
+                                   for e in scene.effects]
         self._forces = [b.force for b in self.bound if b.force is not None]
         self._constraints = [b.constrain for b in self.bound if b.constrain is not None]
         self.patch = None

@@ -178,3 +178,59 @@ def test_continuing_with_another_dt_restarts_the_history(loaded):
 
     assert np.abs(go(0.005, solver) - go(0.005, None)).max() < 1e-13 * np.abs(go(0.005, None)).max()
     assert np.abs(go(0.01, solver) - go(0.01, None)).max() > 1e-8  # same Δt: the BDF2 history is used
+
+
+def _axial_mode(mesh, K, M, free):
+    import scipy.linalg as sl
+
+    w2, V = sl.eigh(K, M)
+    for k in range(len(w2)):
+        u = np.zeros(3 * mesh.n_nodes)
+        u[free] = V[:, k]
+        U = u.reshape(-1, 3)
+        if (U[:, 2] ** 2).sum() > 0.9 * (U**2).sum():
+            return np.sqrt(w2[k]) / (2 * np.pi), U
+    raise AssertionError("no axial mode")
+
+
+@pytest.mark.parametrize("mass_matrix", ["lumped", "consistent"])
+def test_bdf2_vibrates_at_the_frequency_of_its_mass_matrix(mass_matrix):
+    """A column released from its first axial mode of (K, M) swings at that mode's frequency under
+    BDF2 with the same M (phase error O(Δt²) ≪ the 1.5 % between the two masses); the consistent
+    mass's frequency lies above the exact one, the lumped mass's below (MODEL.md §8)."""
+    from heartfem.discretize import consistent_mass
+    from heartfem.jacobian import force_jacobian
+
+    mesh = hf.shapes.column(1)
+    model = hf.Scene(mesh, (hf.FixedNodes("bottom"),), damping=False, dtype="float64").compile(
+        BDF2(mass_matrix=mass_matrix))
+    free = np.flatnonzero(~model.held().reshape(-1))
+    theta = hf.Params(0.0, 100.0, 0.0, 0.0)
+    K = -force_jacobian(mesh, theta).toarray()[np.ix_(free, free)]
+    M = consistent_mass(mesh, 1.0, vector=True).toarray() if mass_matrix == "consistent" else \
+        np.diag(np.repeat(np.asarray(model.disc.mass), 3))
+    f, U = _axial_mode(mesh, K, M[np.ix_(free, free)], free)
+    x0 = jnp.asarray(mesh.points + 1e-4 * U / np.abs(U).max())
+    n = 200
+    tr = hf.simulate(model, hf.State(x0, jnp.zeros_like(x0)), theta, 1.0 / (f * n), 170, 1)
+    z = np.asarray(tr.x[:, :, 2] - mesh.points[None, :, 2]) @ U[:, 2]
+    i = np.flatnonzero(np.sign(z[:-1]) != np.sign(z[1:]))[:2]
+    crossings = (i + z[i] / (z[i] - z[i + 1])) / (f * n)
+    f_sim = 1.0 / (2.0 * (crossings[1] - crossings[0]))
+    assert abs(f_sim / f - 1.0) < 5e-4
+    exact = np.sqrt(200.0) / (4.0 * mesh.points[:, 2].max())  # E = 2μ at λ = 0
+    assert (f > exact) if mass_matrix == "consistent" else (f < exact)
+
+
+def test_consistent_mass_free_fall_of_quadratic_tets_is_rigid():
+    """Quadratic tets: the consistent mass with the consistent body force (row sums, negative at
+    the vertices) accelerate every node alike — the mesh falls without deforming."""
+    mesh = hf.shapes.column(1, order=2)
+    model = hf.Scene(mesh, (hf.Gravity((0.0, 0.0, -9.81)),), damping=False, dtype="float64").compile(
+        BDF2(mass_matrix="consistent"))
+    tr = hf.simulate(model, model.initial_state(), hf.Params(1.0, 1.0), 0.01, 5, 5)
+    u = np.asarray(tr.x[-1]) - mesh.points
+    assert u[:, 2].mean() < -1e-3
+    assert np.abs(u - u.mean(axis=0)).max() < 1e-12
+    with pytest.raises(ValueError, match="mass_matrix must be"):
+        BDF2(mass_matrix="diagonal")

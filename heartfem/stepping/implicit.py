@@ -48,6 +48,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .. import anp
+from ..discretize import consistent_mass, element_masses
 from ..forces import internal_force, point_forces
 from ..jacobian import local_jacobians
 from ..laws import Params, params_like
@@ -175,6 +176,10 @@ class BDF2(Integrator):
         max_iter: Newton iterations per step (more: the step reports ``NOT_CONVERGED``).
         exact_tangent: factorise ∂R/∂x at x* for the derivative solves (else refine with the chord).
         reverse: allow reverse mode (the transposed solve is traced).
+        mass_matrix: ``"lumped"`` (the scene's lumped masses; HRZ for quadratic tets) or
+            ``"consistent"`` (``M_ab = ρ ∫ N_a N_b``, :func:`heartfem.discretize.element_masses`, in
+            the residual and the tangent; the model's effects then load with its row sums, the
+            consistent body force, so a free body under gravity falls rigidly).
 
     The compiled model's held components (``FixedNodes``) stay at their rest positions; its
     damping flag decides whether φ, ψ act.  FE scenes only (no refinement patch).  Stable at any
@@ -187,12 +192,15 @@ class BDF2(Integrator):
     max_iter: int = 12
     exact_tangent: bool = True
     reverse: bool = True
+    mass_matrix: str = "lumped"
     name: ClassVar[str] = "bdf2"
     damped_formula: ClassVar[str] = "none (A-stable)"
 
     def __post_init__(self):
         if self.order not in (1, 2):
             raise ValueError(f"order must be 1 (backward Euler) or 2 (BDF2), got {self.order}")
+        if self.mass_matrix not in ("lumped", "consistent"):
+            raise ValueError(f"mass_matrix must be 'lumped' or 'consistent', got {self.mass_matrix!r}")
 
     @property
     def courant_factor(self) -> float:  # an implicit step is not bounded by the explicit limit
@@ -237,8 +245,18 @@ class _BoundBDF2(Integrator):
         sup0 = [np.asarray(model.disc.supports[0])]
         if model.disc.nodal is not None:  # the locking-free tet couples each node's star (heartfem.anp)
             sup0.append(np.asarray(model.disc.nodal.star))
-        diag = np.arange(n)[:, None]
-        self.pattern = _pattern(sup0 + [s for s, _, _ in self.terms] + [diag], n, self.free)
+        self.consistent = spec.mass_matrix == "consistent" and spec.inertia
+        if self.consistent:  # element mass blocks M_e ⊗ I₃ on the mesh's elements
+            tets = np.asarray(model.mesh.tets)
+            Me = element_masses(model.mesh, model.scene.density)
+            self._mass_support = tets
+            self._mass_blocks = jnp.asarray(np.einsum("eab,ij->eaibj", Me, np.eye(3)).reshape(
+                len(tets), 3 * tets.shape[1], 3 * tets.shape[1]), model.dtype)
+            M = consistent_mass(model.mesh, model.scene.density).tocoo()
+            self._mass_coo = (jnp.asarray(M.row, jnp.int32), jnp.asarray(M.col, jnp.int32), jnp.asarray(M.data, model.dtype))
+        else:
+            self._mass_support = np.arange(n)[:, None]
+        self.pattern = _pattern(sup0 + [s for s, _, _ in self.terms] + [self._mass_support], n, self.free)
         self._csr_rows = np.repeat(np.arange(self.pattern.n), np.diff(self.pattern.indptr)).astype(np.int32)
         pts = np.asarray(model.mesh.points)
         self.xtol = float(tol) * float(np.linalg.norm(pts.max(0) - pts.min(0)))
@@ -270,8 +288,15 @@ class _BoundBDF2(Integrator):
         ext = m.external_force(x, v, t)
         r = -f if ext is None else -(f + ext)
         if self.inertia:
-            r = r + self._mass * (alpha * v + hv) / dt
+            r = r + self._mass_times((alpha * v + hv) / dt)
         return r
+
+    def _mass_times(self, a):
+        """``M a`` (N, 3): lumped, or the consistent ``Σ_b M_ab a_b``."""
+        if not self.consistent:
+            return self._mass * a
+        rows, cols, vals = self._mass_coo
+        return jax.ops.segment_sum(vals[:, None] * a[cols], rows, num_segments=a.shape[0])
 
     def _free_vec(self, y):
         return y.reshape(-1)[self._free]
@@ -302,7 +327,9 @@ class _BoundBDF2(Integrator):
             blocks = [-local_jacobians(elem, x[sup], hx[sup], grad, w, pq, *fr).reshape(-1)]
         for s, fn, d in self.terms:
             blocks.append(-local_jacobians(lambda xl, *de: fn(xl, t, *de), x[jnp.asarray(s)], *d).reshape(-1))
-        if self.inertia:
+        if self.consistent:
+            blocks.append((((alpha / dt) ** 2) * self._mass_blocks).reshape(-1))
+        elif self.inertia:
             blocks.append(jnp.broadcast_to(((alpha / dt) ** 2) * self._mass[:, :, None] * jnp.eye(3, dtype=x.dtype)[None],
                                            (x.shape[0], 3, 3)).reshape(-1))
         else:
