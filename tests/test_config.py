@@ -309,3 +309,19 @@ def test_old_module_paths_still_import(monkeypatch, old, new, names):
     from heartfem.app import schema
 
     assert target.__dict__.get("Strict", schema.Strict) is schema.Strict  # one strict base
+
+
+def test_formulation_and_mass_matrix_keys(tmp_path, x64):
+    """[material] formulation and [time] mass_matrix reach the Scene and BDF2; bad combinations are
+    refused naming the key."""
+    base = BASE.replace("psi = 0.1", "psi = 0.1\nformulation = \"anp\"").replace(
+        "save_every = 5", "save_every = 5\nintegrator = \"bdf2\"\nmass_matrix = \"consistent\"")
+    cfg = load_config(write(tmp_path, base + EFFECTS))
+    model = cfg.build_scene().compile(cfg.time.build_integrator())
+    assert model.scene.formulation == "anp" and model.disc.nodal is not None
+    assert model.integrator.spec.mass_matrix == "consistent"
+    msg = error_of(tmp_path, BASE.replace("psi = 0.1", "psi = 0.1\nformulation = \"anp\"\nlaw = \"clamped_svk\""))
+    assert "material" in msg and "no volumetric split" in msg
+    msg = error_of(tmp_path, BASE.replace("save_every = 5", "save_every = 5\nmass_matrix = \"consistent\""))
+    assert "time" in msg and "needs an implicit scheme" in msg
+    assert "formulation" in error_of(tmp_path, BASE.replace("psi = 0.1", "psi = 0.1\nformulation = \"fbar\""))

@@ -145,7 +145,7 @@ def _run(cfg: RunConfig, args, dest: Path, out: Path) -> int:
 
     tic = time.perf_counter()
     mesh = cfg.build_mesh()
-    model = cfg.build_scene(mesh).compile(cfg.time.integrator)
+    model = cfg.build_scene(mesh).compile(cfg.time.build_integrator())
     params = cfg.params()
     tc = cfg.time
     if tc.check_dt:

@@ -19,11 +19,14 @@ Schema (defaults in brackets; units are the mesh's)::
     [material]   lam, mu [stress], required; phi [0], psi [0] [stress·time] ≥ 0;
                  density [1] > 0; damping [true] (false: the viscous stress is not compiled);
                  law ["svk"] | "clamped_svk" (inversion-safe clamped principal stretches,
-                 heartfem.laws); clamp [0.2] in (0, 1), the stretch clamp of "clamped_svk"
+                 heartfem.laws); clamp [0.2] in (0, 1), the stretch clamp of "clamped_svk";
+                 formulation ["standard"] | "anp" (linear tets with the volumetric energy averaged
+                 at the nodes: locking-free near incompressibility, heartfem.anp; "svk" only)
     [time]       dt > 0, t_end > 0, required; save_every [10] ≥ 1;
                  integrator ["symplectic"] | "forward_euler" | "semi_implicit" | "bdf2" |
                  "backward_euler" | a fixed-step diffrax scheme ("tsit5", "kvaerno5", …);
-                 dtype ["float64"] | "float32"; check_dt [true] (Model.check_dt before running)
+                 dtype ["float64"] | "float32"; check_dt [true] (Model.check_dt before running);
+                 mass_matrix ["lumped"] | "consistent" (bdf2 / backward_euler only)
     [[effects]]  a list, each with ``kind`` (see the ``*Effect`` classes below):
                  fixed(nodes, components?) · fixed_region(lo, hi, nodes?, components?) · gravity(g) ·
                  load(nodes, force, times?, values?) · pressure(faces, times?, values?) ·
@@ -280,6 +283,14 @@ class MaterialConfig(Strict):
     damping: bool = True
     law: Literal["svk", "clamped_svk"] = "svk"
     clamp: float = Field(0.2, gt=0, lt=1)
+    formulation: Literal["standard", "anp"] = "standard"
+
+    @model_validator(mode="after")
+    def _anp_needs_a_split_law(self):
+        if self.formulation == "anp" and self.law == "clamped_svk":
+            raise ValueError("formulation 'anp' averages the volumetric part of the energy, and the "
+                             "'clamped_svk' law has no volumetric split: use law = 'svk'")
+        return self
 
     def elastic_law(self):
         """The :mod:`heartfem.laws` law object of ``law`` (and ``clamp``)."""
@@ -305,6 +316,22 @@ class TimeConfig(Strict):
     integrator: Literal[tuple(INTEGRATORS) + DIFFRAX_SCHEMES] = "symplectic"  # type: ignore[valid-type]
     dtype: Literal["float32", "float64"] = "float64"
     check_dt: bool = True
+    mass_matrix: Literal["lumped", "consistent"] = "lumped"
+
+    @model_validator(mode="after")
+    def _consistent_mass_is_implicit(self):
+        if self.mass_matrix == "consistent" and self.integrator not in ("bdf2", "backward_euler"):
+            raise ValueError(f"mass_matrix = 'consistent' needs an implicit scheme (bdf2, backward_euler), "
+                             f"not {self.integrator!r}: explicit steps invert the lumped masses")
+        return self
+
+    def build_integrator(self):
+        """The integrator of ``integrator`` (a name, or BDF2 with ``mass_matrix``)."""
+        if self.mass_matrix == "lumped":
+            return self.integrator
+        from ..stepping import BDF2
+
+        return BDF2(order=1 if self.integrator == "backward_euler" else 2, mass_matrix=self.mass_matrix)
 
     @field_validator("t_end")
     @classmethod
@@ -596,7 +623,7 @@ class RunConfig(Strict):
 
     def build_scene(self, mesh=None):
         """The :class:`heartfem.Scene` (mesh built unless given); compile it with
-        ``scene.compile(self.time.integrator)``.
+        ``scene.compile(self.time.build_integrator())``.
 
         Raises ConfigError for a bad mesh source, a missing or empty node/face set, or
         ``dtype = "float64"`` while JAX's 64-bit mode is off (it would silently run in float32).
@@ -611,7 +638,8 @@ class RunConfig(Strict):
             )
         mesh = self.build_mesh() if mesh is None else mesh
         return Scene(mesh, tuple(self.build_effects(mesh)), density=self.material.density,
-                     damping=self.material.damping, dtype=self.time.dtype, law=self.material.elastic_law())
+                     damping=self.material.damping, dtype=self.time.dtype, law=self.material.elastic_law(),
+                     formulation=self.material.formulation)
 
 
 # --------------------------------------------------------------------------------------------
