@@ -151,7 +151,7 @@ def test_resolved_defaults_hash_and_round_trip(tmp_path):
     json.dumps(r, allow_nan=False)  # JSON-serialisable
     assert r["mesh"]["options"] == {"n": 1, "size": [1.0, 1.0, 4.0], "order": 1}  # shape defaults filled in
     assert r["material"] == {"lam": 250.0, "mu": 100.0, "phi": 0.0, "psi": 0.1, "density": 1.0, "damping": True,
-                             "law": "svk", "clamp": 0.2}
+                             "law": "svk", "clamp": 0.2, "formulation": "standard"}
     assert r["time"]["integrator"] == "symplectic" and r["time"]["dtype"] == "float64"
     assert r["effects"][2]["nodes"] == "surface" and r["output"] == {"xdmf": True, "hdf5": True}
     h = config_hash(r)
