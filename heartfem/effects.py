@@ -37,6 +37,8 @@ __all__ = [
     "Pressure",
     "SphereTool",
     "ActiveStress",
+    "RobinSupport",
+    "face_mass",
     "waveform",
 ]
 
@@ -91,6 +93,7 @@ class Bound:
     fixed: np.ndarray | None = None  # (N,3) bool mask of held components (for the static solver)
     penalty_omega: float = 0.0  # max sqrt(k/m) of a penalty contact (for the Δt limit)
     penalty_k: float = 0.0  # the penalty stiffness k itself
+    rate_terms: list = dataclasses.field(default_factory=list)  # [(support, fn(xl, vl, t, *data), data)]: v-dependent
 
     def local_terms(self):
         """``[(support, fn, data)]``: ``terms`` with ``data = ()`` where an entry gives none."""
@@ -256,6 +259,88 @@ class Pressure(Effect):
         face = _pressure_face6_forces if tri.shape[1] == 6 else _pressure_face_forces
         fn = lambda xl, t: face(xl, w(t))  # noqa: E731
         return Bound(f"pressure[{self.faces}]", force=_scatter(tri, mesh.n_nodes, fn), terms=[(tri, fn)])
+
+
+def face_mass(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``(F, K, K)`` face mass ``∫_f N_a N_b dA`` at rest of 3-node (``A (1 + δ_ab)/12``) or 6-node
+    triangles (degree-4 rule on the curved face, exact on a flat one)."""
+    X = np.asarray(points, np.float64)[np.asarray(faces)]
+    if faces.shape[1] == 3:
+        area = 0.5 * np.linalg.norm(np.cross(X[:, 1] - X[:, 0], X[:, 2] - X[:, 0]), axis=1)
+        return area[:, None, None] * (np.ones((3, 3)) + np.eye(3))[None] / 12.0
+    xu = np.einsum("qk,fkd->fqd", _TRI6_DN[..., 0], X)
+    xv = np.einsum("qk,fkd->fqd", _TRI6_DN[..., 1], X)
+    dA = 0.5 * np.linalg.norm(np.cross(xu, xv), axis=-1)  # (F, q): ½ |x_u × x_v| per unit rule weight
+    return np.einsum("q,fq,qa,qb->fab", _TRI6_W, dA, _TRI6_N, _TRI6_N)
+
+
+def _rest_normals(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unit outward normals ``(F, 3)`` of the faces' corner triangles at rest."""
+    X = np.asarray(points, np.float64)[np.asarray(faces)[:, :3]]
+    n = np.cross(X[:, 1] - X[:, 0], X[:, 2] - X[:, 0])
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def _robin_forces(xl, vl, t, Xl, Mf, n, k, c):
+    """``f_a = −Σ_b M_ab [K (x_b − X_b) + C v_b]`` on one face, ``K = k_n n⊗n + k_t (I − n⊗n)`` (and C)."""
+    P = n[..., :, None] * n[..., None, :]
+    Id = jnp.broadcast_to(jnp.eye(3, dtype=xl.dtype), P.shape)
+    Kd = k[0] * P + k[1] * (Id - P)
+    out = jnp.einsum("...ab,...ij,...bj->...ai", Mf, Kd, xl - Xl)
+    if vl is not None:
+        Cd = c[0] * P + c[1] * (Id - P)
+        out = out + jnp.einsum("...ab,...ij,...bj->...ai", Mf, Cd, vl)
+    return -out
+
+
+@dataclasses.dataclass(frozen=True)
+class RobinSupport(Effect):
+    """A spring–damper (Robin) support on a face set: the traction per rest area
+
+        t = −[k_n (n₀·u) n₀ + k_t (u − (n₀·u) n₀)] − [c_n (n₀·v) n₀ + c_t (v − (n₀·v) n₀)],   u = x − X,
+
+    with n₀ the rest normal, integrated with the consistent face mass (:func:`face_mass`).  It
+    holds a heart as the pericardium (the epicardium along its normal, k_t = 0) and the great
+    vessels (the base in every direction) do — the usual closure of cardiac elastodynamics
+    (e.g. Pfaller et al. 2019, Biomech Model Mechanobiol 18:503) in place of clamping.  Units:
+    ``stiffness`` k_n, ``tangential_stiffness`` k_t [force/length³], ``damping`` c_n,
+    ``tangential_damping`` c_t [force·time/length³].  Linear in (x, v): implicit schemes get its
+    exact tangent, with the damper tied to the positions, from ``jax.jacfwd`` of the local term."""
+
+    faces: str
+    stiffness: float = 0.0
+    tangential_stiffness: float = 0.0
+    damping: float = 0.0
+    tangential_damping: float = 0.0
+
+    def bind(self, mesh, mass, dtype):
+        ks = (self.stiffness, self.tangential_stiffness, self.damping, self.tangential_damping)
+        if not all(np.isfinite(q) and q >= 0 for q in ks) or not any(q > 0 for q in ks):
+            raise ValueError(f"RobinSupport({self.faces!r}): stiffnesses and dampings must be ≥ 0 and not all "
+                             f"zero, got k = ({ks[0]}, {ks[1]}), c = ({ks[2]}, {ks[3]})")
+        tri = np.asarray(mesh.face_set_quadratic(self.faces))
+        if tri.size == 0:
+            raise ValueError(f"RobinSupport({self.faces!r}): the face set is empty")
+        pts = np.asarray(mesh.points, np.float64)
+        Mf = face_mass(pts, tri)
+        k, c = jnp.asarray(ks[:2], dtype), jnp.asarray(ks[2:], dtype)
+        data = (jnp.asarray(pts[tri], dtype), jnp.asarray(Mf, dtype), jnp.asarray(_rest_normals(pts, tri), dtype))
+        damped = ks[2] > 0 or ks[3] > 0
+        fn = lambda xl, vl, t, Xl, M, n: _robin_forces(xl, vl if damped else None, t, Xl, M, n, k, c)  # noqa: E731
+        sup = jnp.asarray(tri, jnp.int32)
+
+        def force(x, v, t):
+            fl = fn(x[sup], None if v is None else v[sup], t, *data)
+            return jnp.zeros((mesh.n_nodes, 3), x.dtype).at[sup].add(fl)
+
+        # explicit Δt: a node's spring k·(its face area) on its mass, and a damper's rate c·area/m
+        area = np.zeros(mesh.n_nodes)
+        np.add.at(area, tri.reshape(-1), Mf.sum(axis=2).reshape(-1))
+        on = area > 0
+        m = np.asarray(mass, np.float64)[on]
+        w = max(float(np.sqrt(max(ks[:2]) * area[on] / m).max()), float((max(ks[2:]) * area[on] / m).max()))
+        return Bound(f"robin[{self.faces}]", force=force, rate_terms=[(tri, fn, data)], penalty_omega=w,
+                     penalty_k=float(max(ks[:2]) * area.max()))
 
 
 @dataclasses.dataclass(frozen=True)

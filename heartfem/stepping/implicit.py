@@ -242,6 +242,8 @@ class _BoundBDF2(Integrator):
         self.fixed = fixed
         self.free = np.flatnonzero(~fixed.reshape(-1))
         self.terms = [(np.asarray(s), fn, d) for b in model.bound for s, fn, d in b.local_terms() if fn is not None]
+        # velocity-dependent local terms (a Robin damper): their tangent ties v = (α x + h)/Δt
+        self.rate_terms = [(np.asarray(s), fn, d) for b in model.bound for s, fn, d in b.rate_terms]
         sup0 = [np.asarray(model.disc.supports[0])]
         if model.disc.nodal is not None:  # the locking-free tet couples each node's star (heartfem.anp)
             sup0.append(np.asarray(model.disc.nodal.star))
@@ -256,7 +258,8 @@ class _BoundBDF2(Integrator):
             self._mass_coo = (jnp.asarray(M.row, jnp.int32), jnp.asarray(M.col, jnp.int32), jnp.asarray(M.data, model.dtype))
         else:
             self._mass_support = np.arange(n)[:, None]
-        self.pattern = _pattern(sup0 + [s for s, _, _ in self.terms] + [self._mass_support], n, self.free)
+        self.pattern = _pattern(sup0 + [s for s, _, _ in self.terms] + [s for s, _, _ in self.rate_terms]
+                                + [self._mass_support], n, self.free)
         self._csr_rows = np.repeat(np.arange(self.pattern.n), np.diff(self.pattern.indptr)).astype(np.int32)
         pts = np.asarray(model.mesh.points)
         self.xtol = float(tol) * float(np.linalg.norm(pts.max(0) - pts.min(0)))
@@ -327,6 +330,9 @@ class _BoundBDF2(Integrator):
             blocks = [-local_jacobians(elem, x[sup], hx[sup], grad, w, pq, *fr).reshape(-1)]
         for s, fn, d in self.terms:
             blocks.append(-local_jacobians(lambda xl, *de: fn(xl, t, *de), x[jnp.asarray(s)], *d).reshape(-1))
+        for s, fn, d in self.rate_terms:
+            tied = lambda xl, hl, *de, fn=fn: fn(xl, (alpha * xl + hl) / dt, t, *de)  # noqa: E731
+            blocks.append(-local_jacobians(tied, x[jnp.asarray(s)], hx[jnp.asarray(s)], *d).reshape(-1))
         if self.consistent:
             blocks.append((((alpha / dt) ** 2) * self._mass_blocks).reshape(-1))
         elif self.inertia:

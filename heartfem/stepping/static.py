@@ -58,19 +58,27 @@ def equilibrium_equations(model, params, *, dense_limit: int = 4000):
     free = np.flatnonzero(~model.held().reshape(-1))
     zeros = jnp.zeros((n, 3), model.dtype)
 
+    robin = [b for b in model.bound if b.rate_terms]  # Robin supports hold at every load factor
+
     @jax.jit
     def residual(x, s, t):
         r = internal_force(x, zeros, p, model.disc, False)
         ext = model.external_force(x, zeros, t)
-        return r if ext is None else r + s * ext
+        if ext is None:
+            return r
+        held = sum(b.force(x, zeros, t) for b in robin) if robin else 0.0
+        return r + held + s * (ext - held)
 
     terms = [(np.asarray(sup), fn, data) for b in model.bound for sup, fn, data in b.local_terms() if fn is not None]
+    rate = [(np.asarray(sup), fn, data) for b in robin for sup, fn, data in b.rate_terms]
     surf = model.disc.surface if model.patch is not None else None
     contact = model._particle_forces if surf is not None else []
 
     @jax.jit
     def blocks(x, s, t):
         out = [s * local_jacobians(lambda xl, *d: fn(xl, t, *d), x[jnp.asarray(sup)], *data) for sup, fn, data in terms]
+        out += [local_jacobians(lambda xl, *d, fn=fn: fn(xl, jnp.zeros_like(xl), t, *d), x[jnp.asarray(sup)], *data)
+                for sup, fn, data in rate]
         if contact:  # f_a = Σ_s N_sa f(x_s), x_s = Σ_b N_sb x_b  →  ∂f_a/∂x_b = Σ_s N_sa N_sb ∂f/∂x_s
             xs = surf.positions(x)[:, None, :]
             J = sum(local_jacobians(lambda xl: fn(xl, t), xs) for fn in contact)  # (S,3,3)
@@ -80,7 +88,7 @@ def equilibrium_equations(model, params, *, dense_limit: int = 4000):
         return out
 
     fe_blocks = jax.jit(lambda x: element_jacobians(x, None, p, model.disc, 0, damping=False))
-    supports = [sup for sup, _, _ in terms] + ([np.asarray(surf.nodes)] if contact else [])
+    supports = [sup for sup, _, _ in terms] + [sup for sup, _, _ in rate] + ([np.asarray(surf.nodes)] if contact else [])
 
     def tangent(x, s, t):
         ext = sp.csr_matrix((3 * n, 3 * n))
