@@ -80,6 +80,7 @@ class GeometryConfig(Strict):
     n_circ: int = Field(24, ge=3)
     n_long: int = Field(12, ge=2)
     n_trans: int = Field(2, ge=1)
+    order: Literal[1, 2] = 2
 
     @model_validator(mode="after")
     def _nested(self):
@@ -232,7 +233,12 @@ class StudyConfig(Strict):
 
 
 class MeshConfig(Strict):
+    """The fit's wall mesh: ``elements`` target tets of the advancing front from the frame-0
+    surfaces, ``order`` 1 (4-node tets) or 2 (10-node tets, mid-edge nodes on the smoothed
+    surfaces: docs/beat_convergence.md shows linear tets far from converged on this beat)."""
+
     elements: int = Field(1352, ge=50)
+    order: Literal[1, 2] = 2
 
 
 class ForwardConfig(Strict):
@@ -285,6 +291,7 @@ class FitOptions(Strict):
     frames: Optional[list[int]] = None
     frame_weights: Optional[list[float]] = None
     correlated: bool = True
+    rest_offset: bool = True
     regions: Optional[RegionsConfig] = None
 
 

@@ -113,7 +113,7 @@ def run_fit(cfg: FitConfig | None = None, out: str | os.PathLike | None = None, 
     if not jax.config.jax_enable_x64:
         raise RuntimeError("identification runs in float64: enable jax_enable_x64 before run_fit "
                            "(the identify command does)")
-    check_memory(4.0 * BYTES_PER_TET * cfg.mesh.elements, f"mesh.elements = {cfg.mesh.elements:,}: the wall mesh",
+    check_memory(4.0 * (10.0 if cfg.mesh.order == 2 else 1.0) * BYTES_PER_TET * cfg.mesh.elements, f"mesh.elements = {cfg.mesh.elements:,}: the wall mesh",
                  "ask for fewer elements")
     if out is None:
         return _run_fit(cfg, None, None, folder, progress, log, verbose)
@@ -166,6 +166,7 @@ def _run_fit(cfg, dest, out, folder, progress, log, verbose) -> FitReport:
     f0 = rec.frames[0]
     mesh = from_surfaces((axis.to_local(f0.endo.vertices), f0.endo.triangles),
                          (axis.to_local(f0.epi.vertices), f0.epi.triangles), n_elements=cfg.mesh.elements,
+                         order=cfg.mesh.order,
                          progress=lambda k, h, n: say(f"    mesh try {k}: size h = {h:.3g} mm → {n} tets "
                                                       f"(target {cfg.mesh.elements})"),
                          log=None if dest is None else dest / "gmsh.log", verbose=verbose)
@@ -181,6 +182,9 @@ def _run_fit(cfg, dest, out, folder, progress, log, verbose) -> FitReport:
     if frames is not None and any(not 0 <= g < F for g in frames):
         raise FitConfigError(f"fit.frames: gate indices must lie in 0..{F - 1}, got {frames}")
     obs = Observation.from_reconstruction(rec, axis, frames, cfg.fit.frame_weights, source=study.source)
+    if cfg.fit.rest_offset:  # each surface node's distance at rest to the surfaces the mesh was built from
+        obs = obs.with_rest_offset(model, axis.to_local(f0.endo.vertices)[np.asarray(f0.endo.triangles)],
+                                   axis.to_local(f0.epi.vertices)[np.asarray(f0.epi.triangles)])
     problem = Problem(residual_function(model, cfg.fit.huber), obs)
     ini = cfg.fit.initial
     z0 = np.log([ini.lam, ini.mu, ini.phi, ini.psi])
@@ -228,7 +232,7 @@ def _run_fit(cfg, dest, out, folder, progress, log, verbose) -> FitReport:
         seconds=seconds, n_frames=int(F), loss=float(best.loss), method=best.method, reason=best.reason,
         iterations=int(best.iterations), converged=bool(best.converged), sigma_mm=unc.sigma,
         n_residuals=int(best.r.size), statements=unc.statements, uncertainty=unc.as_dict(),
-        stages=stages, evaluations=problem.evaluations, residual_correlation=corr_info, mesh={"tets": mesh.n_tets, "nodes": mesh.n_nodes},
+        stages=stages, evaluations=problem.evaluations, residual_correlation=corr_info, mesh={"tets": mesh.n_tets, "nodes": mesh.n_nodes, "order": mesh.order},
         starts=[{"initial": dict(zip(NAMES, np.exp(r.start).tolist())), "estimate": dict(zip(NAMES, r.theta.tolist())),
                  "loss": r.loss, "reason": r.reason, "iterations": r.iterations} for r in best.runs],
         loss_history=[float(v) for v in best.history], runs_history=[[float(v) for v in r.history] for r in best.runs],

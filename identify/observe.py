@@ -18,14 +18,17 @@ Units: mm, s, MPa (N/mm²) and t/mm³, so θ = (λ, μ) in MPa and (φ, ψ) in M
 
 Loss (:func:`residuals`)
 ------------------------
-For each observed frame f and each predicted surface node p (the ENDO and EPI nodes of the mesh)
+For each observed frame f and each predicted surface node p (the ENDO and EPI nodes of the mesh,
+the mid-edge nodes of a quadratic mesh's faces included)
 the residual is the signed distance from p to the observed surface of the same name:
 ``r = n̂ · (p − q)`` at the closest point q on the nearest of the ``k`` triangles whose centroids
 are nearest (exact point-to-triangle, Ericson's regions; differentiable almost everywhere: the
 candidate set and the region are locally constant). Each frame's residuals are multiplied by
 ``sqrt(w_f)``; the robust option replaces r by ``sign(r) √(2 ρ_δ(r))`` with Huber's ρ_δ, so the
 sum of squares is the Huber loss. Frame 0 defines the mesh and carries no information about θ;
-it is left out by default.
+it is left out by default — but it does measure how far the mesh's own rest surface lies from the
+surfaces it was built from, and ``Observation.with_rest_offset`` (the fit job's default,
+``fit.rest_offset``) subtracts that per-node rest distance from every frame's residual.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from heartfem import Params
+from heartfem.discretize import quadrature_points
 from heartfem.effects import FixedNodes, Pressure
 from heartfem.stepping import BDF2, Trajectory, simulate
 from heartfem.mesh import TetMesh
@@ -49,6 +53,7 @@ from .spect import StudyError
 from .surfaces import LVAxis, Reconstruction
 
 __all__ = ["WAVE_PHASE", "WAVE_VALUE", "volume_waveform", "CycleSpec", "CycleModel", "Observation", "signed_distance",
+           "TRI6_SPLIT", "surface_triangles",
            "residuals", "residual_function", "correlation_inflation", "check_gates", "heart_frame"]
 
 # Normalised systolic load over one R–R interval (phase, w): a clinical LV volume curve turned
@@ -124,7 +129,8 @@ class CycleModel:
     (``simulate(checkpoint=True)``), so ``jax.grad``'s memory does not grow with the substeps.
     """
 
-    def __init__(self, mesh: TetMesh, spec: CycleSpec = CycleSpec(), dtype: str = "float64", checkpoint: bool = False):
+    def __init__(self, mesh: TetMesh, spec: CycleSpec = CycleSpec(), dtype: str = "float64", checkpoint: bool = False,
+                 formulation: str | None = None):
         for name in ("ENDO", "EPI", "BASE"):
             if name not in mesh.face_sets and name not in mesh.node_sets:
                 raise StudyError(f"the heart mesh has no {name} set (sets: {sorted(mesh.face_sets)})")
@@ -132,17 +138,32 @@ class CycleModel:
         ph, val = (np.asarray(a, np.float64) for a in spec.waveform)
         load = Pressure("ENDO", times=tuple(spec.rr * ph), values=tuple(-spec.p_sys * val))
         damping = spec.dynamics == "viscoelastic"
+        # ``formulation`` (e.g. "fbar", a locking-free linear tet) is passed to the Scene only when given
+        extra = {} if formulation is None else {"formulation": formulation}
         self.model = Scene(mesh, (load,) + _constraints(mesh, spec.base), density=spec.density, damping=damping,
-                           dtype=dtype).compile(BDF2(inertia=spec.dynamics != "quasistatic", tol=spec.tol,
+                           dtype=dtype, **extra).compile(BDF2(inertia=spec.dynamics != "quasistatic", tol=spec.tol,
                                                      max_iter=spec.max_iter))
         self.checkpoint = bool(checkpoint)
-        self.endo_nodes = np.unique(mesh.face_set("ENDO"))
-        self.epi_nodes = np.unique(mesh.face_set("EPI"))
+        self._points_per_tet = len(quadrature_points(mesh)) // mesh.n_tets
+        # the predicted surface points: every node of the ENDO / EPI faces, mid-edge nodes included
+        # on quadratic meshes (the curved surface passes through them)
+        self.endo_nodes = mesh.face_set_nodes("ENDO")
+        self.epi_nodes = mesh.face_set_nodes("EPI")
+
+    def _per_point(self, params: Params) -> Params:
+        """θ with per-element leaves ((E,)) repeated to the quadrature points of a quadratic mesh
+        ((4E,), element-major like :func:`heartfem.discretize.quadrature_points`): heartfem's implicit
+        tangent broadcasts θ to the points and refuses (E,) leaves on P2 meshes."""
+        E, k = self.mesh.n_tets, self._points_per_tet
+        if k == 1:
+            return params
+        return type(params)(*(jnp.repeat(q, k) if jnp.ndim(q) == 1 and jnp.shape(q)[0] == E else q for q in params))
 
     def run(self, params: Params) -> Trajectory:
         """The cycle's :class:`~heartfem.stepping.Trajectory` at the gates (frame 0: rest)."""
         s = self.spec
         m = self.model
+        params = self._per_point(params)
         return simulate(m, m.initial_state(), params, s.dt, (s.frames - 1) * s.substeps, s.substeps,
                         checkpoint=self.checkpoint)
 
@@ -211,13 +232,16 @@ def _pad(tris: list[np.ndarray]) -> np.ndarray:
     return out
 
 
-@functools.partial(jax.tree_util.register_dataclass, data_fields=["endo", "epi", "weights"], meta_fields=["frames"])
+@functools.partial(jax.tree_util.register_dataclass, data_fields=["endo", "epi", "weights", "offset"],
+                   meta_fields=["frames"])
 @dataclasses.dataclass(frozen=True)
 class Observation:
     """Observed surfaces per used frame, in the heart frame.
 
     ``frames`` (G,) gate indices (a tuple: static); ``endo``, ``epi`` (G, T, 3, 3) triangle
-    vertices [mm] (padded by repetition); ``weights (G,)`` per-frame weights. A JAX pytree: the
+    vertices [mm] (padded by repetition); ``weights (G,)`` per-frame weights; ``offset``: None, or
+    (P,) signed distances [mm] of the model's ENDO then EPI surface nodes at rest to the frame-0
+    surfaces, subtracted from every frame's residuals (:meth:`with_rest_offset`). A JAX pytree: the
     arrays are traced, so a compiled residual serves every observation of the same shapes.
     """
 
@@ -225,6 +249,19 @@ class Observation:
     endo: np.ndarray
     epi: np.ndarray
     weights: np.ndarray
+    offset: np.ndarray | None = None
+
+    def with_rest_offset(self, model: "CycleModel", endo0, epi0, k: int = 6) -> "Observation":
+        """This observation with each surface node's rest offset removed: ``endo0``, ``epi0`` (T, 3, 3)
+        the frame-0 surfaces the mesh was built from. A mesh only approximates the surfaces it is
+        built from (the advancing front's facets, curved P2 faces on a smoothed surface: 0.3–0.6 mm
+        RMS here, larger than λ's whole effect on the motion, 0.18 mm per unit of log λ); that static
+        offset carries no information about θ, so the residual of a node is its signed distance
+        minus the distance it had at rest (docs/identify.md)."""
+        X = jnp.asarray(model.mesh.points)
+        de = signed_distance(X[model.endo_nodes], jnp.asarray(endo0), k)
+        dp = signed_distance(X[model.epi_nodes], jnp.asarray(epi0), k)
+        return dataclasses.replace(self, offset=np.asarray(jnp.concatenate([de, dp])))
 
     @staticmethod
     def from_reconstruction(rec: Reconstruction, axis: LVAxis, frames: Sequence[int] | None = None,
@@ -255,10 +292,26 @@ class Observation:
         ``x (F, N, 3)`` (noise-free self-consistency tests)."""
         F = x.shape[0]
         frames = list(range(1, F)) if frames is None else list(frames)
-        te, tp = model.mesh.face_set("ENDO"), model.mesh.face_set("EPI")
+        te, tp = surface_triangles(model.mesh, "ENDO"), surface_triangles(model.mesh, "EPI")
         w = np.ones(len(frames)) if weights is None else np.asarray(weights, np.float64)
         return Observation(tuple(int(g) for g in frames), np.stack([x[g][te] for g in frames]),
                            np.stack([x[g][tp] for g in frames]), w)
+
+
+#: the four corner-and-centre triangles of a 6-node face (a, b, c, ab, bc, ca), each oriented as the face
+TRI6_SPLIT = ((0, 3, 5), (3, 1, 4), (5, 4, 2), (3, 4, 5))
+
+
+def surface_triangles(mesh: TetMesh, name: str) -> np.ndarray:
+    """(T, 3) flat triangles of face set ``name`` over all its nodes: the set's own triangles on a
+    linear mesh; on a quadratic mesh each 6-node face split into its four sub-triangles through the
+    mid-edge nodes (:data:`TRI6_SPLIT`), so an observed surface sampled from a quadratic mesh follows
+    the curved face (chord error h²/32 instead of h²/8 for the corner triangle) and every node the
+    residuals use lies on it."""
+    if mesh.order == 1:
+        return np.asarray(mesh.face_set(name))
+    f6 = mesh.face_set_quadratic(name)
+    return f6[:, np.asarray(TRI6_SPLIT)].reshape(-1, 3)
 
 
 def _kdtree_query(points, centres, k):
@@ -327,7 +380,10 @@ def residuals(x_frames, model: CycleModel, obs: Observation, huber: float | None
     xp = x_frames[jnp.asarray(obs.frames)][:, model.epi_nodes]
     de = jax.vmap(lambda p, t: signed_distance(p, t, k))(xe, jnp.asarray(obs.endo))
     dp = jax.vmap(lambda p, t: signed_distance(p, t, k))(xp, jnp.asarray(obs.epi))
-    r = jnp.concatenate([de, dp], axis=1) * jnp.sqrt(jnp.asarray(obs.weights))[:, None]
+    r = jnp.concatenate([de, dp], axis=1)
+    if obs.offset is not None:
+        r = r - jnp.asarray(obs.offset)[None, :]
+    r = r * jnp.sqrt(jnp.asarray(obs.weights))[:, None]
     if huber is not None:
         a = jnp.abs(r)
         rho = jnp.where(a <= huber, 0.5 * r**2, huber * a - 0.5 * huber**2)

@@ -45,7 +45,7 @@ import heartfem
 from heartfem import Params
 from heartfem._compat import moved_names
 from heartfem.mesh import TetMesh
-from heartfem.shapes import lv_ellipsoid, truncated_ellipsoid_volume
+from heartfem.shapes import ellipsoid_projector, lv_ellipsoid, truncated_ellipsoid_volume
 
 from .config import HUMAN_LV, CycleConfig, DefectConfig, GeometryConfig, MaterialConfig, PhantomConfig, PhantomConfigError
 from .observe import CycleModel, CycleSpec, volume_waveform
@@ -53,6 +53,8 @@ from .spect import GroundTruth, Grid, Study, closed_surfaces, expected_counts, p
 
 __all__ = [
     "lv_mesh",
+    "TET10_SPLIT",
+    "linear_view",
     "lv_volumes",
     "GatedCycle",
     "gated_cycle",
@@ -86,6 +88,7 @@ def lv_mesh(
     n_circ: int = 24,
     n_long: int = 12,
     n_trans: int = 2,
+    order: int = 1,
 ) -> TetMesh:
     """Truncated-ellipsoid LV wall [mm] with lv_ellipsoid's topology and sets (module docstring).
 
@@ -95,6 +98,9 @@ def lv_mesh(
         base_z: base plane; must satisfy |base_z| < endo r_l. The apex points to −z.
         n_circ, n_long, n_trans: cells around, apex to base, and through the wall
             (n_trans · n_circ · (6 n_long − 3) tets).
+        order: 1 (4-node tets), or 2: 10-node tets (:meth:`TetMesh.to_quadratic`) whose ENDO and
+            EPI mid-edge nodes lie on the true ellipsoids (:func:`heartfem.shapes.ellipsoid_projector`),
+            interior and base mid nodes on the chords; the vertices are the order-1 mesh's.
 
     Returns:
         TetMesh with face sets ENDO, EPI, BASE (outward) and node set APEX, like
@@ -122,7 +128,39 @@ def lv_mesh(
                                             r_l * np.cos(t)), axis=-1).reshape(-1, 3)
         ring[-n_circ:, 2] = base_z
         pts[b + 1 : b + per_level] = ring
-    return TetMesh(pts, topo.tets, dict(topo.node_sets), dict(topo.face_sets))
+    mesh = TetMesh(pts, topo.tets, dict(topo.node_sets), dict(topo.face_sets))
+    if order == 1:
+        return mesh
+    if order != 2:
+        raise ValueError(f"lv_mesh: order must be 1 or 2, got {order!r}")
+    return mesh.to_quadratic(project=ellipsoid_projector([(rs0, rs0, rl0), (rs1, rs1, rl1)]))
+
+
+#: the eight linear tets of a 10-node tet (meshio order: vertices 0–3, mid nodes 01, 12, 02, 03, 13, 23 =
+#: 4–9): four corner tets and the inner octahedron cut along its diagonal 02–13 (nodes 6–8)
+TET10_SPLIT = ((0, 4, 6, 7), (4, 1, 5, 8), (6, 5, 2, 9), (7, 8, 9, 3), (6, 8, 4, 5), (6, 8, 5, 9), (6, 8, 9, 7),
+               (6, 8, 7, 4))
+
+
+def linear_view(mesh: TetMesh) -> tuple[TetMesh, int]:
+    """A linear mesh over all nodes of ``mesh`` and the number of its tets per tet of ``mesh``.
+
+    A linear mesh is returned as is (1). A quadratic one becomes 8 linear tets per 10-node tet
+    (:data:`TET10_SPLIT`, positively oriented at rest) with each 6-node face split into its four
+    sub-triangles (:func:`identify.observe.surface_triangles`) — the same points, so a trajectory of
+    ``mesh`` is one of the view: the scanner model (:mod:`identify.spect`) renders and stores it.
+    Tet e of ``mesh`` owns the view's tets 8e … 8e + 7.
+    """
+    if mesh.order == 1:
+        return mesh, 1
+    from .observe import surface_triangles
+
+    T = np.asarray(mesh.tets)[:, np.asarray(TET10_SPLIT)].reshape(-1, 4)
+    P = np.asarray(mesh.points)
+    vol = np.einsum("ij,ij->i", P[T[:, 1]] - P[T[:, 0]], np.cross(P[T[:, 2]] - P[T[:, 0]], P[T[:, 3]] - P[T[:, 0]]))
+    T[vol < 0] = T[vol < 0][:, [0, 2, 1, 3]]
+    faces = {k: surface_triangles(mesh, k) for k in mesh.face_sets}
+    return TetMesh(P, T, dict(mesh.node_sets), faces), len(TET10_SPLIT)
 
 
 def lv_volumes(endo=HUMAN_LV["endo"], epi=HUMAN_LV["epi"], base_z=HUMAN_LV["base_z"]) -> tuple[float, float]:
@@ -259,7 +297,7 @@ def _motion(key: str):
     g = GeometryConfig(**geometry)
     m = MaterialConfig(**material)
     c = CycleConfig(**cycle)
-    mesh = lv_mesh(g.endo, g.epi, g.base_z, g.n_circ, g.n_long, g.n_trans)
+    mesh = lv_mesh(g.endo, g.epi, g.base_z, g.n_circ, g.n_long, g.n_trans, order=g.order)
     ep = element_params(mesh, m, None if mech is None else DefectConfig(**mech))
     theta = Params(m.lam, m.mu, m.phi, m.psi) if ep is None else Params(*(np.asarray(c_) for c_ in ep.T))
     cyc = gated_cycle(mesh, theta, n_frames=c.frames, rr=c.rr, p_sys=c.p_sys,
@@ -294,7 +332,11 @@ def make_phantom(config: PhantomConfig | None = None, *, progress=None, keep_exp
     H = np.eye(4)
     H[:3, :3], H[:3, 3] = R, t
     to_world = lambda p: p @ R.T + t  # noqa: E731
-    uptake = defect_uptake(mesh, cfg.uptake.defect)
+    # a quadratic truth is rendered (and stored) as its linear view: 8 flat tets per curved one,
+    # over all its nodes, so the curved wall is resolved to the mid-edge nodes
+    mech_mesh = mesh
+    mesh, per_tet = linear_view(mech_mesh)
+    uptake = np.repeat(defect_uptake(mech_mesh, cfg.uptake.defect), per_tet)
     sc = cfg.scanner
     grid = Grid.centered(sc.matrix, sc.voxel, sc.center)
     surfaces = closed_surfaces(mesh.tets, mesh.face_set("ENDO"), uptake)
@@ -315,14 +357,16 @@ def make_phantom(config: PhantomConfig | None = None, *, progress=None, keep_exp
         if report is not None:
             report("render", f)
     images = poisson_counts(expected, cfg.seed) if sc.noise else expected.astype(np.float32)
+    ep = element_params(mech_mesh, cfg.material, cfg.uptake.defect)
     truth = GroundTruth(
         points=to_world(mesh.points), tets=np.asarray(mesh.tets),
         faces={k: np.asarray(v) for k, v in mesh.face_sets.items()}, x=xw,
         params=np.asarray(theta, dtype=np.float64), uptake=uptake,
         expected=expected.astype(np.float32) if keep_expected else None, heart_to_world=H,
-        pressure=cycle.pressure, element_params=element_params(mesh, cfg.material, cfg.uptake.defect),
+        pressure=cycle.pressure, element_params=None if ep is None else np.repeat(ep, per_tet, axis=0),
         info={"config": cfg.model_dump(mode="json"), "seed": cfg.seed, "heartfem": heartfem.__version__,
-              "newton_iterations": cycle.iterations,
+              "newton_iterations": cycle.iterations, "mesh_order": int(mech_mesh.order),
+              "mechanics_tets": int(mech_mesh.n_tets),
               "x64": bool(jax.config.jax_enable_x64)},
     )
     meta = {"name": cfg.name, "description": cfg.description, "fwhm_mm": sc.fwhm, "counts_per_ml": sc.counts_per_ml,

@@ -14,6 +14,7 @@ from identify.config import FitConfig, FitConfigError, load_fit_config
 from identify.formats import write_study
 from identify.job import run_fit
 from identify.observe import CycleModel, CycleSpec, Observation, check_gates, correlation_inflation, residual_function
+from identify.observe import residuals as model_residuals
 from identify.phantom import lv_mesh
 from identify.spect import Grid, Study, StudyError
 
@@ -184,15 +185,16 @@ def test_fit_config_errors_name_the_key(tmp_path):
 
 @pytest.mark.slow
 def test_identify_fit_end_to_end_small(tmp_path):
-    """The main job on a small synthetic patient: every stage runs, the outputs are written."""
+    """The main job on a small synthetic patient: every stage runs, the outputs are written (linear
+    tets for the truth and the fit, which old configs may still ask for: ``order = 1``)."""
     from identify.cli import main
 
     cfg = tmp_path / "small.toml"
     cfg.write_text(
         'name = "small"\n[study.phantom]\nname = "small"\n[study.phantom.geometry]\nn_circ = 12\nn_long = 6\n'
-        'n_trans = 1\n[study.phantom.cycle]\nframes = 8\nsubsteps = 2\n[study.phantom.scanner]\nmatrix = 28\n'
+        'n_trans = 1\norder = 1\n[study.phantom.cycle]\nframes = 8\nsubsteps = 2\n[study.phantom.scanner]\nmatrix = 28\n'
         '[study.phantom.uptake.defect]\nstiffness = 3.0\n'
-        '[mesh]\nelements = 400\n[forward]\nsubsteps = 2\n[fit]\nstarts = 1\nmax_iter = 4\n'
+        '[mesh]\nelements = 400\norder = 1\n[forward]\nsubsteps = 2\n[fit]\nstarts = 1\nmax_iter = 4\n'
         'regions = { method = "lm", max_iter = 2 }\n')
     out = tmp_path / "out"
     assert main(["fit", str(cfg), "--out", str(out), "--quiet"]) == 0
@@ -339,3 +341,89 @@ def test_defect_stiffness_recovered_and_the_prior_acts_as_a_prior(scar):
     with pytest.raises(ValueError, match="regions must be"):
         fit_defect(model, None, None, Observation.from_positions(model, x), np.log(TRUTH), sigma=0.02,
                    regions=regions[:-1])
+
+
+# --------------------------------------------------------------------------------------------
+# quadratic (10-node) meshes in the identification (issue 17 item 7)
+# --------------------------------------------------------------------------------------------
+
+
+def test_quadratic_surfaces_split_through_the_mid_nodes():
+    """A P2 mesh's observed surfaces: each 6-node face as its four sub-triangles, oriented like the
+    face, over every surface node (mid-edge nodes included) — the nodes the residuals use — so the
+    model's own rest surface nodes lie exactly on its observed surface."""
+    from identify.observe import surface_triangles
+
+    mesh = lv_mesh(n_circ=8, n_long=4, n_trans=1, order=2)
+    spec = CycleSpec(frames=4, substeps=1, p_sys=1.5e-4)
+    model = CycleModel(mesh, spec)
+    P = mesh.points
+    for name, nodes in (("ENDO", model.endo_nodes), ("EPI", model.epi_nodes)):
+        f = mesh.face_set(name)
+        t = surface_triangles(mesh, name)
+        assert t.shape == (4 * len(f), 3)
+        assert np.array_equal(np.unique(t), nodes) and len(nodes) > len(np.unique(f))  # mid nodes in
+        n_face = np.cross(P[f[:, 1]] - P[f[:, 0]], P[f[:, 2]] - P[f[:, 0]])
+        n_sub = np.cross(P[t[:, 1]] - P[t[:, 0]], P[t[:, 2]] - P[t[:, 0]]).reshape(len(f), 4, 3)
+        assert np.all(np.einsum("fd,fsd->fs", n_face, n_sub) > 0)  # the face's orientation kept
+    x = np.broadcast_to(P, (spec.frames,) + P.shape)
+    obs = Observation.from_positions(model, x)
+    r = np.asarray(model_residuals(x, model, obs))
+    assert r.shape == ((spec.frames - 1) * (len(model.endo_nodes) + len(model.epi_nodes)),)
+    assert np.abs(r).max() < 1e-9
+
+
+def test_quadratic_phantom_is_rendered_as_its_linear_view():
+    """8 flat tets per curved one over the same nodes: positive, filling the curved wall (to the
+    mid-node chords), the defect per curved tet carried to its 8 sub-tets."""
+    from identify.config import DefectConfig
+    from identify.phantom import defect_mask, linear_view
+
+    mesh = lv_mesh(n_circ=12, n_long=6, n_trans=1, order=2)
+    lin, k = linear_view(mesh)
+    assert k == 8 and lin.n_tets == 8 * mesh.n_tets and lin.order == 1 and lin.n_nodes == mesh.n_nodes
+    vol = lin.volumes()
+    assert vol.min() > 0
+    exact = (hf.shapes.truncated_ellipsoid_volume(35.0, 70.0, 15.0)
+             - hf.shapes.truncated_ellipsoid_volume(25.0, 60.0, 15.0))
+    flat = lv_mesh(n_circ=12, n_long=6, n_trans=1).total_volume()  # the same vertices, straight tets
+    assert mesh.total_volume() == pytest.approx(exact, rel=1e-3)  # the curved wall
+    assert abs(lin.total_volume() - exact) < 0.5 * abs(flat - exact)
+    d = defect_mask(mesh, DefectConfig())
+    assert 0 < d.sum() < mesh.n_tets
+    assert lin.face_set("ENDO").shape == (4 * len(mesh.face_set("ENDO")), 3)
+
+
+@pytest.fixture(scope="module")
+def true_surfaces():
+    """The inverse-crime-free setting of issue 17: the truth on a finer structured P2 mesh
+    (identify.phantom.lv_mesh, 10-node tets on the true ellipsoids), the fit on a coarser
+    advancing-front P2 mesh of the true rest surfaces; observed: the truth's own surfaces at the
+    gates (its 6-node faces split through their mid nodes), noise-free, no reconstruction."""
+    from heartfem.shapes import from_surfaces
+    from identify.observe import surface_triangles
+
+    spec = CycleSpec(frames=TRUE_FRAMES, substeps=2, p_sys=5.0e-4, tol=1e-10)
+    truth_mesh = lv_mesh(n_circ=12, n_long=6, n_trans=2, order=2)
+    fine = lv_mesh(n_circ=48, n_long=24, n_trans=1)  # the rest surfaces, finely triangulated
+    fit_mesh = from_surfaces((fine.points, fine.face_set("ENDO")), (fine.points, fine.face_set("EPI")),
+                             n_elements=400, order=2)
+    truth, fit = CycleModel(truth_mesh, spec), CycleModel(fit_mesh, spec)
+    rest = {k: truth_mesh.points[surface_triangles(truth_mesh, k)] for k in ("ENDO", "EPI")}
+    return truth, fit, residual_function(fit), rest
+
+
+TRUE_FRAMES = 8
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("lam", [0.01, 0.04], ids=["nu0.43", "nu0.48"])
+def test_true_surfaces_identify_every_parameter_within_5_percent(true_surfaces, lam):
+    truth, fit, fn, rest = true_surfaces
+    assert fit.mesh.n_tets < truth.mesh.n_tets and fit.mesh.order == truth.mesh.order == 2
+    theta = np.array([lam, 1.6e-3, 1.0e-3, 1.0e-4])
+    x = np.asarray(truth.positions(hf.Params(*theta)))
+    obs = Observation.from_positions(truth, x).with_rest_offset(fit, rest["ENDO"], rest["EPI"])
+    res = levenberg_marquardt(Problem(fn, obs), np.log(theta * np.array([1.25, 0.8, 1.5, 0.7])), max_iter=15)
+    assert np.all(np.isfinite(res.theta))
+    assert np.all(np.abs(res.theta / theta - 1) < 0.05), dict(zip(NAMES, res.theta / theta))

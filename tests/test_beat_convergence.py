@@ -1,0 +1,78 @@
+"""experiments.beat_convergence (issue 17 item 7; docs/beat_convergence.md): the identification's own
+beat on nested meshes, P1 against P2, in a short version (4 gates, 2 BDF2 substeps, coarse meshes)."""
+
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from experiments import beat_convergence as B
+from heartfem.app.runner import run_experiment
+from identify.config import load_phantom_config
+from identify.phantom import lv_mesh
+
+
+@pytest.fixture(scope="module")
+def study(tmp_path_factory):
+    """The experiment through the runner: ν = 0.43, P1 on three nested meshes, P2 on two (≈ 15 s)."""
+    old = jax.config.jax_enable_x64
+    out = tmp_path_factory.mktemp("beat") / "beat.json"
+    cfg = {"experiment": "beat_convergence", "name": "beat_test", "nu": [0.43], "cycle": {"frames": 4, "substeps": 2},
+           "repeats": 1, "jacobian_max_nodes": 100,
+           "series": [{"name": "P1", "order": 1, "meshes": [[4, 2, 1], [8, 4, 2], [16, 8, 4]]},
+                      {"name": "P2", "order": 2, "meshes": [[4, 2, 1], [8, 4, 2]]}],
+           "out": str(out)}
+    try:
+        run_experiment(cfg, out=out.parent / "record", quiet=True)
+    finally:
+        jax.config.update("jax_enable_x64", old)
+    return json.loads(out.read_text())
+
+
+def test_linear_tets_lock_and_quadratic_tets_move_more(study):
+    runs = {(r["series"], r["mesh"]): r for r in study["runs"]}
+    p1 = [runs["P1", m]["ef"] for m in ("4x2x1", "8x4x2", "16x8x4")]
+    assert p1[0] < p1[1] < p1[2]  # locking: the ejection fraction grows with refinement, from below
+    for m in ("4x2x1", "8x4x2"):  # on the same mesh, quadratic tets lock less
+        assert runs["P2", m]["ef"] > runs["P1", m]["ef"]
+        assert runs["P2", m]["thickening"] > runs["P1", m]["thickening"] > 0
+    # the coarse P2 mesh (36 tets) is closer to the finest P1 (2688 tets) than P1 on its own cells
+    assert abs(runs["P2", "8x4x2"]["ef"] - p1[2]) < abs(runs["P1", "8x4x2"]["ef"] - p1[2])
+
+
+def test_richardson_limits_and_errors_are_consistent(study):
+    lim = study["richardson"]["nu=0.43/P1"]
+    for q in B.QUANTITIES:
+        rows = [r for r in study["runs"] if r["series"] == "P1"]
+        if lim[q]["limit"] is None:
+            continue
+        err = lim[q]["error_pct"]
+        assert len(err) == 3 and abs(err[-1]) < abs(err[0])  # the finest mesh is the closest to the limit
+        for r, e in zip(rows, err):
+            assert e == pytest.approx(100 * (r[q] - lim[q]["limit"]) / abs(lim[q]["limit"]))
+    assert study["richardson"]["nu=0.43/P2"]["ef"]["limit"] is None  # two meshes: no limit claimed
+    es = {r["es_gate"] for r in study["runs"]}
+    assert len(es) == 1 and 0 < es.pop() < 4  # one end-systolic gate for every mesh of one ν
+    costs = [r for r in study["runs"] if "jacobian_s" in r]
+    assert costs and all(r["jacobian_s"] > 0 and r["cycle_s"] > 0 for r in costs)
+
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_material_points_are_found_by_the_inverse_map(order):
+    """The segments' rest points: the inverse isoparametric map reproduces them (curved P2 tets too)."""
+    g = load_phantom_config().geometry
+    mesh = lv_mesh(g.endo, g.epi, g.base_z, 8, 4, 2, order=order)
+    rng = np.random.default_rng(3)
+    e = rng.choice(mesh.n_tets, 6, replace=False)
+    b = rng.dirichlet(np.ones(4), size=6)
+    q = np.einsum("mk,mkd->md", B._shape(b, order), mesh.points[mesh.tets[e]])
+    ee, N = B.material_points(mesh, q)
+    back = np.einsum("mk,mkd->md", N, mesh.points[mesh.tets[ee]])
+    assert np.abs(back - q).max() < 1e-8
+    assert np.allclose(N.sum(axis=1), 1.0)
+
+
+def test_series_must_be_nested():
+    with pytest.raises(ValueError, match="nested"):
+        B.Series(name="P1", meshes=[[4, 2, 1], [8, 4, 1]])
