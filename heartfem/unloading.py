@@ -1,0 +1,227 @@
+"""The unloaded (stress-free) reference of a loaded geometry — the inverse elastostatic problem.
+
+An imaged heart is never stress-free: at end-diastole the wall is stretched by the filling
+pressure.  Given the *loaded* positions x (the mesh's points) and the loads that act on them,
+:func:`unload` finds the reference X from which the model's equilibrium under those loads is x:
+
+    R(X) = f_int(x; X, θ) + f_ext(x, t) = 0      on the free degrees of freedom (held ones: X = x),
+
+the inverse-motion formulation of Govindjee & Mihalic (1996, Comput Methods Appl Mech Eng 136:47)
+solved directly for the reference nodes (as in Rausch et al. 2017, Biomech Model Mechanobiol
+16:1447) — not the backward-displacement fixed point (Bols et al. 2013), which needs one forward
+solve per iteration.  The internal force is the model's own (:func:`heartfem.forces.point_forces`,
+any law of :mod:`heartfem.laws`), its shape-function gradients and weights recomputed from X
+(isoparametric linear or quadratic tets); follower pressures and nodal loads act on x and do not
+depend on X.  Newton on X with the sparse ``jax.jacfwd`` tangent ``∂R/∂X`` (element blocks), the
+loads ramped in ``load_steps``.
+
+Derivatives: ``X*(θ)`` is a ``jax.custom_jvp`` — the implicit-function theorem
+``dX* = −(∂R/∂X)⁻¹ ∂R/∂θ dθ``, one sparse solve per tangent (the factorisation of the converged
+Newton tangent; the transposed solve for reverse mode) — so θ's gradient through a beat that
+starts from the unloaded reference sees it.  The solve runs on the host (SciPy SuperLU):
+:func:`unload` is not jittable, but jvp, jacfwd and grad work through it.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .elements import p2_shape_grad, tet_rule
+from .forces import point_forces
+from .jacobian import assemble_sparse, local_jacobians
+from .laws import params_like
+
+__all__ = ["unload", "UnloadingError", "reference_force"]
+
+_LOADS = ("Pressure", "NodalLoad", "FixedNodes")
+
+
+class UnloadingError(RuntimeError):
+    """Newton on the reference did not converge (names the load step and the residual)."""
+
+
+def _reference_rule(mesh):
+    """``(dN (n, K, 3), w (n,))``: shape-function derivatives ∂N/∂ξ and rule weights of the mesh's
+    elements (linear tets: one point, unit weight; quadratic: the 4-point rule of degree 2)."""
+    if mesh.tets.shape[1] == 4:
+        dN = np.array([[-1.0, -1.0, -1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])[None]
+        return dN, np.ones(1)
+    bary, w = tet_rule(2)
+    return p2_shape_grad(bary), np.asarray(w, np.float64)
+
+
+def _element_force(xe, Xe, dN, wq, params, law, frame):
+    """Forces ``(K, 3)`` of one element at positions ``xe`` from the reference ``Xe`` (K, 3):
+    ``J = Σ X_k ⊗ ∂N_k/∂ξ``, ``∇N = J⁻ᵀ ∂N/∂ξ``, weights ``w_q det J / 6``, summed over the points."""
+    J = jnp.einsum("ki,nkj->nij", Xe, dN)
+    grad = jnp.einsum("nji,nkj->nki", jnp.linalg.inv(J), dN)
+    w = wq * jnp.linalg.det(J) / 6.0
+    xg = jnp.broadcast_to(xe, (dN.shape[0],) + xe.shape)
+    fr = () if frame is None else (frame,)
+    return jnp.sum(point_forces(xg, None, grad, w, params, False, law, *fr), axis=0)
+
+
+def reference_force(model, x, X, params):
+    """Internal force ``(N, 3)`` of ``model``'s law at positions ``x`` with reference ``X`` (both
+    (N, 3)); equal to :func:`heartfem.forces.internal_force` when ``X`` is the mesh's rest state."""
+    tets = jnp.asarray(model.mesh.tets, jnp.int32)
+    dN, wq = (jnp.asarray(a, x.dtype) for a in _reference_rule(model.mesh))
+    frames = _element_frames(model)
+    fe = jax.vmap(lambda xe, Xe, *fr: _element_force(xe, Xe, dN, wq, params, model.disc.law, *(fr or (None,))))(
+        x[tets], X[tets], *(() if frames is None else (frames,)))
+    return jnp.zeros_like(x).at[tets].add(fe)
+
+
+def _element_frames(model):
+    f = model.disc.frame(0)
+    if f is None:
+        return None
+    n = _reference_rule(model.mesh)[0].shape[0]
+    return jnp.asarray(f).reshape(model.mesh.n_tets, n, 3, 3)
+
+
+def _check(model):
+    if model.patch is not None or model.disc.nodal is not None:
+        raise ValueError("unload: FE scenes of the standard formulation only (no EFG patch, no 'anp')")
+    bad = [type(e).__name__ for e in model.scene.effects if type(e).__name__ not in _LOADS]
+    if bad:
+        raise ValueError(f"unload: the loads must not depend on the reference; supported effects are "
+                         f"{', '.join(_LOADS)}, this scene has {', '.join(sorted(set(bad)))}")
+
+
+class _Problem:
+    """The residual, its sparse tangent in X and the free dofs of one (model, θ)."""
+
+    def __init__(self, model, t):
+        _check(model)
+        self.model, self.t = model, t
+        self.free = np.flatnonzero(~model.held().reshape(-1))
+        self.x = jnp.asarray(model.mesh.points, jnp.float64)
+        tets = np.asarray(model.mesh.tets)
+        self.tets = tets
+        dN, wq = (jnp.asarray(a) for a in _reference_rule(model.mesh))
+        frames = _element_frames(model)
+        law = model.disc.law
+        zero = jnp.zeros_like(self.x)
+
+        def residual(X, s, p):
+            ext = model.external_force(self.x, zero, jnp.asarray(t, jnp.float64))
+            r = reference_force(model, self.x, X, p)
+            return r if ext is None else r + s * ext
+
+        def blocks(X, p):
+            xt, Xt = self.x[tets], X[tets]
+            fr = () if frames is None else (frames,)
+            fn = lambda Xe, xe, *f: _element_force(xe, Xe, dN, wq, p, law, *(f or (None,)))  # noqa: E731
+            return local_jacobians(fn, Xt, xt, *fr)
+
+        self.residual = jax.jit(residual)
+        self.blocks = jax.jit(blocks)
+
+    def r_free(self, X, s, p):
+        return np.asarray(self.residual(X, s, p), np.float64).reshape(-1)[self.free]
+
+    def tangent(self, X, p) -> sp.csc_matrix:
+        K = assemble_sparse(self.blocks(X, p), self.tets, self.model.mesh.n_nodes)
+        return sp.csc_matrix(K.tocsr()[self.free][:, self.free])
+
+
+def _solve(prob: _Problem, p, load_steps: int, tol: float, max_iter: int):
+    X = prob.x
+    scale = float(np.linalg.norm(prob.r_free(prob.x, 1.0, p) - prob.r_free(prob.x, 0.0, p))) or 1.0
+    size = float(np.ptp(np.asarray(prob.x), axis=0).max())
+    for k in range(1, load_steps + 1):
+        s = k / load_steps
+        r = prob.r_free(X, s, p)
+        for it in range(max_iter + 1):
+            rn = float(np.linalg.norm(r))
+            if not np.isfinite(rn):
+                raise UnloadingError(f"unload: the residual is not finite at load step {k}/{load_steps} "
+                                     "(an element of the reference inverted): use more load_steps")
+            if rn <= tol * scale:
+                break
+            if it == max_iter:
+                raise UnloadingError(f"unload: Newton did not converge at load step {k}/{load_steps}: |r| = {rn:.3e} "
+                                     f"after {it} iterations (target {tol * scale:.3e}); use more load_steps")
+            dx = spla.spsolve(prob.tangent(X, p), -r)
+            full = np.zeros(X.size)
+            full[prob.free] = dx
+            X = X + jnp.asarray(full.reshape(X.shape))
+            r = prob.r_free(X, s, p)
+            if np.max(np.abs(dx)) <= 1e-12 * size:
+                break
+    return X
+
+
+def unload(scene, params, *, t: float = 0.0, load_steps: int = 4, tol: float = 1e-9, max_iter: int = 25):
+    """The stress-free reference ``X (N, 3)`` [length] of ``scene``, whose mesh holds the *loaded*
+    positions, under its loads at time ``t`` (module docstring).
+
+    ``scene``: a :class:`heartfem.Scene` (float64 is used whatever its dtype) with Pressure,
+    NodalLoad and FixedNodes effects; held components keep their positions.  ``params``: θ of its
+    law.  Differentiable in θ (custom_jvp; jvp, jacfwd and grad); not jittable.  Raises
+    :class:`UnloadingError` naming the load step where Newton fails.
+    """
+    from .scene import Scene
+
+    if not isinstance(scene, Scene):
+        raise TypeError(f"unload: expected a heartfem.Scene, got {type(scene).__name__}")
+    key = (id(scene), float(t))
+    hit = _PROBLEMS.get(key)
+    if hit is None or hit[0] is not scene:
+        import dataclasses
+
+        model = dataclasses.replace(scene, dtype="float64").compile("symplectic")
+        hit = (scene, _Problem(model, t))  # the scene is kept: its id stays its own while cached
+        _PROBLEMS[key] = hit
+        while len(_PROBLEMS) > 4:
+            _PROBLEMS.pop(next(iter(_PROBLEMS)))
+    prob = hit[1]
+    p = prob.model.params(params)
+    p = params_like(p, (jnp.asarray(q, jnp.float64) for q in p))
+    return _unload(prob, load_steps, tol, max_iter, p)
+
+
+_PROBLEMS: dict = {}  # (id(scene), t) → (scene, compiled problem): repeated calls (θ sweeps, FD) compile once
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1, 2, 3))
+def _unload(prob, load_steps, tol, max_iter, p):
+    return _solve(prob, p, load_steps, tol, max_iter)
+
+
+@_unload.defjvp
+def _unload_jvp(prob, load_steps, tol, max_iter, primals, tangents):
+    (p,), (dp,) = primals, tangents
+    X = _solve(prob, p, load_steps, tol, max_iter)
+    K = prob.tangent(X, p)  # ∂R/∂X on the free dofs, at X*
+    lu = spla.splu(K)
+    n = K.shape[0]
+    Kc = K.tocsr()
+    rows = jnp.asarray(np.repeat(np.arange(n), np.diff(Kc.indptr)), jnp.int32)
+    cols, vals = jnp.asarray(Kc.indices, jnp.int32), jnp.asarray(Kc.data)
+    free = jnp.asarray(prob.free)
+
+    _, dr = jax.jvp(lambda q: prob.residual(X, 1.0, q).reshape(-1)[free], (p,), (dp,))
+
+    def host(trans, b):
+        b = np.asarray(b, np.float64)
+        flat = b.reshape(-1, n)
+        return lu.solve(flat.T, trans="T" if trans else "N").T.reshape(b.shape).astype(b.dtype)
+
+    def solve(trans):
+        def run(_, b):
+            return jax.pure_callback(functools.partial(host, trans), jax.ShapeDtypeStruct(b.shape, b.dtype), b,
+                                     vmap_method="expand_dims")
+        return run
+
+    matvec = lambda u: jax.ops.segment_sum(vals * u[cols], rows, num_segments=n)  # noqa: E731
+    du = jax.lax.custom_linear_solve(matvec, -dr, solve=solve(False), transpose_solve=solve(True))
+    dX = jnp.zeros(X.size, du.dtype).at[free].set(du, unique_indices=True).reshape(X.shape)
+    return X, dX

@@ -1,0 +1,74 @@
+"""heartfem.unloading: the stress-free reference of a loaded geometry (inverse elastostatics)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import heartfem as hf
+from heartfem.forces import internal_force
+from heartfem.stepping import BDF2
+from heartfem.stepping.static import solve_static
+from heartfem.unloading import UnloadingError, reference_force, unload
+
+LOADS = (hf.FixedNodes("BASE"), hf.Pressure("ENDO", values=(1e-3,)))  # MPa: 7.5 mmHg on a 1 kPa-ish wall
+THETA = hf.Params(0.01, 3e-3)
+
+
+def _loaded(order):
+    return hf.shapes.lv_ellipsoid(n_circ=8, n_long=5, n_trans=1, order=order)
+
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_unloading_then_reloading_returns_the_loaded_geometry(x64, order):
+    """The reference X* found from the loaded mesh, loaded again by a forward static solve, is the
+    loaded mesh (the issue asks for 0.1 mm on a heart; here to 1e-8 of the wall's 1 cm motion scale)."""
+    mesh = _loaded(order)
+    scene = hf.Scene(mesh, LOADS, dtype="float64", damping=False)
+    X = np.asarray(unload(scene, THETA))
+    assert np.abs(X - mesh.points).max() > 0.5  # the pressure moved the wall by more than half a unit
+    ref = dataclasses.replace(mesh, points=X)
+    model = hf.Scene(ref, LOADS, dtype="float64", damping=False).compile(BDF2(inertia=False))
+    again = solve_static(model, THETA, load_steps=4).x
+    assert np.abs(again - mesh.points).max() < 1e-8
+
+
+def test_reference_force_is_the_internal_force_at_the_rest_reference(x64, rng):
+    for order in (1, 2):
+        mesh = _loaded(order)
+        model = hf.Scene(mesh, LOADS, dtype="float64", damping=False).compile()
+        X = jnp.asarray(mesh.points)
+        x = X + 0.05 * jnp.asarray(rng.standard_normal(X.shape))
+        a, b = reference_force(model, x, X, THETA), internal_force(x, None, THETA, model.disc, False)
+        assert float(jnp.abs(a - b).max()) < 1e-12 * float(jnp.abs(b).max())
+
+
+def test_unloaded_reference_differentiates(x64):
+    """jacfwd (implicit-function theorem) = central differences; grad = its transpose."""
+    scene = hf.Scene(_loaded(1), LOADS, dtype="float64", damping=False)
+
+    def ref(z):
+        return unload(scene, hf.Params(*jnp.exp(z), 0.0, 0.0))
+
+    z0 = jnp.log(jnp.array([0.01, 3e-3]))
+    J = np.asarray(jax.jacfwd(ref)(z0))
+    h = 1e-5
+    for k in range(2):
+        e = np.zeros(2)
+        e[k] = h
+        fd = (np.asarray(ref(z0 + e)) - np.asarray(ref(z0 - e))) / (2 * h)
+        assert np.abs(fd - J[..., k]).max() < 1e-7 * np.abs(J).max()
+    w = np.random.default_rng(1).standard_normal(J.shape[:2])
+    g = jax.grad(lambda z: jnp.sum(ref(z) * w))(z0)
+    np.testing.assert_allclose(np.asarray(g), np.einsum("ij,ijk->k", w, J), rtol=1e-9)
+
+
+def test_unloading_refuses_reference_dependent_loads_and_reports_failure(x64):
+    mesh = _loaded(1)
+    with pytest.raises(ValueError, match="RobinSupport"):
+        unload(hf.Scene(mesh, LOADS + (hf.RobinSupport("EPI", stiffness=1e-3),), dtype="float64"), THETA)
+    with pytest.raises(UnloadingError, match="load step 1/1"):  # a pressure the wall cannot have come from
+        unload(hf.Scene(mesh, (hf.FixedNodes("BASE"), hf.Pressure("ENDO", values=(1.0,))), dtype="float64"),
+               THETA, load_steps=1, max_iter=5)
