@@ -20,7 +20,8 @@ from .scene import Model, Scene
 from .stability import DtLimit, Modes, courant_dt
 from .stepping import (BDF2, ConvergenceError, ForwardEuler, Integrator, SemiImplicit, StabilityError, State,
                        SymplecticEuler, Trajectory, get_integrator, simulate)
-from . import stability, stepping
+from . import anp, stability, stepping
+from .unloading import UnloadingError, unload
 from . import shapes
 from .app.config import ConfigError, RunConfig, load_config
 from .io import read_hdf5, write_hdf5, write_xdmf
@@ -37,4 +38,5 @@ __all__ = [
     "Gravity", "FixedNodes", "NodalLoad", "Pressure", "SphereTool", "ActiveStress", "RobinSupport",
     "Scene", "Model", "Modes", "Trajectory", "simulate", "StabilityError",
     "ConfigError", "RunConfig", "load_config", "write_xdmf", "write_hdf5", "read_hdf5",
+    "anp", "unload", "UnloadingError",
 ]
