@@ -77,8 +77,8 @@ class GeometryConfig(Strict):
     endo: Pair = HUMAN_LV["endo"]
     epi: Pair = HUMAN_LV["epi"]
     base_z: float = HUMAN_LV["base_z"]
-    n_circ: int = Field(24, ge=3)
-    n_long: int = Field(12, ge=2)
+    n_circ: int = Field(12, ge=3)
+    n_long: int = Field(6, ge=2)
     n_trans: int = Field(2, ge=1)
     order: Literal[1, 2] = 2
 
@@ -237,7 +237,7 @@ class MeshConfig(Strict):
     surfaces, ``order`` 1 (4-node tets) or 2 (10-node tets, mid-edge nodes on the smoothed
     surfaces: docs/beat_convergence.md shows linear tets far from converged on this beat)."""
 
-    elements: int = Field(1352, ge=50)
+    elements: int = Field(400, ge=50)
     order: Literal[1, 2] = 2
 
 
@@ -283,7 +283,7 @@ class RegionsConfig(Strict):
 
 class FitOptions(Strict):
     method: Literal["lm", "lbfgs", "adam"] = "lm"
-    starts: int = Field(3, ge=1, le=16)
+    starts: int = Field(1, ge=1, le=16)
     spread: float = Field(2.0, ge=1.0)
     initial: ThetaConfig = Field(default_factory=lambda: ThetaConfig(lam=0.02, mu=3.0e-3, phi=4.0e-4, psi=2.5e-4))
     max_iter: int = Field(30, ge=1)
