@@ -14,7 +14,7 @@ from .effects import ActiveStress, FixedNodes, Gravity, NodalLoad, Pressure, Rob
 from .forces import elastic_energy, internal_force, point_forces
 from .jacobian import element_jacobians, force_jacobian, nodal_blocks
 from .laws import SVK, ClampedSVK, Params, get_law, lame_from_young, young_poisson
-from .mesh import MeshError, MeshQuality, TetMesh, cavity_volume
+from .mesh import MeshError, MeshQuality, TetMesh, cavity_volume, cavity_volume_function
 from .meshio_io import read_mesh, write_mesh
 from .scene import Model, Scene
 from .stability import DtLimit, Modes, courant_dt
@@ -29,7 +29,7 @@ from .io import read_hdf5, write_hdf5, write_xdmf
 
 __all__ = [
     "Params", "lame_from_young", "young_poisson", "SVK", "ClampedSVK", "get_law",
-    "TetMesh", "MeshError", "MeshQuality", "read_mesh", "write_mesh", "cavity_volume", "shapes",
+    "TetMesh", "MeshError", "MeshQuality", "read_mesh", "write_mesh", "cavity_volume", "cavity_volume_function", "shapes",
     "QuadratureGroup", "Discretization", "discretize", "from_mesh", "tet_group", "lumped_masses",
     "point_forces", "internal_force", "elastic_energy",
     "element_jacobians", "nodal_blocks", "force_jacobian",

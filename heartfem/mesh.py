@@ -46,6 +46,7 @@ __all__ = [
     "TetMesh",
     "MeshQuality",
     "cavity_volume",
+    "cavity_volume_function",
 ]
 
 # Local faces of a positively oriented tet (v0, v1, v2, v3): face k is opposite vertex k and its
@@ -813,19 +814,45 @@ def cavity_volume(mesh: TetMesh, endo: str = "ENDO", points=None) -> float:
         )
     if len(faces) == 0:
         return 0.0
+    return float(_enclosed_volume(np, x, *_cavity_parts(mesh, endo)))
+
+
+def _cavity_parts(mesh: TetMesh, endo: str):
+    """``(faces, rim, faces6)`` of :func:`cavity_volume`: the set's corner triangles, its open
+    boundary's nodes (the cap's fan centre is their mean) and, on a quadratic mesh, its 6-node faces."""
+    faces = np.asarray(mesh.face_set(endo))
     edges = np.sort(faces[:, [[0, 1], [1, 2], [2, 0]]].reshape(-1, 2), axis=1)
     uniq, counts = np.unique(edges, axis=0, return_counts=True)
     rim = np.unique(uniq[counts == 1])
-    c = x[rim].mean(axis=0) if len(rim) else x[np.unique(faces)].mean(axis=0)
-    if mesh.order == 2:
+    if not len(rim):
+        rim = np.unique(faces)
+    return faces, rim, (np.asarray(mesh.face_set_quadratic(endo)) if mesh.order == 2 else None)
+
+
+def _enclosed_volume(xp, x, faces, rim, faces6):
+    """The divergence-theorem volume of :func:`cavity_volume` with the array module ``xp`` (numpy,
+    or jax.numpy: then differentiable in ``x``)."""
+    c = x[rim].mean(axis=0)
+    if faces6 is not None:
         bary, w = triangle_rule(4)
-        xf = x[mesh.face_set_quadratic(endo)] - c  # (F, 6, 3)
-        pos = np.einsum("qk,fki->fqi", tri6_shape(bary), xf)
-        d = np.einsum("qkp,fki->fqpi", tri6_shape_grad(bary), xf)  # (F, q, 2, 3)
-        integrand = np.einsum("fqi,fqi->fq", pos, np.cross(d[:, :, 0], d[:, :, 1]))
-        return float(-np.sum(integrand @ w) / 6.0)  # ½ (reference area) × ⅓
-    a, b, d = x[faces[:, 0]] - c, x[faces[:, 1]] - c, x[faces[:, 2]] - c
-    return float(-np.sum(np.einsum("ij,ij->i", a, np.cross(b, d))) / 6.0)
+        xf = x[faces6] - c[None, None, :]  # (F, 6, 3)
+        pos = xp.einsum("qk,fki->fqi", tri6_shape(bary), xf)
+        d = xp.einsum("qkp,fki->fqpi", tri6_shape_grad(bary), xf)  # (F, q, 2, 3)
+        integrand = xp.einsum("fqi,fqi->fq", pos, xp.cross(d[:, :, 0], d[:, :, 1]))
+        return -xp.sum(integrand @ w) / 6.0  # ½ (reference area) × ⅓
+    a, b, d = (x[faces[:, k]] - c[None, :] for k in range(3))
+    return -xp.sum(xp.einsum("ij,ij->i", a, xp.cross(b, d))) / 6.0
+
+
+def cavity_volume_function(mesh: TetMesh, endo: str = "ENDO"):
+    """``V(x)``: :func:`cavity_volume` as a JAX function of positions ``x (N, 3)`` (or ``(..., N, 3)``
+    frames mapped with ``jax.vmap``) — differentiable, for pressure–volume loops and 0D couplings."""
+    import jax.numpy as jnp
+
+    faces, rim, faces6 = _cavity_parts(mesh, endo)
+    if len(faces) == 0:
+        raise MeshError(f"cavity_volume_function: the face set {endo!r} is empty")
+    return lambda x: _enclosed_volume(jnp, x, faces, rim, faces6)
 
 
 # read_mesh / write_mesh moved to heartfem.meshio_io (issue 16); the old path works one release.

@@ -22,6 +22,7 @@ from .driver import (
     EXPLICIT_STEP, INVERTED, NONFINITE, NOT_CONVERGED, OK, REASONS, ConvergenceError, Integrator, StabilityError,
     State, StepInfo, Trajectory, simulate,
 )
+from .averaging import gate_windows, window_means, window_weights
 from .explicit import ForwardEuler, SemiImplicit, SymplecticEuler
 from .implicit import BDF2, backward_euler
 
@@ -30,6 +31,7 @@ __all__ = [
     "OK", "NONFINITE", "INVERTED", "NOT_CONVERGED", "REASONS", "StepInfo", "EXPLICIT_STEP",
     "ForwardEuler", "SymplecticEuler", "SemiImplicit", "BDF2", "backward_euler",
     "INTEGRATORS", "DIFFRAX_SCHEMES", "get_integrator",
+    "gate_windows", "window_means", "window_weights",
 ]
 
 #: scheme names → factories (``get_integrator(name)`` calls them with no arguments)
