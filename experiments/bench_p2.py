@@ -90,11 +90,12 @@ def _models(mesh, dtype: str, p2: bool):
 
 
 def _runners(model, mesh, steps: int):
-    """(step scan, force scan) closures of ``model``, compiled."""
+    """(step scan, force scan, Courant Δt of the model at TH) of ``model``, compiled."""
     rng = np.random.default_rng(0)
     x0 = mesh.points + 1e-3 * mesh.min_edge_length() * rng.normal(size=mesh.points.shape)
     s0 = model.initial_state(x=x0)
-    dt = 0.1 * stability.courant_dt(model, TH)
+    dt_c = float(stability.courant_dt(model, TH))
+    dt = 0.1 * dt_c
     th = hf.Params(*(jnp.asarray(q, model.dtype) for q in TH))
     step = lambda: hf.simulate(model, s0, th, dt, steps, steps)  # noqa: E731
 
@@ -110,7 +111,7 @@ def _runners(model, mesh, steps: int):
     force = lambda: force_scan(xs, vs, th)  # noqa: E731
     jax.block_until_ready(step())
     jax.block_until_ready(force())
-    return step, force
+    return step, force, dt_c
 
 
 def _time(fn) -> float:
@@ -128,7 +129,7 @@ def _bench_pair(level: int, dtype: str, steps: int, repeats: int, log) -> list[d
             forces._NATIVE_MIN_PARALLEL = was if threads == "pool" else 2**62
             for order, mesh in meshes.items():
                 for name, model in _models(mesh, dtype, order == 2).items():
-                    runs[name, threads] = (mesh, *_runners(model, mesh, steps))
+                    runs[name, threads] = (mesh, *_runners(model, mesh, steps)[:2])
     finally:
         forces._NATIVE_MIN_PARALLEL = was
     times = {(key, mode): [] for key in runs for mode in ("step", "force")}
@@ -159,21 +160,24 @@ def _bench_beam(steps: int, repeats: int, log) -> list[dict]:
     for (order, n) in BEAM_Z:
         mesh = shapes.column(n, size=(10.0, 1.0, 1.0), order=order)
         model = hf.Scene(mesh, (hf.FixedNodes("bottom"),), damping=True, dtype="float32").compile("symplectic")
-        runs[order, n] = (mesh, _runners(model, mesh, steps)[0])
+        step, _, dt_c = _runners(model, mesh, steps)
+        runs[order, n] = (mesh, step, dt_c)
     times = {k: [] for k in runs}
     for _ in range(repeats):
-        for k, (_, step) in runs.items():
+        for k, (_, step, _) in runs.items():
             times[k].append(_time(step))
     out = []
     for (order, n), ts in times.items():
-        mesh = runs[order, n][0]
+        mesh, _, dt_c = runs[order, n]
         us = float(np.median(ts)) / steps * 1e6
         z = BEAM_Z[order, n]
         r = {"order": order, "n": n, "n_tets": int(mesh.n_tets), "n_nodes": int(mesh.n_nodes),
-             "n_points": int(mesh.n_tets) * (4 if order == 2 else 1), "us_per_step": us, "tip_z_mm": z,
+             "n_points": int(mesh.n_tets) * (4 if order == 2 else 1), "us_per_step": us, "courant_dt": dt_c,
+             "us_per_courant_time": us / dt_c, "tip_z_mm": z,
              "deflection_error": (z - 1.0 - (BEAM_CONSENSUS_Z - 1.0)) / (BEAM_CONSENSUS_Z - 1.0)}
         out.append(r)
         log(f"beam P{order} n={n}: {r['n_tets']} tets, {r['n_nodes']} nodes, {us:.1f} us/step (float32), "
+            f"Courant dt {dt_c:.3g}, "
             f"deflection error {100 * r['deflection_error']:+.1f} %")
     return out
 

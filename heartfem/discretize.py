@@ -295,8 +295,11 @@ class NativeP2:
     ``wt (n, E)`` the points' rest volumes; slot-major CSR incidence ``inc_ptr (N+1,)``,
     ``inc_idx (10E,)`` (entries ``k·E + e``, the nodal gather).  ``support (Q,10)``, ``grad (Q,10,3)``,
     ``weight (Q,)``: the group as the pure-JAX formula (derivatives, non-CPU backends) runs it.
-    ``assembly`` (static): ``"gather"`` (element forces to slot planes, then the CSR node gather,
-    deterministic) or ``"scatter"`` (added straight into the nodal forces)."""
+    ``assembly`` (static): ``"scatter"`` (the element forces added straight into the nodal forces;
+    threads add into private copies summed in a fixed order) or ``"gather"`` (element forces to
+    slot planes, then the CSR node gather, node ranges split across threads).  Scatter is the
+    default: measured 0.7–1.0× the gather's time (experiments/bench_p2.py, docs/step_cost.md) — it
+    skips the pass through 30 slot planes, and the nodal forces of a P2 mesh stay in cache."""
 
     support: jax.Array
     grad: jax.Array
@@ -307,7 +310,7 @@ class NativeP2:
     bary: jax.Array
     inc_ptr: jax.Array
     inc_idx: jax.Array
-    assembly: str = dataclasses.field(default="gather", metadata=dict(static=True))
+    assembly: str = dataclasses.field(default="scatter", metadata=dict(static=True))
 
     def astype(self, dtype) -> "NativeP2":
         return dataclasses.replace(self, grad=self.grad.astype(dtype), weight=self.weight.astype(dtype),
