@@ -163,3 +163,22 @@ def test_derivatives_through_the_native_p2_primal_are_the_reference(x64):
     assert float(jnp.abs(f1 - f0).max()) <= 1e-12 * float(jnp.abs(f0).max())
     assert float(jnp.abs(b1 - b0).max()) <= 1e-12 * float(jnp.abs(b0).max())
     assert float(jnp.abs(b1[1] - b1[0]).max()) > 0.1 * float(jnp.abs(b1[0]).max())  # θ did change the force
+
+
+def test_bench_p2_pair_records_shortened(monkeypatch):
+    """experiments/bench_p2 shortened (tiny LVs, one thread setting, 2 steps): one record per
+    kernel and measure, the P2 ones on 4 points a tet with ns/element-step = 4 × ns/point-step,
+    and P2 ÷ P1 ratios per point for every P2 kernel."""
+    from experiments import bench_p2
+
+    monkeypatch.setattr(bench_p2, "THREADS", ("serial",))
+    monkeypatch.setattr(bench_p2, "_lv", lambda level, order: lv_ellipsoid(n_circ=10, n_long=6, n_trans=1, order=order))
+    recs = bench_p2._bench_pair(0, "float32", steps=2, repeats=1, log=lambda *a: None)
+    assert sorted((r["kernel"], r["mode"]) for r in recs) == sorted((k, m) for k in bench_p2.VARIANTS
+                                                                     for m in ("step", "force"))
+    for r in recs:
+        assert r["us_per_step"] > 0 and r["n_points"] == r["n_tets"] * (4 if r["order"] == 2 else 1)
+        assert np.isclose(r["ns_per_element_step"], r["ns_per_point_step"] * r["n_points"] / r["n_tets"])
+    ratios = bench_p2._ratios(recs)
+    assert sorted((r["kernel"], r["mode"]) for r in ratios) == sorted((k, m) for k in bench_p2.VARIANTS[1:]
+                                                                       for m in ("step", "force"))
