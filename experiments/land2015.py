@@ -130,8 +130,10 @@ class Sweep(Strict):
 
 class Series(Strict):
     """One discretization's own mesh series and settings (``[series.p2]``, ``[series.p1_anp]``),
-    over the top-level keys of the same names; ``None``: the top-level value."""
+    over the top-level keys of the same names; ``None``: the top-level value (``problems``: those
+    of the top level this discretization runs)."""
 
+    problems: list[int] | None = None
     beam_n: list[int] | None = None
     lv_levels: list[int] | None = None
     lv_n_trans: int | None = Field(None, ge=1)
@@ -148,7 +150,7 @@ class Config(ExperimentConfig):
     mid-edge point for odd n); ``lv_levels``: problems 2–3 meshes, ``lv_ellipsoid(n_trans, level)``
     levels (nested); ``lv_n_trans``: transmural cells at level 0; ``kappa_over_C``: κ/C of each
     problem's mesh series (``{"1": 1000, ...}``); ``load_steps``: initial load increments per
-    problem (``{"1": 4, ...}``); ``series``: per-discretization overrides of those five keys
+    problem (``{"1": 4, ...}``); ``series``: per-discretization overrides of ``problems`` and those five keys
     (:class:`Series`); ``report``: the discretization whose finest converged mesh fills the
     top-level keys (default: the first of p2, p1_anp, p1 that ran); ``kappa_sweep``; ``quick``:
     the keys ``--quick`` puts over these (read by the command line only); ``out``: the JSON file
@@ -505,6 +507,8 @@ def run(cfg: Config, ctx) -> dict:
     for problem in cfg.problems:
         for order, form in discs:
             name = disc_name(order, form)
+            if problem not in cfg.setting("problems", name):
+                continue
             try:
                 series = _meshes(cfg, problem, order, name)
             except NotImplementedError as exc:
@@ -555,28 +559,28 @@ REST_Z = {"p1_deflection_z": 1.0, "p2_endo_apex_z": -17.0, "p2_epi_apex_z": -20.
 
 def error_pct(key: str, z) -> float | None:
     """Error [%] of the reported z against the consensus, relative to the consensus displacement
-    (z − z_rest): the beam's deflection, the apex's descent."""
+    (z − z_rest: the beam's deflection, the apex's descent); positive when the body moves more than
+    the consensus."""
     ref = CONSENSUS[key]["value"]
     if ref is None or z is None:
         return None
-    return 100.0 * (z - ref) / abs(ref - REST_Z[key])
+    return 100.0 * (z - ref) / (ref - REST_Z[key])  # > 0: more displacement than the consensus
 
 
 def _errors(result, limits) -> dict:
     """Relative errors [%] of the finest values and of the Richardson limits against the consensus;
-    for problem 1 of the deflection (z − 1), for the LV of the apex displacement (z − z_rest)."""
-    rest = REST_Z
+    for problem 1 of the deflection (z − 1), for the LV of the apex displacement (z − z_rest)
+    (:func:`error_pct`)."""
     out = {}
     for k, ref in CONSENSUS.items():
         if ref["value"] is None:
             continue
-        d_ref = ref["value"] - rest[k]
         e = {}
         if result.get(k) is not None:
-            e["finest_pct"] = 100.0 * (result[k] - rest[k] - d_ref) / abs(d_ref)
+            e["finest_pct"] = error_pct(k, result[k])
         for name, lim in limits.items():
             if k in lim and lim[k].get("limit") is not None:
-                e[f"{name}_limit_pct"] = 100.0 * (lim[k]["limit"] - rest[k] - d_ref) / abs(d_ref)
+                e[f"{name}_limit_pct"] = error_pct(k, lim[k]["limit"])
         if e:
             out[k] = e
     return out
