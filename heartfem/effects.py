@@ -39,6 +39,7 @@ __all__ = [
     "ActiveStress",
     "RobinSupport",
     "face_mass",
+    "twitch",
     "waveform",
 ]
 
@@ -379,6 +380,22 @@ class SphereTool(Effect):
         """Tool centre at time(s) t, (…,3) numpy."""
         cs = np.asarray(self.centers, np.float64).reshape(-1, 3)
         return np.stack([np.interp(t, self.times, cs[:, d]) for d in range(3)], axis=-1)
+
+
+def twitch(peak: float, onset: float, duration: float, *, points: int = 33) -> tuple[tuple, tuple]:
+    """``(times, values)`` of a single active-tension twitch for :class:`ActiveStress`:
+    ``T(t) = peak · sin²(π (t − onset) / duration)`` for ``onset ≤ t ≤ onset + duration``, 0 outside
+    — a smooth rise and decay with zero slope at both ends (the shape of a calcium-driven twitch,
+    e.g. the activation curves of cardiac benchmark studies), sampled at ``points`` knots of the
+    piecewise-linear table (33: within 0.3 % of the curve's peak).  Units: ``peak`` [stress],
+    ``onset``, ``duration`` [time]."""
+    if not (np.isfinite(peak) and peak >= 0 and np.isfinite(onset) and duration > 0 and points >= 3):
+        raise ValueError(f"twitch: need peak ≥ 0, a finite onset, duration > 0 and points ≥ 3, got "
+                         f"peak = {peak}, onset = {onset}, duration = {duration}, points = {points}")
+    t = onset + duration * np.linspace(0.0, 1.0, int(points))
+    v = peak * np.sin(np.pi * (t - onset) / duration) ** 2
+    v[0] = v[-1] = 0.0
+    return tuple(float(q) for q in t), tuple(float(q) for q in v)
 
 
 def _active_forces(xl, t, grad, weight, fibre, tension):

@@ -51,3 +51,17 @@ def test_cavity_volume_function_is_cavity_volume_and_differentiable(x64, order):
     frames = jnp.stack([jnp.asarray(mesh.points), jnp.asarray(x)])
     np.testing.assert_allclose(np.asarray(jax.vmap(V)(frames)),
                                [hf.cavity_volume(mesh), hf.cavity_volume(mesh, points=x)], rtol=1e-13)
+
+
+def test_twitch_is_a_smooth_single_contraction(x64):
+    from heartfem.effects import twitch, waveform
+
+    times, values = twitch(60.0, 0.1, 0.3)
+    T = waveform(times, values, jnp.float64)
+    assert float(T(0.05)) == 0.0 and float(T(0.5)) == 0.0  # before onset, after relaxation
+    assert float(T(0.25)) == pytest.approx(60.0, rel=1e-12)  # the peak at mid-twitch
+    t = np.linspace(0.1, 0.4, 1001)
+    exact = 60.0 * np.sin(np.pi * (t - 0.1) / 0.3) ** 2
+    assert np.abs(np.asarray(jax.vmap(T)(jnp.asarray(t))) - exact).max() < 3e-3 * 60.0
+    with pytest.raises(ValueError, match="duration > 0"):
+        twitch(1.0, 0.0, 0.0)
