@@ -7,6 +7,8 @@ import heartfem as hf
 from heartfem import stability
 from heartfem.stepping.static import solve_static
 
+from experiments.land2015 import newton
+
 
 def _first_longitudinal_frequency(mesh, lam, mu, rho=1.0):
     """Lowest mode of K φ = ω² M φ (lumped M, clamped bottom) whose kinetic energy is mostly axial (> 90 %)."""
@@ -38,8 +40,15 @@ def test_modes_refuse_a_count_outside_the_free_dofs(x64):
             stability.modes(model, hf.Params(1.0, 1.0), k=k)
 
 
-def _lame_sphere(level, a=1.0, b=2.0, E=1000.0, nu=0.3, p=1.0, **kw):
+def _lame_sphere(level, a=1.0, b=2.0, E=1000.0, nu=0.3, p=1.0, order=1, formulation="standard", **kw):
+    """Relative errors of the mean radial displacement on INNER and OUTER against Lamé's solution
+    (MODEL.md §8).  ``order=2``: 10-node tets whose mid-edge nodes on every concentric layer of the
+    shell (INNER, OUTER and the transmural layers between) lie on their sphere.  Linear-elastic
+    in the limit: SVK at a strain of ~10⁻³ (the geometric nonlinearity is ~0.1 % of the answer)."""
     mesh = hf.shapes.ellipsoid_shell(level, outer=(b, b, b), inner_ratio=a / b, **kw)
+    if order == 2:
+        layers = np.linspace(a, b, kw.get("n_trans", 1) * 2**level + 1)
+        mesh = mesh.to_quadratic(hf.shapes.ellipsoid_projector([(r, r, r) for r in layers], polar_axis=0))
     X = mesh.points
     effects = [hf.Pressure("INNER", (0.0,), (p,))]
     # remove rigid motions without constraining the radial expansion: the six outer axis points
@@ -51,10 +60,15 @@ def _lame_sphere(level, a=1.0, b=2.0, E=1000.0, nu=0.3, p=1.0, **kw):
             i = int(np.argmin(np.linalg.norm(X - target, axis=1)))
             assert np.linalg.norm(X[i] - target) < 1e-9
             effects.append(hf.FixedNodes([i], components=tuple(c for c in range(3) if c != ax)))
-    model = hf.Scene(mesh, tuple(effects), damping=False, dtype="float64").compile()
     lam, mu = hf.lame_from_young(E, nu)
-    res = solve_static(model, hf.Params(lam, mu), load_steps=1)
-    u = res.x - X
+    if order == 1 and formulation == "standard":
+        model = hf.Scene(mesh, tuple(effects), damping=False, dtype="float64").compile()
+        x = solve_static(model, hf.Params(lam, mu), load_steps=1).x
+    else:  # the band-ordered sparse LU of the Land experiment's Newton: spsolve's ordering fills P2 ~4× more
+        model = hf.Scene(mesh, tuple(effects), damping=False, dtype="float64",
+                         formulation=formulation).compile(hf.BDF2(inertia=False))
+        x, _ = newton(model, hf.Params(lam, mu), 1)
+    u = np.asarray(x) - X
     ur = (u * X).sum(1) / np.linalg.norm(X, axis=1)
 
     def exact(r):
@@ -69,3 +83,23 @@ def test_thick_sphere_under_internal_pressure_matches_lame(x64):
     fine = _lame_sphere(2, n_trans=3)  # 19,008 tets, 12 elements through the wall
     assert abs(fine["INNER"]) < 0.03 and abs(fine["OUTER"]) < 0.03
     assert abs(fine["INNER"]) < abs(coarse["INNER"]) / 3
+
+
+def test_thick_sphere_nearly_incompressible_locks_linear_tets(x64):
+    """ν = 0.499 on 720 tets (level 1): linear tets lock — the radial displacement is 77 % short
+    (measured −77.3 % INNER, −77.4 % OUTER) — and the locking-free ANP tet (heartfem.anp) on the
+    same mesh removes much of it (−33 %, −34 %; −11 %, −12 % at level 2) but not all."""
+    p1 = _lame_sphere(1, nu=0.499)
+    anp = _lame_sphere(1, nu=0.499, formulation="anp")
+    assert p1["INNER"] < -0.6 and p1["OUTER"] < -0.6
+    assert -0.5 < anp["INNER"] < -0.1 and -0.5 < anp["OUTER"] < -0.1
+    assert abs(anp["INNER"]) < 0.6 * abs(p1["INNER"])
+
+
+@pytest.mark.slow
+def test_thick_sphere_at_nu_0499_within_one_percent_on_quadratic_tets(x64):
+    """Issue 17's test: the Lamé sphere at ν = 0.499 within 1 % on P2 — level 2 (6336 tets, 9522
+    nodes, 4 layers through the wall): measured −0.10 % INNER, −0.68 % OUTER (~60 s alone on the
+    2-core VM).  Four layers through the wall are needed: level 1 (two layers) is −2.1 % / −3.9 %."""
+    fine = _lame_sphere(2, nu=0.499, order=2)
+    assert abs(fine["INNER"]) < 0.01 and abs(fine["OUTER"]) < 0.01
