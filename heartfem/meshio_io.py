@@ -134,7 +134,7 @@ def _sets_from_meshio(m) -> tuple[dict, dict]:
     return node_sets, face_sets
 
 
-def read_mesh(path: str | os.PathLike) -> TetMesh:
+def read_mesh(path: str | os.PathLike, *, markers: Mapping | None = None) -> TetMesh:
     """Read a tet mesh (linear or quadratic) and its sets with meshio (module docstring).
 
     Reads gmsh ``.msh`` (v2 ASCII/binary, v4.1), ``.vtu``, ``.xdmf`` and any other format meshio
@@ -142,15 +142,29 @@ def read_mesh(path: str | os.PathLike) -> TetMesh:
     order; points used by no tet are removed (sets renumbered); inverted tets are re-oriented
     with a warning.
 
+    An ``.xdmf`` in the FEniCS layouts (several grids: a tet grid and grids of marked facets
+    sharing its geometry, as dolfin's ``MeshFunction`` and dolfinx's ``meshtags`` are written) is
+    read by :func:`heartfem.xdmf_io.read_dolfin_xdmf`: each marker value becomes a face set, named
+    by ``markers`` (``{"ENDO": 1, "EPI": 2, "BASE": 3}``), else by the names the file or a
+    ``markers.json`` beside it carries, else ``marker_<value>``. ``markers`` is refused for
+    other files.
+
     Raises:
         MeshError: naming the file and the reason (missing, unreadable, no tetra cells, tets of
             order > 2 or of mixed order, a bad element or a face-set face not on the boundary).
     """
     import meshio
 
+    from .xdmf_io import is_dolfin_xdmf, read_dolfin_xdmf
+
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise MeshError(f"{path}: no such file")
+    if path.lower().endswith(".xdmf") and is_dolfin_xdmf(path):
+        return read_dolfin_xdmf(path, markers=markers)
+    if markers is not None:
+        raise MeshError(f"{path}: markers name the facet markers of a FEniCS-style XDMF file (a tet grid plus "
+                        "a grid of marked facets); this file is not one")
     m = _meshio_read(path, meshio)
     types = [b.type for b in m.cells]
     higher = sorted(set(types) & set(_HIGHER_ORDER_TETS))
@@ -209,20 +223,32 @@ def _meshio_read(path: str, meshio):
     raise MeshError(f"{path}: cannot read mesh ({'; '.join(reasons)})")
 
 
-def write_mesh(path: str | os.PathLike, mesh: TetMesh, *, binary: bool | None = None) -> None:
+def write_mesh(path: str | os.PathLike, mesh: TetMesh, *, binary: bool | None = None,
+               layout: str | None = None, markers: Mapping | None = None) -> None:
     """Write ``mesh`` with its sets so that :func:`read_mesh` gives them back exactly.
 
     ``.msh`` is written in gmsh 2.2 format (ASCII by default, binary with ``binary=True``);
     ``.vtu`` (binary by default, ASCII with ``binary=False``) and ``.xdmf`` (with an ``.h5`` data
     file beside it) use ``set:NAME`` masks. Conventions in the module docstring.
+    ``layout="dolfinx"`` or ``"dolfin"`` (``.xdmf`` only) writes the FEniCS layout instead — a tet
+    grid and a grid of facet markers sharing its geometry, the values from ``markers``
+    (:func:`heartfem.xdmf_io.write_dolfin_xdmf`); quadratic meshes too.
 
     Raises:
-        MeshError: for an extension other than .msh, .vtu, .xdmf, or a failed write.
+        MeshError: for an extension other than .msh, .vtu, .xdmf, a layout or markers that do not
+            apply, or a failed write.
     """
     import meshio
 
     path = os.fspath(path)
     ext = os.path.splitext(path)[1].lower()
+    if layout is not None or markers is not None:
+        if ext != ".xdmf" or layout is None:
+            raise MeshError(f"{path}: layout and markers write FEniCS-style XDMF: give a .xdmf path and "
+                            "layout='dolfinx' or 'dolfin'")
+        from .xdmf_io import write_dolfin_xdmf
+
+        return write_dolfin_xdmf(path, mesh, layout=layout, markers=markers)
     if ext == ".msh":
         m = _to_meshio_gmsh(mesh, meshio)
         kwargs = {"file_format": "gmsh22", "binary": bool(binary)}

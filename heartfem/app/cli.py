@@ -1,7 +1,7 @@
 """The ``heartfem`` command: run a scene from a config, describe a mesh.
 
     heartfem run [CONFIG.toml] [--out DIR] [--overwrite] [--chunk SAVES] [--quiet]
-    heartfem info MESH [--lam L --mu M --density RHO] [--json]
+    heartfem info MESH [--markers NAME=VALUE,...] [--lam L --mu M --density RHO] [--json]
     heartfem experiment CONFIG.toml [--root DIR] [--out DIR] [--overwrite] [--quiet]   (heartfem.app.runner)
 
 ``run`` validates the config (heartfem.app.config), compiles the scene, checks Δt against the
@@ -27,7 +27,10 @@ bad frame; the folder is still written); 2 bad input — a config, mesh, number,
 interrupted (Ctrl-C: no results folder is left that looks complete).
 
 ``MESH`` for ``info`` is a mesh file (heartfem.read_mesh) or a built-in shape name with optional
-options, e.g. ``lv_ellipsoid:n_circ=13,n_long=9`` or ``column:n=2,size=(1,1,2)``.
+options, e.g. ``lv_ellipsoid:n_circ=13,n_long=9`` or ``column:n=2,size=(1,1,2)``. For a
+FEniCS-style XDMF (dolfin ``MeshFunction`` / dolfinx ``meshtags`` facet markers) ``info`` also
+shows the tag grids, the marker names and where they came from (``--markers ENDO=1,EPI=2,BASE=3``
+names them), and the vector (fibre) fields the file carries.
 """
 
 from __future__ import annotations
@@ -281,10 +284,30 @@ def _literal(text: str):
         return text
 
 
-def mesh_from_spec(spec: str):
-    """``(mesh, description)`` from a file path or ``shape[:key=value,...]``."""
+def _markers_arg(text: str | None) -> dict | None:
+    """``--markers ENDO=1,EPI=2,BASE=3`` as {name: value}."""
+    if text is None:
+        return None
+    out = {}
+    for item in _split_top(text):
+        key, eq, value = item.partition("=")
+        if not eq or not key.strip():
+            raise UsageError(f"--markers: expected NAME=VALUE, got {item!r}")
+        try:
+            out[key.strip()] = int(value)
+        except ValueError:
+            raise UsageError(f"--markers: expected NAME=VALUE pairs with integer values, e.g. ENDO=1,EPI=2, "
+                             f"got {item!r}") from None
+    return out
+
+
+def mesh_from_spec(spec: str, markers: dict | None = None):
+    """``(mesh, description)`` from a file path or ``shape[:key=value,...]``; ``markers`` names the
+    facet markers of a FEniCS-style XDMF file (heartfem.read_mesh)."""
     name, _, rest = spec.partition(":")
     if name in SHAPES and not Path(spec).is_file():
+        if markers is not None:
+            raise UsageError("--markers names the facet markers of a mesh file, not of a built-in shape")
         options = {}
         for item in _split_top(rest):
             key, eq, value = item.partition("=")
@@ -304,13 +327,23 @@ def mesh_from_spec(spec: str):
     if not Path(spec).is_file():
         raise FileNotFoundError(f"{spec}: no such mesh file, nor a built-in shape ({', '.join(SHAPES)})")
 
-    return read_mesh(spec), {"source": "file", "path": spec}
+    origin = {"source": "file", "path": spec}
+    from ..xdmf_io import describe_xdmf, is_dolfin_xdmf, xdmf_fields
+
+    if spec.lower().endswith(".xdmf"):
+        if is_dolfin_xdmf(spec):
+            origin["xdmf"] = describe_xdmf(spec)
+            if markers is not None:
+                origin["xdmf"].update(markers={k: [v, 2] for k, v in markers.items()}, markers_source="--markers")
+        else:
+            origin["xdmf"] = {"layout": "meshio", "fields": [f.__dict__ for f in xdmf_fields(spec)]}
+    return read_mesh(spec, markers=markers), origin
 
 
 def _cmd_info(args) -> int:
     if (args.lam is None) != (args.mu is None):
         raise UsageError("give both --lam and --mu for the Courant Δt (or neither)")
-    mesh, origin = mesh_from_spec(args.mesh)
+    mesh, origin = mesh_from_spec(args.mesh, _markers_arg(args.markers))
     q = mesh.quality()
     data = {"mesh": args.mesh, **origin, **dataclasses.asdict(q),
             "n_boundary_faces": int(len(mesh.boundary_faces())),
@@ -340,6 +373,19 @@ def _cmd_info(args) -> int:
           f"{q.min_edge_length:.4g}–{q.max_edge_length:.4g}")
     print(f"  node sets: {sets(data['node_sets'])}")
     print(f"  face sets: {sets(data['face_sets'])}")
+    xd = origin.get("xdmf")
+    if xd is not None:
+        if xd["layout"] != "meshio":
+            tags = "; ".join(f"{t['grid']} (dim {t['dim']}: {t['marked']} of {t['entities']} marked, values "
+                             f"{', '.join(map(str, t['values'])) or 'none'})" for t in xd["tag_grids"]) or "none"
+            print(f"  {xd['layout']} XDMF layout: mesh grid {xd['mesh_grid']!r}; tag grids: {tags}")
+            names = ("marker_<value> (no names in the file; give --markers NAME=VALUE,...)" if xd["markers"] is None
+                     else ", ".join(f"{k} = {v[0]}" + ("" if v[1] == 2 else f" (dim {v[1]})")
+                                    for k, v in xd["markers"].items()) + f" (from {xd['markers_source']})")
+            print(f"  marker names: {names}")
+        fields = ", ".join(f"{f['name']} ({f['center'].lower()}, {'×'.join(map(str, f['shape']))})"
+                           for f in xd["fields"]) or "none"
+        print(f"  vector fields (fibres): {fields}")
     if args.lam is not None:
         limits = ", ".join(f"{k} {v:.4g}" for k, v in data["courant_limits"].items())
         print(f"  Courant Δt (eq 10, λ = {args.lam:g}, μ = {args.mu:g}, ρ = {args.density:g}): "
@@ -390,6 +436,8 @@ def _parser() -> argparse.ArgumentParser:
     i.add_argument("--lam", type=float, help="Lamé λ for the Courant Δt")
     i.add_argument("--mu", type=float, help="Lamé μ for the Courant Δt")
     i.add_argument("--density", type=float, default=1.0, help="rest density ρ (default 1)")
+    i.add_argument("--markers", metavar="NAME=VALUE,...",
+                   help="names of the facet markers of a FEniCS-style XDMF file, e.g. ENDO=1,EPI=2,BASE=3")
     i.add_argument("--json", action="store_true", help="print one JSON object")
     i.set_defaults(func=_cmd_info)
 
