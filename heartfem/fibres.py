@@ -146,12 +146,12 @@ def frames_from_spec(mesh, spec, where: str = "fibres", points=None) -> np.ndarr
 # --------------------------------------------------------------------------------------------
 
 
-def _field(spec, label: str):
+def _field(spec, label: str, mesh=None):
     """``(values (n, 3), center or None, where)`` of one field: a file spec or an array."""
     if isinstance(spec, (str, bytes)) or hasattr(spec, "__fspath__"):
         from .xdmf_io import read_field
 
-        values, center = read_field(str(spec))
+        values, center = read_field(str(spec), mesh)
         where = f"{label} field {spec}"
     else:
         values, center, where = np.asarray(spec, np.float64), None, f"{label} field"
@@ -198,7 +198,8 @@ def read_fibres(mesh, fibre, sheet, normal=None, *, center: str | None = None, t
     read from files (module docstring).
 
     ``fibre``, ``sheet``, ``normal``: each a field spec — ``"FILE.xdmf:NAME"`` (an XDMF vector
-    attribute; the attribute's ``Center`` says node or cell), ``"FILE.h5:/DATASET"``,
+    attribute; the attribute's ``Center`` says node or cell), ``"FILE.h5:/DATASET"`` (an array, or
+    a legacy dolfin ``HDF5File.write(Function)`` group of a DG0 or CG1 vector function),
     ``"FILE.vtu:NAME"`` (meshio point or cell data) — or an ``(n, 3)`` array; ``normal`` defaults
     to f₀ × s₀.  Each field has one vector per node, per tet, or per quadrature point of
     :func:`heartfem.discretize.quadrature_points` (``degree`` as there), told apart by the file's
@@ -223,7 +224,7 @@ def read_fibres(mesh, fibre, sheet, normal=None, *, center: str | None = None, t
     for label, spec in (("fibre", fibre), ("sheet", sheet), ("normal", normal)):
         if spec is None:
             continue
-        values, c, where = _field(spec, label)
+        values, c, where = _field(spec, label, mesh)
         kind, values = _place(mesh, values, center if center is not None else c, where, counts)
         _check_unit(values, where, kind, tol)
         fields[label] = (kind, values, where)

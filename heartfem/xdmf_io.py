@@ -566,11 +566,50 @@ def _split_spec(spec: str) -> tuple[str, str | None]:
     raise MeshError(f"{spec}: no such field file (give FILE.xdmf:NAME, FILE.h5:/DATASET or FILE.vtu:NAME)")
 
 
-def read_field(spec: str) -> tuple[np.ndarray, str | None]:
+def _dolfin_function(group, spec: str, mesh) -> tuple[np.ndarray, str]:
+    """A vector function as legacy dolfin's ``HDF5File.write(Function)`` stores it (a group with
+    ``cell_dofs``, ``x_cell_dofs``, ``cells`` and ``vector_0``): DG0 (3 dofs per cell, x y z) as
+    cell values, CG1 (12 dofs per cell, component-major over the cell's vertices in ascending
+    node order, as dolfin orders them) as node values — checked: every cell must give a node the
+    same vector.  Other spaces (quadrature, higher degree) are refused."""
+    vec_name = next((k for k in ("vector_0", "vector") if k in group), None)
+    if vec_name is None:
+        raise MeshError(f"{spec}: a dolfin function group needs a 'vector_0' dataset (it has {sorted(group)})")
+    vec = np.asarray(group[vec_name][()], np.float64).ravel()
+    dofs = np.asarray(group["cell_dofs"][()], np.int64).ravel()
+    offsets = np.asarray(group["x_cell_dofs"][()], np.int64).ravel()
+    cells = np.asarray(group["cells"][()], np.int64).ravel() if "cells" in group else np.arange(len(offsets))
+    if len(offsets) == len(cells):
+        offsets = np.append(offsets, len(dofs))
+    per = np.unique(np.diff(offsets))
+    if len(per) != 1 or len(offsets) != len(cells) + 1:
+        raise MeshError(f"{spec}: the dolfin function's x_cell_dofs do not give one dof block per cell")
+    local = dofs[offsets[0]:offsets[-1]].reshape(len(cells), int(per[0]))
+    if per[0] == 3:  # DG0 vector
+        out = np.full((len(cells), 3), np.nan)
+        out[cells] = vec[local]
+        return out, "Cell"
+    if per[0] == 12 and mesh is not None and mesh.order == 1 and len(cells) == mesh.n_tets:
+        verts = np.sort(mesh.tets[cells], axis=1)  # (E, 4) dolfin's local vertex order
+        vals = vec[local].reshape(len(cells), 3, 4).transpose(0, 2, 1)  # (E, 4 vertices, 3)
+        out = np.full((mesh.n_nodes, 3), np.nan)
+        out[verts.ravel()] = vals.reshape(-1, 3)
+        spread = np.abs(out[verts] - vals).max()
+        if not spread <= 1e-10 * max(1.0, np.abs(vals).max()):
+            raise MeshError(f"{spec}: reading it as a CG1 vector function gives a node different vectors from "
+                            f"different cells (by {spread:.3g}); export the field per node or per cell instead")
+        return out, "Node"
+    raise MeshError(f"{spec}: a dolfin function with {per[0]} dofs per cell: heartfem reads vector DG0 (3 per cell) "
+                    "and, on a linear mesh, CG1 (12 per cell); for quadrature or higher-degree spaces write "
+                    "the values per heartfem quadrature point (heartfem.discretize.quadrature_points) to HDF5")
+
+
+def read_field(spec: str, mesh=None) -> tuple[np.ndarray, str | None]:
     """``(values (n, 3), center)`` of a field named by ``spec``: ``FILE.xdmf[:NAME]`` (an XDMF
     attribute; the name may be left out when the file holds one vector attribute),
-    ``FILE.h5:/DATASET``, or ``FILE.vtu:NAME`` / any meshio file (point or cell data).  ``center``
-    is ``"Node"``, ``"Cell"`` or None where the file does not say (an HDF5 dataset)."""
+    ``FILE.h5:/DATASET`` (an array, or a legacy dolfin function group, :func:`_dolfin_function`,
+    which needs ``mesh`` for CG1), or ``FILE.vtu:NAME`` / any meshio file (point or cell data).
+    ``center`` is ``"Node"``, ``"Cell"`` or None where the file does not say (an HDF5 array)."""
     file, name = _split_spec(os.fspath(spec))
     ext = os.path.splitext(file)[1].lower()
     if ext in (".h5", ".hdf5", ".hdf"):
@@ -579,10 +618,12 @@ def read_field(spec: str) -> tuple[np.ndarray, str | None]:
         if name is None:
             raise MeshError(f"{spec}: name the dataset, e.g. {file}:/fibre")
         with h5py.File(file, "r") as h5:
+            if name in h5 and isinstance(h5[name], h5py.Group) and "cell_dofs" in h5[name]:
+                return _dolfin_function(h5[name], spec, mesh)
             if name not in h5 or not isinstance(h5[name], h5py.Dataset):
                 raise MeshError(f"{spec}: {file} has no dataset {name!r}")
             return np.asarray(h5[name][()], np.float64), None
-    if ext == ".xdmf" and is_dolfin_xdmf(file) or ext == ".xdmf" and xdmf_fields(file):
+    if ext == ".xdmf":
         fields = xdmf_fields(file)
         pick = [f for f in fields if name is None or f.name == name]
         if not pick:
@@ -596,6 +637,10 @@ def read_field(spec: str) -> tuple[np.ndarray, str | None]:
             for g in doc.domain.iter():
                 for a in g:
                     if _local(a.tag) == "Attribute" and (a.get("Name") or "?") == pick[0].name:
+                        if a.get("ItemType") == "FiniteElementFunction":
+                            raise MeshError(f"{spec}: a dolfin checkpoint function (write_checkpoint) holds dofs, "
+                                            f"not values; give its HDF5 group (FILE.h5:/GROUP) or write it with "
+                                            "XDMFFile.write (values per node)")
                         item = next((c for c in a if _local(c.tag) == "DataItem"), None)
                         arr = np.asarray(doc.data(item, f"Attribute {pick[0].name!r}"), np.float64)
                         return arr, a.get("Center", "Node")

@@ -437,3 +437,36 @@ def test_heartfem_run_takes_such_a_mesh_by_path(tmp_path, capsys):
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert (summary["n_nodes"], summary["n_tets"]) == (col.n_nodes, col.n_tets)
     assert summary["max_displacement"] > 0
+
+
+def test_legacy_dolfin_function_groups(lv, tmp_path, rng):
+    """``HDF5File.write(Function)`` groups (cell_dofs, x_cell_dofs, cells, vector_0): DG0 per cell,
+    CG1 per node (component-major over each cell's vertices in ascending order)."""
+    f, s, _ = _frames_at(lv.points)
+    cf, cs, _ = _frames_at(lv.points[lv.tets].mean(axis=1))
+    order = rng.permutation(lv.n_tets)  # the file's cell order
+    perm = rng.permutation(3 * lv.n_nodes)  # a global dof numbering: dof of (node a, component c)
+    path = tmp_path / "microstructure.h5"
+    with h5py.File(path, "w") as h:
+        for name, cell_v, node_v in (("f0", cf, f), ("s0", cs, s)):
+            g = h.create_group(f"dg0/{name}")
+            g["cells"], g["x_cell_dofs"] = order, 3 * np.arange(lv.n_tets + 1)
+            g["cell_dofs"] = np.arange(3 * lv.n_tets)
+            g["vector_0"] = cell_v[order].ravel()
+            g = h.create_group(f"cg1/{name}")
+            verts = np.sort(lv.tets[order], axis=1)
+            g["cells"], g["x_cell_dofs"] = order, 12 * np.arange(lv.n_tets + 1)
+            g["cell_dofs"] = perm[3 * verts[:, None, :] + np.arange(3)[None, :, None]].ravel()
+            vec = np.zeros(3 * lv.n_nodes)
+            vec[perm] = node_v.ravel()
+            g["vector_0"] = vec
+    dg = read_fibres(lv, f"{path}:/dg0/f0", f"{path}:/dg0/s0")
+    np.testing.assert_allclose(dg[:, 0], cf, atol=1e-14)
+    cg = read_fibres(lv, f"{path}:/cg1/f0", f"{path}:/cg1/s0")
+    ref = read_fibres(lv, f, s)
+    np.testing.assert_allclose(cg, ref, atol=1e-14)
+    with h5py.File(path, "a") as h:
+        d = h["cg1/f0/cell_dofs"][()]
+        h["cg1/f0/cell_dofs"][...] = np.roll(d, 1)  # a wrong dof map is caught, not read as garbage
+    with pytest.raises(MeshError, match="CG1 vector function gives a node different vectors"):
+        read_fibres(lv, f"{path}:/cg1/f0", f"{path}:/cg1/s0")
