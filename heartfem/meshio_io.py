@@ -19,6 +19,11 @@ File conventions for sets
   face sets live in one triangle block holding every face of any set, with cell data ``set:NAME``
   (uint8 mask; zeros on the tetra block).
 
+- FEniCS-style ``.xdmf`` (read and write, :mod:`heartfem.xdmf_io`): a tet grid plus grids of
+  marked facets sharing its geometry (dolfinx ``meshtags``, legacy dolfin ``MeshFunction``);
+  each marker value is a face set, named by ``read_mesh(..., markers={"ENDO": 1, ...})``, by the
+  file or a ``markers.json`` beside it; ``write_mesh(..., layout="dolfinx" | "dolfin")``.
+
 Points used by no tet are removed by :func:`read_mesh` (indices of every set remapped).
 
 Quadratic tets: ``tetra10`` cells (meshio's node order = VTK's: vertices, then mid-edge nodes of

@@ -392,16 +392,20 @@ def test_rest_tangent_of_a_read_mesh_equals_scikit_fem_stiffness(x64, lv, tmp_pa
 def test_info_shows_sets_markers_and_fibre_fields(lv, tmp_path, capsys):
     f, s, n = _frames_at(lv.points)
     path = tmp_path / "fib.xdmf"
-    _write_nodal_fields(path, lv, {"fiber": f, "sheet": s})
+    _write_nodal_fields(path, lv, {"fiber": f, "sheet": s, "long": 2 * f})
     assert main(["info", str(path), "--json"]) == 0
     data = json.loads(capsys.readouterr().out)
     assert data["face_sets"] == {k: len(lv.face_set(k)) for k in lv.face_sets}
     assert data["xdmf"]["layout"] == "dolfinx" and data["xdmf"]["markers_source"] == "file"
     assert [(x["name"], x["center"], x["shape"]) for x in data["xdmf"]["fields"]] == [
-        ("fiber", "Node", [lv.n_nodes, 3]), ("sheet", "Node", [lv.n_nodes, 3])]
+        ("fiber", "Node", [lv.n_nodes, 3]), ("sheet", "Node", [lv.n_nodes, 3]), ("long", "Node", [lv.n_nodes, 3])]
+    assert data["xdmf"]["fields"][0]["max_unit_error"] < 1e-14
+    assert data["xdmf"]["fields"][2]["max_unit_error"] == pytest.approx(1.0)
     assert main(["info", str(path), "--markers", "ENDO=1,EPI=2,BASE=3"]) == 0
     out = capsys.readouterr().out
-    assert "face sets: ENDO (72), EPI (72), BASE (32)" in out and "vector fields (fibres): fiber (node" in out
+    assert "face sets: ENDO (72), EPI (72), BASE (32)" in out
+    assert f"vector fields (fibres): fiber (node, {lv.n_nodes}×3, unit)" in out and "long (node" in out
+    assert "not unit: max ||v| − 1| = 1" in out
     assert main(["info", str(path), "--markers", "ENDO=1"]) == 2
     assert "marker value 2" in capsys.readouterr().err
 
@@ -470,3 +474,19 @@ def test_legacy_dolfin_function_groups(lv, tmp_path, rng):
         h["cg1/f0/cell_dofs"][...] = np.roll(d, 1)  # a wrong dof map is caught, not read as garbage
     with pytest.raises(MeshError, match="CG1 vector function gives a node different vectors"):
         read_fibres(lv, f"{path}:/cg1/f0", f"{path}:/cg1/s0")
+
+
+def test_inline_xml_data_and_mismatched_dimensions(lv, tmp_path, rng):
+    facets, values = _facets(lv, rng)
+    path = write_dolfinx(tmp_path / "lv.xdmf", lv, facets, values)
+    text = path.read_text()
+    pts = " ".join(f"{x:.17g}" for x in lv.points.ravel())
+    inline = text.replace(f'<DataItem Dimensions="{lv.n_nodes} 3" Format="HDF">lv.h5:/Mesh/mesh/geometry</DataItem>',
+                          f'<DataItem Dimensions="{lv.n_nodes} 3" Format="XML">{pts}</DataItem>')
+    assert inline != text
+    path.write_text(inline)
+    assert_same_sets(read_mesh(path, markers=MARKERS), lv)
+    path.write_text(text.replace(f'Dimensions="{len(facets)} 1"', f'Dimensions="{len(facets) + 1} 1"'))
+    with pytest.raises(MeshError, match=rf"Attribute 'facet_tags'.*Dimensions {len(facets) + 1} 1 but the data holds "
+                                        rf"{len(facets)} values"):
+        read_mesh(path)

@@ -328,7 +328,7 @@ def mesh_from_spec(spec: str, markers: dict | None = None):
         raise FileNotFoundError(f"{spec}: no such mesh file, nor a built-in shape ({', '.join(SHAPES)})")
 
     origin = {"source": "file", "path": spec}
-    from ..xdmf_io import describe_xdmf, is_dolfin_xdmf, xdmf_fields
+    from ..xdmf_io import describe_xdmf, is_dolfin_xdmf, read_field, xdmf_fields
 
     if spec.lower().endswith(".xdmf"):
         if is_dolfin_xdmf(spec):
@@ -337,6 +337,12 @@ def mesh_from_spec(spec: str, markers: dict | None = None):
                 origin["xdmf"].update(markers={k: [v, 2] for k, v in markers.items()}, markers_source="--markers")
         else:
             origin["xdmf"] = {"layout": "meshio", "fields": [f.__dict__ for f in xdmf_fields(spec)]}
+        for f in origin["xdmf"]["fields"]:  # how far from unit each field's vectors are
+            try:
+                values, _ = read_field(f["spec"])
+                f["max_unit_error"] = float(np.max(np.abs(np.linalg.norm(values.reshape(-1, 3), axis=1) - 1.0)))
+            except (MeshError, ValueError) as exc:
+                f["error"] = str(exc)
     return read_mesh(spec, markers=markers), origin
 
 
@@ -383,7 +389,13 @@ def _cmd_info(args) -> int:
                      else ", ".join(f"{k} = {v[0]}" + ("" if v[1] == 2 else f" (dim {v[1]})")
                                     for k, v in xd["markers"].items()) + f" (from {xd['markers_source']})")
             print(f"  marker names: {names}")
-        fields = ", ".join(f"{f['name']} ({f['center'].lower()}, {'×'.join(map(str, f['shape']))})"
+        def unit(f):
+            if "error" in f:
+                return "unreadable: " + f["error"]
+            e = f["max_unit_error"]
+            return "unit" if e <= 1e-5 else f"not unit: max ||v| − 1| = {e:.3g}"
+
+        fields = ", ".join(f"{f['name']} ({f['center'].lower()}, {'×'.join(map(str, f['shape']))}, {unit(f)})"
                            for f in xd["fields"]) or "none"
         print(f"  vector fields (fibres): {fields}")
     if args.lam is not None:
