@@ -139,7 +139,8 @@ def _sets_from_meshio(m) -> tuple[dict, dict]:
     return node_sets, face_sets
 
 
-def read_mesh(path: str | os.PathLike, *, markers: Mapping | None = None) -> TetMesh:
+def read_mesh(path: str | os.PathLike, *, markers: Mapping | None = None,
+              facets: str | os.PathLike | None = None) -> TetMesh:
     """Read a tet mesh (linear or quadratic) and its sets with meshio (module docstring).
 
     Reads gmsh ``.msh`` (v2 ASCII/binary, v4.1), ``.vtu``, ``.xdmf`` and any other format meshio
@@ -165,8 +166,10 @@ def read_mesh(path: str | os.PathLike, *, markers: Mapping | None = None) -> Tet
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise MeshError(f"{path}: no such file")
-    if path.lower().endswith(".xdmf") and is_dolfin_xdmf(path):
-        return read_dolfin_xdmf(path, markers=markers)
+    if path.lower().endswith(".xdmf") and (facets is not None or is_dolfin_xdmf(path)):
+        return read_dolfin_xdmf(path, markers=markers, facets=facets)
+    if facets is not None:
+        raise MeshError(f"{path}: facets = {os.fspath(facets)!r} give the marked facets of an .xdmf mesh")
     if markers is not None:
         raise MeshError(f"{path}: markers name the facet markers of a FEniCS-style XDMF file (a tet grid plus "
                         "a grid of marked facets); this file is not one")

@@ -297,16 +297,28 @@ def _parse(doc: _Doc) -> _Layout:
     item = next((c for c in geom if _local(c.tag) == "DataItem"), None)
     points = np.asarray(doc.data(item, f"{where} Geometry"), np.float64).reshape(-1, 3)
     lay = _Layout(doc, mg, mesh_i, geom, points, topo[mesh_i][2])
+    _collect_tags(doc, grids, topo, lay, skip=mesh_i, geom=geom)
+    return lay
+
+
+def _collect_tags(doc: _Doc, grids, topo, lay: _Layout, *, skip=None, geom=None, external=False) -> None:
+    """Append to ``lay.tag_grids`` every grid of ``doc`` on the mesh's geometry (``geom`` by
+    reference, or equal coordinates) with a scalar cell attribute."""
+    points = lay.points
     for i, g in enumerate(grids):
-        if i == mesh_i or topo[i] is None or topo[i][0] is None:
+        if i == skip or topo[i] is None or topo[i][0] is None:
             continue
-        gw = _grid_name(g, i)
+        gw = (f"facet file {doc.path}: " if external else "") + _grid_name(g, i)
         gg = doc.child(g, "Geometry", gw)
-        if gg is not geom:
+        if gg is None or (geom is not None and gg is geom):
             if gg is None:
                 continue
+        else:
             other = doc.data(next((c for c in gg if _local(c.tag) == "DataItem"), None), f"{gw} Geometry")
             if other.size != points.size or not np.allclose(other.reshape(-1, 3), points):
+                if external:
+                    raise MeshError(f"{gw}: its geometry ({other.size // 3} points) is not the mesh's "
+                                    f"({len(points)} points of {lay.doc.path}); the facets must index the mesh's points")
                 continue  # another mesh's grid
         attrs = [a for a in _attributes(doc, g, gw) if a.get("Center", "Node") == "Cell"
                  and a.get("AttributeType", "Scalar") == "Scalar" and _scalar_dims(a)]
@@ -315,10 +327,9 @@ def _parse(doc: _Doc) -> _Layout:
             values = doc.data(next((c for c in a if _local(c.tag) == "DataItem"), None), aw)
             if values.size != len(topo[i][2]):
                 raise MeshError(f"{doc.path}: {aw}: {values.size} values for the grid's {len(topo[i][2])} cells")
-            lay.tag_grids.append((i, g, topo[i][0], topo[i][2], values.reshape(-1), a.get("Name") or gw))
+            lay.tag_grids.append((aw, g, topo[i][0], topo[i][2], values.reshape(-1), a.get("Name") or gw))
         if any(_local(c.tag) == "Geometry" and c.get("Reference") for c in g):
             lay.layout = "dolfin"
-    return lay
 
 
 def is_dolfin_xdmf(path) -> bool:
@@ -407,9 +418,13 @@ def _is_unmarked(values: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
-def read_dolfin_xdmf(path, markers: Mapping | None = None) -> TetMesh:
+def read_dolfin_xdmf(path, markers: Mapping | None = None, facets=None) -> TetMesh:
     """The :class:`~heartfem.mesh.TetMesh` of a dolfin/dolfinx XDMF file with its facet markers as
     face sets (and vertex markers as node sets), named as the module docstring says.
+
+    ``facets``: another XDMF file holding the marked facets on the same points (the two files of
+    a mesh converted for legacy dolfin with meshio: ``mesh.xdmf`` of tets, ``facets.xdmf`` of
+    triangles with a cell attribute); its names, if it carries them, come after the mesh file's.
 
     Raises:
         MeshError: naming the file and the grid, data item, facet or marker value that is wrong
@@ -418,9 +433,21 @@ def read_dolfin_xdmf(path, markers: Mapping | None = None) -> TetMesh:
     """
     path = os.fspath(path)
     doc = _Doc(path)
+    fdoc = None
     try:
         lay = _parse(doc)
         names, source = _file_markers(doc)
+        if facets is not None:
+            fdoc = _Doc(os.fspath(facets))
+            fgrids = fdoc.grids()
+            ftopo = {i: _topology(fdoc, g, _grid_name(g, i)) for i, g in enumerate(fgrids)}
+            before = len(lay.tag_grids)
+            _collect_tags(fdoc, fgrids, ftopo, lay, external=True)
+            if len(lay.tag_grids) == before:
+                raise MeshError(f"{fdoc.path}: no grid of marked facets (a Triangle topology with a scalar "
+                                "Attribute Center=\"Cell\")")
+            if names is None:
+                names, source = _file_markers(fdoc)
         if markers is not None:  # the argument's names replace the file's for the dimensions it names
             given = _norm_markers(markers, f"{path}: markers")
             dims = {d for _, d in given.values()}
@@ -429,6 +456,8 @@ def read_dolfin_xdmf(path, markers: Mapping | None = None) -> TetMesh:
         return _build(lay, names, source)
     finally:
         doc.close()
+        if fdoc is not None:
+            fdoc.close()
 
 
 def _build(lay: _Layout, names: dict | None, source: str | None) -> TetMesh:
@@ -451,8 +480,7 @@ def _build(lay: _Layout, names: dict | None, source: str | None) -> TetMesh:
     vt = tets[:, :4]
     keys = np.sort(vt[:, _TET_FACES].reshape(-1, 3), axis=1)
     uniq, counts = np.unique(keys, axis=0, return_counts=True)
-    for gi, grid, dim, cells, values, aname in lay.tag_grids:
-        gw = f"{_grid_name(grid, gi)} Attribute {aname!r}"
+    for gw, grid, dim, cells, values, aname in lay.tag_grids:
         if dim == 3:
             continue  # cell tags: no cell sets in a TetMesh
         if cells.size and (cells.min() < 0 or cells.max() >= n):
@@ -504,22 +532,36 @@ def _build(lay: _Layout, names: dict | None, source: str | None) -> TetMesh:
     return mesh.compact()
 
 
-def describe_xdmf(path) -> dict:
-    """What a dolfin/dolfinx XDMF file holds, for ``heartfem info``: layout, the mesh grid, each tag
-    grid (name, dimension, count, values), the marker names and where they came from, and the
-    vector fields (:func:`xdmf_fields`)."""
+def describe_xdmf(path, facets=None) -> dict:
+    """What a dolfin/dolfinx XDMF file (and its ``facets`` file, as :func:`read_dolfin_xdmf`) holds,
+    for ``heartfem info``: layout, the mesh grid, each tag grid (name, dimension, count, values),
+    the marker names and where they came from, and the vector fields (:func:`xdmf_fields`)."""
     path = os.fspath(path)
     doc = _Doc(path)
+    fdoc = None
     try:
         lay = _parse(doc)
         names, source = _file_markers(doc)
-        tags = [{"grid": grid.get("Name") or f"grid {gi}", "attribute": aname,
+        if facets is not None:
+            fdoc = _Doc(os.fspath(facets))
+            fgrids = fdoc.grids()
+            ftopo = {i: _topology(fdoc, g, _grid_name(g, i)) for i, g in enumerate(fgrids)}
+            before = len(lay.tag_grids)
+            _collect_tags(fdoc, fgrids, ftopo, lay, external=True)
+            if len(lay.tag_grids) == before:
+                raise MeshError(f"{fdoc.path}: no grid of marked facets (a Triangle topology with a scalar "
+                                "Attribute Center=\"Cell\")")
+            if names is None:
+                names, source = _file_markers(fdoc)
+        tags = [{"grid": grid.get("Name") or label.split(" Attribute")[0], "attribute": aname,
                  "dim": int(dim), "entities": int(len(cells)),
                  "marked": int(np.count_nonzero(~_is_unmarked(values))),
                  "values": sorted(int(v) for v in np.unique(values[~_is_unmarked(values)]))}
-                for gi, grid, dim, cells, values, aname in lay.tag_grids]
+                for label, grid, dim, cells, values, aname in lay.tag_grids]
     finally:
         doc.close()
+        if fdoc is not None:
+            fdoc.close()
     return {"layout": lay.layout, "mesh_grid": lay.mesh_grid.get("Name") or f"grid {lay.mesh_index}",
             "tag_grids": tags,
             "markers": None if names is None else {k: list(v) for k, v in names.items()},

@@ -490,3 +490,19 @@ def test_inline_xml_data_and_mismatched_dimensions(lv, tmp_path, rng):
     with pytest.raises(MeshError, match=rf"Attribute 'facet_tags'.*Dimensions {len(facets) + 1} 1 but the data holds "
                                         rf"{len(facets)} values"):
         read_mesh(path)
+
+
+def test_separate_facet_file_as_meshio_converts_for_legacy_dolfin(lv, tmp_path, rng):
+    """The usual gmsh → meshio → dolfin recipe: mesh.xdmf (tets) and facets.xdmf (triangles with
+    cell data ``name_to_read``) on the same points."""
+    import meshio
+
+    facets, values = _facets(lv, rng)
+    meshio.write(tmp_path / "mesh.xdmf", meshio.Mesh(lv.points, [("tetra", lv.tets)]))
+    meshio.write(tmp_path / "facets.xdmf", meshio.Mesh(lv.points, [("triangle", facets)],
+                                                       cell_data={"name_to_read": [values]}))
+    assert_same_sets(read_mesh(tmp_path / "mesh.xdmf", facets=tmp_path / "facets.xdmf", markers=MARKERS), lv)
+    meshio.write(tmp_path / "other.xdmf", meshio.Mesh(lv.points[:-1], [("triangle", facets[:3])],
+                                                      cell_data={"name_to_read": [values[:3]]}))
+    with pytest.raises(MeshError, match=r"facet file .*other.xdmf: grid 0 \('Grid'\): its geometry \(122 points\) is not the mesh's"):
+        read_mesh(tmp_path / "mesh.xdmf", facets=tmp_path / "other.xdmf")

@@ -1,7 +1,7 @@
 """The ``heartfem`` command: run a scene from a config, describe a mesh.
 
     heartfem run [CONFIG.toml] [--out DIR] [--overwrite] [--chunk SAVES] [--quiet]
-    heartfem info MESH [--markers NAME=VALUE,...] [--lam L --mu M --density RHO] [--json]
+    heartfem info MESH [--markers NAME=VALUE,...] [--facets FILE] [--lam L --mu M --density RHO] [--json]
     heartfem experiment CONFIG.toml [--root DIR] [--out DIR] [--overwrite] [--quiet]   (heartfem.app.runner)
 
 ``run`` validates the config (heartfem.app.config), compiles the scene, checks Δt against the
@@ -301,13 +301,13 @@ def _markers_arg(text: str | None) -> dict | None:
     return out
 
 
-def mesh_from_spec(spec: str, markers: dict | None = None):
+def mesh_from_spec(spec: str, markers: dict | None = None, facets: str | None = None):
     """``(mesh, description)`` from a file path or ``shape[:key=value,...]``; ``markers`` names the
     facet markers of a FEniCS-style XDMF file (heartfem.read_mesh)."""
     name, _, rest = spec.partition(":")
     if name in SHAPES and not Path(spec).is_file():
-        if markers is not None:
-            raise UsageError("--markers names the facet markers of a mesh file, not of a built-in shape")
+        if markers is not None or facets is not None:
+            raise UsageError("--markers and --facets are for a mesh file, not a built-in shape")
         options = {}
         for item in _split_top(rest):
             key, eq, value = item.partition("=")
@@ -331,8 +331,8 @@ def mesh_from_spec(spec: str, markers: dict | None = None):
     from ..xdmf_io import describe_xdmf, is_dolfin_xdmf, read_field, xdmf_fields
 
     if spec.lower().endswith(".xdmf"):
-        if is_dolfin_xdmf(spec):
-            origin["xdmf"] = describe_xdmf(spec)
+        if facets is not None or is_dolfin_xdmf(spec):
+            origin["xdmf"] = describe_xdmf(spec, facets)
             if markers is not None:
                 origin["xdmf"].update(markers={k: [v, 2] for k, v in markers.items()}, markers_source="--markers")
         else:
@@ -343,13 +343,13 @@ def mesh_from_spec(spec: str, markers: dict | None = None):
                 f["max_unit_error"] = float(np.max(np.abs(np.linalg.norm(values.reshape(-1, 3), axis=1) - 1.0)))
             except (MeshError, ValueError) as exc:
                 f["error"] = str(exc)
-    return read_mesh(spec, markers=markers), origin
+    return read_mesh(spec, markers=markers, facets=facets), origin
 
 
 def _cmd_info(args) -> int:
     if (args.lam is None) != (args.mu is None):
         raise UsageError("give both --lam and --mu for the Courant Δt (or neither)")
-    mesh, origin = mesh_from_spec(args.mesh, _markers_arg(args.markers))
+    mesh, origin = mesh_from_spec(args.mesh, _markers_arg(args.markers), args.facets)
     q = mesh.quality()
     data = {"mesh": args.mesh, **origin, **dataclasses.asdict(q),
             "n_boundary_faces": int(len(mesh.boundary_faces())),
@@ -441,7 +441,8 @@ def _parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_cmd_run)
 
     i = sub.add_parser("info", help="describe a mesh file or built-in shape",
-                       description="Counts, volume, quality, sets and (with --lam, --mu) the Courant Δt of a mesh.",
+                       description="Counts, volume, quality, sets and (with --lam, --mu) the Courant Δt of a mesh; "
+                                   "for a FEniCS-style XDMF also its marker grids, marker names and vector (fibre) fields.",
                        epilog=EPILOG)
     i.add_argument("mesh", metavar="MESH",
                    help=f"mesh file, or a shape ({', '.join(SHAPES)}) with options, e.g. lv_ellipsoid:n_circ=13")
@@ -450,6 +451,8 @@ def _parser() -> argparse.ArgumentParser:
     i.add_argument("--density", type=float, default=1.0, help="rest density ρ (default 1)")
     i.add_argument("--markers", metavar="NAME=VALUE,...",
                    help="names of the facet markers of a FEniCS-style XDMF file, e.g. ENDO=1,EPI=2,BASE=3")
+    i.add_argument("--facets", metavar="FILE.xdmf",
+                   help="a second XDMF of marked triangles on the mesh's points (meshio's mesh + facets pair)")
     i.add_argument("--json", action="store_true", help="print one JSON object")
     i.set_defaults(func=_cmd_info)
 
@@ -462,6 +465,9 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--overwrite", action="store_true", help="replace a non-empty results folder (the whole folder)")
     e.add_argument("-q", "--quiet", action="store_true", help="no progress bars or log lines")
     e.set_defaults(func=_cmd_experiment)
+
+    from .view import add_view_parser  # heartfem view: the browser scene (heartfem.app.view)
+    add_view_parser(sub, EPILOG)
     return p
 
 
