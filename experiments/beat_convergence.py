@@ -192,7 +192,7 @@ def material_points(mesh, q):
                 best = (b.min(), e, b)
             if b.min() >= -1e-9:
                 break
-        if best[0] < -0.5:
+        if best[0] < -1.0:  # beyond a whole element: not a point of this mesh
             raise ValueError(f"the rest point {p.tolist()} lies in no element (nearest reference coordinate {best[0]:.3g})")
         out_e.append(best[1])
         out_N.append(_shape(best[2][None], order)[0])

@@ -22,9 +22,11 @@ The beat is simulated — damper and inertia included — by :class:`identify.ob
 the very model :mod:`identify.fit` identifies (here on the phantom's own finer, structured mesh),
 and sampled at the gates; the base (valve plane) is clamped by default. Units: mm, s, MPa and
 t/mm³. With the default θ (λ = 0.01, μ = 1.6e-3, φ = 1e-3, ψ = 1e-4: a 1.6 kPa shear modulus,
-ν = 0.43) and ``p_sys`` = 5e-4 MPa the cavity goes 105.6 → 69.2 mL (EF 34.5 %), end-systole
-falls one gate after the load's peak (the damper's lag), the mid-ventricular wall thickens by
-~13 % and loses ~5 % of its volume. Known differences from a real beat: EF and thickening are
+ν = 0.43) and ``p_sys`` = 5e-4 MPa the cavity of the old linear truth (24 × 12 × 2 cells, 3312
+tets) went 105.6 → 69.2 mL (EF 34.5 %) — a locked value: the default truth is now quadratic
+(``geometry.order = 2``, 12 × 6 × 2 cells, 792 ten-node tets), which moves more
+(docs/beat_convergence.md gives EF, apex motion and wall thickening by mesh and element order);
+end-systole falls one gate after the load's peak (the damper's lag). Known differences from a real beat: EF and thickening are
 low (real: 55–65 %, 30–50 %), and the apex, not the base, moves along the axis.
 ``cycle.dynamics = "quasistatic"`` gives an equilibrium per step instead (φ, ψ then play no role).
 

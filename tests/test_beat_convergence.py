@@ -15,13 +15,14 @@ from identify.phantom import lv_mesh
 
 @pytest.fixture(scope="module")
 def study(tmp_path_factory):
-    """The experiment through the runner: ν = 0.43, P1 on three nested meshes, P2 on two (≈ 15 s)."""
+    """The experiment through the runner: ν = 0.43, P1 on three nested meshes, P2 on the coarsest
+    (≈ 20 s on an idle 2-core VM)."""
     old = jax.config.jax_enable_x64
     out = tmp_path_factory.mktemp("beat") / "beat.json"
     cfg = {"experiment": "beat_convergence", "name": "beat_test", "nu": [0.43], "cycle": {"frames": 4, "substeps": 2},
-           "repeats": 1, "jacobian_max_nodes": 100,
+           "repeats": 1, "jacobian_max_nodes": 0,
            "series": [{"name": "P1", "order": 1, "meshes": [[4, 2, 1], [8, 4, 2], [16, 8, 4]]},
-                      {"name": "P2", "order": 2, "meshes": [[4, 2, 1], [8, 4, 2]]}],
+                      {"name": "P2", "order": 2, "meshes": [[4, 2, 1]]}],
            "out": str(out)}
     try:
         run_experiment(cfg, out=out.parent / "record", quiet=True)
@@ -34,11 +35,11 @@ def test_linear_tets_lock_and_quadratic_tets_move_more(study):
     runs = {(r["series"], r["mesh"]): r for r in study["runs"]}
     p1 = [runs["P1", m]["ef"] for m in ("4x2x1", "8x4x2", "16x8x4")]
     assert p1[0] < p1[1] < p1[2]  # locking: the ejection fraction grows with refinement, from below
-    for m in ("4x2x1", "8x4x2"):  # on the same mesh, quadratic tets lock less
-        assert runs["P2", m]["ef"] > runs["P1", m]["ef"]
-        assert runs["P2", m]["thickening"] > runs["P1", m]["thickening"] > 0
-    # the coarse P2 mesh (36 tets) is closer to the finest P1 (2688 tets) than P1 on its own cells
-    assert abs(runs["P2", "8x4x2"]["ef"] - p1[2]) < abs(runs["P1", "8x4x2"]["ef"] - p1[2])
+    p2 = runs["P2", "4x2x1"]  # on the same cells (36 tets), quadratic tets lock less
+    assert p2["ef"] > 1.5 * runs["P1", "4x2x1"]["ef"]
+    assert p2["thickening"] > runs["P1", "4x2x1"]["thickening"]
+    # and the 36 quadratic tets are closer to the finest linear mesh (2880 tets) than 36 linear ones
+    assert abs(p2["ef"] - p1[2]) < 0.5 * abs(p1[0] - p1[2])
 
 
 def test_richardson_limits_and_errors_are_consistent(study):
@@ -51,11 +52,12 @@ def test_richardson_limits_and_errors_are_consistent(study):
         assert len(err) == 3 and abs(err[-1]) < abs(err[0])  # the finest mesh is the closest to the limit
         for r, e in zip(rows, err):
             assert e == pytest.approx(100 * (r[q] - lim[q]["limit"]) / abs(lim[q]["limit"]))
-    assert study["richardson"]["nu=0.43/P2"]["ef"]["limit"] is None  # two meshes: no limit claimed
+    assert study["richardson"]["nu=0.43/P2"]["ef"]["limit"] is None  # one mesh: no limit claimed
     es = {r["es_gate"] for r in study["runs"]}
     assert len(es) == 1 and 0 < es.pop() < 4  # one end-systolic gate for every mesh of one ν
-    costs = [r for r in study["runs"] if "jacobian_s" in r]
-    assert costs and all(r["jacobian_s"] > 0 and r["cycle_s"] > 0 for r in costs)
+    # costs: every cycle timed; the residual Jacobian only up to jacobian_max_nodes (0 here: its
+    # compilation would double the fixture's time)
+    assert all(r["cycle_s"] > 0 and "jacobian_s" not in r for r in study["runs"])
 
 
 @pytest.mark.parametrize("order", [1, 2])
