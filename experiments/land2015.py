@@ -152,7 +152,8 @@ class Config(ExperimentConfig):
     problem's mesh series (``{"1": 1000, ...}``); ``load_steps``: initial load increments per
     problem (``{"1": 4, ...}``); ``series``: per-discretization overrides of ``problems`` and those five keys
     (:class:`Series`); ``report``: the discretization whose finest converged mesh fills the
-    top-level keys (default: the first of p2, p1_anp, p1 that ran); ``kappa_sweep``; ``quick``:
+    top-level keys (default: the first of p2, p1_anp, p1 that ran; a key it did not run comes from
+    the next of those, named in ``reported_by``); ``kappa_sweep``; ``quick``:
     the keys ``--quick`` puts over these (read by the command line only); ``out``: the JSON file
     (its folder also receives the run record)."""
 
@@ -536,13 +537,16 @@ def run(cfg: Config, ctx) -> dict:
             ctx.log("κ sweep: " + _describe(sweeps[-1]))
     ran = [disc_name(o, f) for o, f in discs]
     report = cfg.report or next((d for d in ("p2", "p1_anp", "p1") if d in ran), ran[0])
+    preference = [report] + [d for d in ("p2", "p1_anp", "p1") if d != report] + ran
     result = {k: None for p in (1, 2, 3) for k in KEYS[p]}
-    for r in runs:  # the finest converged mesh of the reported discretization
-        if r["discretization"] == report:
-            for k in KEYS[r["problem"]]:
-                if r[k] is not None:
-                    result[k] = r[k]
-    result.update(reported_discretization=report, runs=runs, richardson=limits, kappa_sweep=sweeps, skipped=skipped,
+    reported_by = {}
+    for k in result:  # the finest converged mesh of the reported discretization, else of the next that ran k
+        for d in preference:
+            vals = [r[k] for r in runs if r["discretization"] == d and k in r and r[k] is not None]
+            if vals:
+                result[k], reported_by[k] = vals[-1], d
+                break
+    result.update(reported_discretization=report, reported_by=reported_by, runs=runs, richardson=limits, kappa_sweep=sweeps, skipped=skipped,
                   consensus={k: v for k, v in CONSENSUS.items()},
                   errors_vs_consensus=_errors(result, limits), units="mm, kPa")
     text = json.dumps(result, indent=1)

@@ -3,7 +3,7 @@
 Problem 1 (the Guccione beam) at meshes the suite affords.  Linear tets (60 n³ tets, n ≤ 4) lock
 under the near-incompressible bulk penalty (κ/C = 1000): the 1 % test is a strict xfail with the
 measured error, and the passing tests assert what they do — convergence from below and a deflection
-that falls as κ/C grows at a fixed mesh.  Quadratic tets (P2) at n = 1, 2 are within 4 % and
+that falls as κ/C grows at a fixed mesh.  Quadratic tets (P2) at n = 2 are within 5 % and
 converge towards the consensus; their 1 % (the Richardson limit over n = 1, 2, 3 is 4.1714 mm,
 +0.04 %) needs n = 3, a few minutes here, so it is measured in the experiment and the affordable
 mesh's 1 % is a strict xfail.  Problem 2 (the inflated LV) against the benchmark's consensus on the
@@ -60,7 +60,7 @@ def test_problem1_linear_tets_within_one_percent_of_the_consensus(beam):
     assert abs(_deflection_error(beam[1, 4, 1000.0])) <= 0.01
 
 
-@pytest.mark.xfail(strict=True, reason="P2 at the suite's mesh n = 2 (480 tets) gives z = 4.0443 mm, −3.9 % of "
+@pytest.mark.xfail(strict=True, reason="P2 at the suite's mesh n = 2 (480 tets) gives z = 4.0443 mm, −4.0 % of "
                    "the deflection; the P2 Richardson limit over n = 1, 2, 3 (4.1714 mm, +0.04 %) and n = 4 "
                    "(4.1297 mm, −1.3 %) are measured in experiments.land2015 (n = 3: minutes here)")
 def test_problem1_quadratic_tets_within_one_percent_of_the_consensus(beam):
@@ -68,7 +68,7 @@ def test_problem1_quadratic_tets_within_one_percent_of_the_consensus(beam):
 
 
 def test_problem1_quadratic_tets_converge_towards_the_consensus(beam):
-    """P2 at n = 1, 2 (60, 480 tets): 3.780, 4.044 mm (−10.7 %, −3.9 %), from below; at 480 tets
+    """P2 at n = 1, 2 (60, 480 tets): 3.780, 4.044 mm (−12.3 %, −4.0 %), from below; at 480 tets
     P2 is more than ten times nearer the consensus than linear tets at 3840 (−91 %)."""
     z1, z2 = beam[2, 1, 1000.0], beam[2, 2, 1000.0]
     assert 1.0 < z1 < z2 < CONSENSUS
