@@ -8,7 +8,7 @@ pressure.  Given the *loaded* positions x (the mesh's points) and the loads that
 
 the inverse-motion formulation of Govindjee & Mihalic (1996, Comput Methods Appl Mech Eng 136:47)
 solved directly for the reference nodes (as in Rausch et al. 2017, Biomech Model Mechanobiol
-16:1447) — not the backward-displacement fixed point (Bols et al. 2013), which needs one forward
+16:1447); fibre frames are given on the loaded geometry and pulled back (``f₀ ∝ F⁻¹ f``) — not the backward-displacement fixed point (Bols et al. 2013), which needs one forward
 solve per iteration.  The internal force is the model's own (:func:`heartfem.forces.point_forces`,
 any law of :mod:`heartfem.laws`), its shape-function gradients and weights recomputed from X
 (isoparametric linear or quadratic tets); follower pressures and nodal loads act on x and do not
@@ -37,7 +37,7 @@ from .forces import point_forces
 from .jacobian import assemble_sparse, local_jacobians
 from .laws import params_like
 
-__all__ = ["unload", "UnloadingError", "reference_force"]
+__all__ = ["unload", "UnloadingError", "reference_force", "pulled_back_frames"]
 
 _LOADS = ("Pressure", "NodalLoad", "FixedNodes")
 
@@ -63,8 +63,21 @@ def _element_force(xe, Xe, dN, wq, params, law, frame):
     grad = jnp.einsum("nji,nkj->nki", jnp.linalg.inv(J), dN)
     w = wq * jnp.linalg.det(J) / 6.0
     xg = jnp.broadcast_to(xe, (dN.shape[0],) + xe.shape)
-    fr = () if frame is None else (frame,)
+    fr = () if frame is None else (_pull_back(jnp.einsum("ki,nkj->nij", xe, grad), frame),)
     return jnp.sum(point_forces(xg, None, grad, w, params, False, law, *fr), axis=0)
+
+
+def _pull_back(F, frame):
+    """Frames given on the loaded geometry, carried to the reference: ``f₀ ∝ F⁻¹ f``, ``s₀ ∝ F⁻¹ s``
+    made orthogonal to f₀, ``n₀ = f₀ × s₀`` (``F (..., 3, 3)``, ``frame (..., 3, 3)`` rows f, s, n)."""
+    xp = jnp if isinstance(F, jax.Array) or isinstance(frame, jax.Array) else np
+    Finv = xp.linalg.inv(F)
+    f = xp.einsum("...ij,...j->...i", Finv, frame[..., 0, :])
+    f = f / xp.linalg.norm(f, axis=-1, keepdims=True)
+    sv = xp.einsum("...ij,...j->...i", Finv, frame[..., 1, :])
+    sv = sv - xp.sum(sv * f, axis=-1, keepdims=True) * f
+    sv = sv / xp.linalg.norm(sv, axis=-1, keepdims=True)
+    return xp.stack([f, sv, xp.cross(f, sv)], axis=-2)
 
 
 def reference_force(model, x, X, params):
@@ -159,14 +172,38 @@ def _solve(prob: _Problem, p, load_steps: int, tol: float, max_iter: int):
     return X
 
 
+def pulled_back_frames(scene, X) -> np.ndarray:
+    """The scene's fibre frames carried to the reference ``X``: ``f₀ ∝ F⁻¹ f``, ``s₀ ∝ F⁻¹ s``
+    (fibres and sheets are material directions, ``f = F f₀ / |F f₀|``), made orthonormal keeping
+    f₀ (Gram–Schmidt), ``n₀ = f₀ × s₀`` — ``(Q, 3, 3)`` per quadrature point, F the deformation from
+    X to the scene's (loaded) mesh.  A Scene on the reference mesh with these frames reloads to the
+    loaded geometry; recomputing a rule-based field on the reference would not (a fibre field is
+    defined on the imaged heart)."""
+    model = scene.compile("symplectic")
+    frames = model.disc.frame(0)
+    if frames is None:
+        raise ValueError("pulled_back_frames: the scene has no fibre frames (Scene(fibres=...))")
+    mesh = model.mesh
+    dN, _ = _reference_rule(mesh)
+    Xe = np.asarray(X, np.float64)[np.asarray(mesh.tets)]
+    xe = np.asarray(mesh.points, np.float64)[np.asarray(mesh.tets)]
+    J = np.einsum("eki,nkj->enij", Xe, dN)  # ∂X/∂ξ
+    grad = np.einsum("enji,nkj->enki", np.linalg.inv(J), dN)  # ∇_X N
+    F = np.einsum("eki,enkj->enij", xe, grad).reshape(-1, 3, 3)
+    return np.asarray(_pull_back(F, np.asarray(frames, np.float64)))
+
+
 def unload(scene, params, *, t: float = 0.0, load_steps: int = 4, tol: float = 1e-9, max_iter: int = 25):
     """The stress-free reference ``X (N, 3)`` [length] of ``scene``, whose mesh holds the *loaded*
     positions, under its loads at time ``t`` (module docstring).
 
     ``scene``: a :class:`heartfem.Scene` (float64 is used whatever its dtype) with Pressure,
     NodalLoad and FixedNodes effects; held components keep their positions.  ``params``: θ of its
-    law.  Differentiable in θ (custom_jvp; jvp, jacfwd and grad); not jittable.  Raises
-    :class:`UnloadingError` naming the load step where Newton fails.
+    law.  An anisotropic law's fibre frames are the scene's, given on the loaded mesh (as a
+    rule-based or imaged field is): the law reads them pulled back through the deformation
+    (``f₀ ∝ F⁻¹ f``), and a scene on the reference should use :func:`pulled_back_frames`.  Differentiable in θ (custom_jvp; jvp,
+    jacfwd and grad); not jittable.  Raises :class:`UnloadingError` naming the load step where
+    Newton fails.
     """
     from .scene import Scene
 

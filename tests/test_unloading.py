@@ -72,3 +72,25 @@ def test_unloading_refuses_reference_dependent_loads_and_reports_failure(x64):
     with pytest.raises(UnloadingError, match="load step 1/1"):  # a pressure the wall cannot have come from
         unload(hf.Scene(mesh, (hf.FixedNodes("BASE"), hf.Pressure("ENDO", values=(1.0,))), dtype="float64"),
                THETA, load_steps=1, max_iter=5)
+
+
+def test_anisotropic_unloading_reloads_with_the_pulled_back_fibres(x64):
+    """Guccione with the rule-based fibres of the imaged (loaded) heart: the reference with the
+    fibres pulled back (f₀ ∝ F⁻¹ f) reloads to the loaded mesh; the rule recomputed on the
+    reference does not (a fibre field lives on the imaged geometry)."""
+    from heartfem import laws
+    from heartfem.unloading import pulled_back_frames
+
+    mesh = _loaded(1)
+    law = laws.get_law("guccione")
+    th = laws.GuccioneParams(C=2e-3, bf=8.0, bt=2.0, bfs=4.0, kappa=0.1)
+    scene = hf.Scene(mesh, LOADS, law=law, fibres="lv", dtype="float64", damping=False)
+    X = np.asarray(unload(scene, th))
+    ref = dataclasses.replace(mesh, points=X)
+
+    def reload(fibres):
+        model = hf.Scene(ref, LOADS, law=law, fibres=fibres, dtype="float64", damping=False).compile(BDF2(inertia=False))
+        return np.abs(solve_static(model, th, load_steps=4).x - mesh.points).max()
+
+    assert reload(pulled_back_frames(scene, X)) < 1e-7
+    assert reload("lv") > 1e-3
