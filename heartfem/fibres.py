@@ -127,6 +127,11 @@ def frames_from_spec(mesh, spec, where: str = "fibres", points=None) -> np.ndarr
                              f"a ({n}, 3, 3) array")
         return lv_fibres(mesh, points=points)
     if isinstance(spec, dict) and "fibre" in spec:  # fields read from files (read_fibres)
+        known = ("fibre", "sheet", "normal", "center", "tol", "degree")
+        unknown = [k for k in spec if k not in known]
+        if unknown or "sheet" not in spec:
+            raise ValueError(f"{where}: fibres read from files take fibre and sheet (and optionally "
+                             f"{', '.join(known[2:])}); " + (f"unknown key {unknown[0]!r}" if unknown else "sheet is missing"))
         frames = read_fibres(mesh, **spec)
         if frames.shape[0] != n:
             raise ValueError(f"{where}: the fibres read give {frames.shape[0]} frames for {n} quadrature points")
