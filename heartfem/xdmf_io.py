@@ -793,12 +793,12 @@ def write_dolfin_xdmf(path, mesh: TetMesh, *, layout: str = "dolfinx", markers: 
             h5.create_dataset(topo_p, data=mesh.tets.astype(np.int64))
             h5.create_dataset(geom_p, data=mesh.points.astype(np.float64))
             h5.create_dataset(f_topo, data=f_cells.astype(np.int64))
-            h5.create_dataset(f_vals_p, data=f_vals.astype(np.int32 if layout == "dolfinx" else np.uint64))
+            h5.create_dataset(f_vals_p, data=f_vals.astype(np.int32 if layout == "dolfinx" else np.uint64)[:, None])
             if vert:
                 vn = np.concatenate([np.asarray(n, np.int64) for _, n, _ in vert])
                 vv = np.concatenate([np.full(len(n), v, np.int32) for _, n, v in vert])
                 h5.create_dataset("/MeshTags/vertex_tags/topology", data=vn[:, None])
-                h5.create_dataset("/MeshTags/vertex_tags/Values", data=vv)
+                h5.create_dataset("/MeshTags/vertex_tags/Values", data=vv[:, None])
     except OSError as exc:
         raise MeshError(f"{h5path}: cannot write: {exc}") from None
 
@@ -807,11 +807,12 @@ def write_dolfin_xdmf(path, mesh: TetMesh, *, layout: str = "dolfinx", markers: 
                                else "http://www.w3.org/2001/XInclude"})
     domain = ET.SubElement(root, "Domain")
 
-    def item(parent, dims, dset, number=None):
+    def item(parent, dims, dset, number=None, precision=8):
         a = {"Dimensions": " ".join(map(str, dims))}
         if number:
             a["NumberType"] = number
         a["Format"] = "HDF"
+        a["Precision"] = str(precision)  # the bytes of the HDF5 dataset's type
         e = ET.SubElement(parent, "DataItem", a)
         e.text = f"{h5name}:{dset}"
 
@@ -835,13 +836,13 @@ def write_dolfin_xdmf(path, mesh: TetMesh, *, layout: str = "dolfinx", markers: 
         ref = ET.SubElement(t, "Geometry", {"Reference": "XML"})
         ref.text = "/Xdmf/Domain/Grid/Geometry"
     a = ET.SubElement(t, "Attribute", {"Name": tag_name, "AttributeType": "Scalar", "Center": "Cell"})
-    item(a, (len(f_vals), 1), f_vals_p, int_type)
+    item(a, (len(f_vals), 1), f_vals_p, int_type, 4 if layout == "dolfinx" else 8)
     if vert:
         v = ET.SubElement(domain, "Grid", {"Name": "vertex_tags", "GridType": "Uniform"})
         ET.SubElement(v, xi, {"xpointer": "xpointer(/Xdmf/Domain/Grid[@Name='mesh']/Geometry)"})
         topology(v, "Polyvertex", vn[:, None], "/MeshTags/vertex_tags/topology")
         av = ET.SubElement(v, "Attribute", {"Name": "vertex_tags", "AttributeType": "Scalar", "Center": "Cell"})
-        item(av, (len(vv), 1), "/MeshTags/vertex_tags/Values", "Int")
+        item(av, (len(vv), 1), "/MeshTags/vertex_tags/Values", "Int", 4)
     info = ET.SubElement(domain, "Information", {"Name": "markers"})
     info.text = json.dumps({k: [v, d] for k, (v, d) in names.items()})
     ET.indent(root, "  ")
