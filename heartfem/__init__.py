@@ -21,6 +21,7 @@ from .stability import DtLimit, Modes, courant_dt
 from .stepping import (BDF2, ConvergenceError, ForwardEuler, Integrator, SemiImplicit, StabilityError, State,
                        SymplecticEuler, Trajectory, get_integrator, simulate)
 from . import anp, stability, stepping
+from .fibres import read_fibres
 from .unloading import UnloadingError, unload
 from . import shapes
 from .app.config import ConfigError, RunConfig, load_config
@@ -38,5 +39,5 @@ __all__ = [
     "Gravity", "FixedNodes", "NodalLoad", "Pressure", "SphereTool", "ActiveStress", "RobinSupport",
     "Scene", "Model", "Modes", "Trajectory", "simulate", "StabilityError",
     "ConfigError", "RunConfig", "load_config", "write_xdmf", "write_hdf5", "read_hdf5",
-    "anp", "unload", "UnloadingError",
+    "anp", "unload", "UnloadingError", "read_fibres",
 ]

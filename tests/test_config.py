@@ -325,3 +325,26 @@ def test_formulation_and_mass_matrix_keys(tmp_path, x64):
     msg = error_of(tmp_path, BASE.replace("save_every = 5", "save_every = 5\nmass_matrix = \"consistent\""))
     assert "time" in msg and "needs an implicit scheme" in msg
     assert "formulation" in error_of(tmp_path, BASE.replace("psi = 0.1", "psi = 0.1\nformulation = \"fbar\""))
+
+
+def test_mesh_markers_key_names_a_fenics_meshs_facets(tmp_path, x64):
+    """[mesh] markers maps a FEniCS XDMF's facet values to face sets (no markers.json needed);
+    markers without a path is refused naming the key."""
+    import sys
+
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).parent))
+    from test_xdmf import write_dolfinx
+
+    col = hf.shapes.column(1)
+    names = sorted(col.face_sets)
+    facets = np.concatenate([col.face_set(k) for k in names])
+    values = np.concatenate([np.full(len(col.face_set(k)), i + 1) for i, k in enumerate(names)])
+    write_dolfinx(tmp_path / "col.xdmf", col, facets, values)
+    marks = ", ".join(f"{k} = {i + 1}" for i, k in enumerate(names))
+    cfg = load_config(write(tmp_path, BASE.replace('shape = "column"', f'path = "col.xdmf"\nmarkers = {{ {marks} }}')))
+    mesh = cfg.build_mesh()
+    assert mesh.n_tets == col.n_tets and sorted(mesh.face_sets) == names
+    for k in names:
+        assert len(mesh.face_set(k)) == len(col.face_set(k))
+    msg = error_of(tmp_path, BASE.replace('shape = "column"', 'shape = "column"\nmarkers = { ENDO = 1 }'))
+    assert "mesh" in msg and "give mesh.path" in msg

@@ -14,6 +14,8 @@ Schema (defaults in brackets; units are the mesh's)::
     [mesh]       exactly one of
                    shape = "column" | "ellipsoid_shell" | "lv_ellipsoid"
                    path = "heart.msh"   (relative to the config file; heartfem.read_mesh)
+                 markers = {ENDO = 1, EPI = 2, BASE = 3}  a FEniCS XDMF's facet markers → set names
+                 facets = "facets.xdmf"  its facet markers in a second file [none]
                  options = {..}  keyword arguments of heartfem.shapes.<shape> [{}]; the resolved
                                  config lists every option, defaults filled in
     [material]   lam, mu [stress], required; phi [0], psi [0] [stress·time] ≥ 0;
@@ -209,6 +211,8 @@ class MeshConfig(Strict):
     shape: Literal["column", "ellipsoid_shell", "lv_ellipsoid"] | None = None
     path: str | None = None
     options: dict[str, Any] = Field(default_factory=dict, validate_default=True)
+    markers: dict[str, int] | None = None  # a FEniCS XDMF's facet marker values → face-set names
+    facets: str | None = None  # its facet markers in a second file (relative to the config file)
 
     @field_validator("options")
     @classmethod
@@ -241,6 +245,8 @@ class MeshConfig(Strict):
             )
         if self.path is not None and self.options:
             raise ValueError("mesh.options apply to a built-in shape, not to mesh.path")
+        if self.path is None and (self.markers is not None or self.facets is not None):
+            raise ValueError("mesh.markers and mesh.facets name the facet markers of a mesh file: give mesh.path")
         return self
 
     def resolve_path(self, base_dir=None) -> Path | None:
@@ -266,8 +272,15 @@ class MeshConfig(Strict):
         path = self.resolve_path(base_dir)
         if not path.is_file():
             raise ConfigError(f"{source}: mesh.path: {self.path}: no such mesh file (looked for {path})")
+        facets = None
+        if self.facets is not None:
+            facets = Path(self.facets).expanduser()
+            if not facets.is_absolute() and base_dir is not None:
+                facets = Path(base_dir) / facets
+            if not facets.is_file():
+                raise ConfigError(f"{source}: mesh.facets: {self.facets}: no such file (looked for {facets})")
         try:
-            return read_mesh(path)
+            return read_mesh(path, markers=self.markers, facets=facets)
         except MeshError as exc:
             raise ConfigError(f"{source}: mesh.path: {exc}") from None
 
