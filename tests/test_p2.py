@@ -292,7 +292,7 @@ def test_meshio_tetra10_roundtrip(tmp_path, ext):
 # -------------------------------------------------------------- kernel and schemes
 
 
-def test_native_group_kernel_matches_xla_for_p2():
+def test_native_p2_kernel_matches_xla():
     lv = lv_ellipsoid(order=2)
     d = from_mesh(lv, 1.0, jnp.float64)
     assert d.native is None and len(d.native_groups) == 1 and d.supports[0].shape == (4 * lv.n_tets, 10)
