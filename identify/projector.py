@@ -273,8 +273,9 @@ class Projector:
         # cavity: fan tets grouped by their static rule (layers along c → triangle, splits across),
         # cells ≲ cavity_cell [mm] everywhere
         self.cavity_cell = float(cavity_cell) if cavity_cell else 3.0 * hf
-        self._fans = []
-        n_cav = 0
+        # every fan quadrature point: its triangle, coefficients β (3,) and weight ω (flattened
+        # over the groups, so one gather serves all rules)
+        tri_of, betas, omegas = [np.zeros(0, np.int64)], [np.zeros((0, 3))], [np.zeros(0)]
         if len(faces):
             c = P[self._rim].mean(axis=0)
             L = np.linalg.norm(P[faces] - c[None, None, :], axis=-1).max(axis=1)
@@ -285,8 +286,13 @@ class Projector:
                 sel = np.flatnonzero((K == k) & (A == m))
                 tb = (np.arange(k) + 0.5) / k
                 beta, omega = _fan_rule(k, np.maximum(1, np.ceil(tb * m)).astype(int))
-                self._fans.append((faces[sel], beta, omega))
-                n_cav += len(sel) * len(omega)
+                tri_of.append(np.repeat(sel, len(omega)))
+                betas.append(np.tile(beta, (len(sel), 1)))
+                omegas.append(np.tile(omega, len(sel)))
+        self._fan_tri = np.concatenate(tri_of)
+        self._fan_beta = np.concatenate(betas)
+        self._fan_omega = np.concatenate(omegas)
+        n_cav = len(self._fan_tri)
         self.n_points = (len(T) * len(self._bary), n_cav)
         self._margin = 8 * int(math.ceil(float(fwhm) * FWHM_TO_SIGMA / hf)) + 8
         self.nbytes = self.estimate_bytes(1)
@@ -320,15 +326,14 @@ class Projector:
         pts = jnp.einsum("qk,ekd->eqd", jnp.asarray(self._bary, dt), X).reshape(-1, 3)
         u = act.uptake[self._owner] - bg
         m = jnp.repeat(vol * u / len(self._bary), len(self._bary))
-        if self._fans:
+        if len(self._fan_tri):
             c = jnp.mean(x[self._rim], axis=0)
-            for tri, beta, omega in self._fans:
-                F = x[tri] - c[None, None, :]  # (M, 3, 3)
-                fan = -jnp.einsum("mi,mi->m", F[:, 0], jnp.cross(F[:, 1], F[:, 2])) / 6.0  # signed volume
-                cp = c[None, None, :] + jnp.einsum("qj,mjd->mqd", jnp.asarray(beta, dt), F)
-                cm = fan[:, None] * jnp.asarray(omega, dt)[None, :] * (act.blood - bg)
-                pts = jnp.concatenate([pts, cp.reshape(-1, 3)])
-                m = jnp.concatenate([m, cm.reshape(-1)])
+            F = x[self._endo] - c[None, None, :]  # (M, 3, 3)
+            fan = -jnp.einsum("mi,mi->m", F[:, 0], jnp.cross(F[:, 1], F[:, 2])) / 6.0  # signed volumes
+            cp = c[None, :] + jnp.einsum("pj,pjd->pd", jnp.asarray(self._fan_beta, dt), F[self._fan_tri])
+            cm = fan[self._fan_tri] * jnp.asarray(self._fan_omega, dt) * (act.blood - bg)
+            pts = jnp.concatenate([pts, cp])
+            m = jnp.concatenate([m, cm])
         fg = self.fine
         idx = (pts - jnp.asarray(fg.origin, dt)[None, :]) @ jnp.asarray(fg.D, dt) / jnp.asarray(fg.spacing, dt)[None, :]
         return idx, m

@@ -1,5 +1,7 @@
 """identify.projector: agreement with the phantom's renderer, mass conservation, gradients, errors."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -30,10 +32,10 @@ def _uptake(mesh, seed=0):
     return np.where(np.random.default_rng(seed).random(mesh.n_tets) < 0.2, 0.4, 1.0)
 
 
-def _reference(mesh, x, grid, uptake, blood, background, fwhm):
+def _reference(mesh, x, grid, uptake, blood, background, fwhm, supersample=3):
     view, per = linear_view(mesh)
     act = render_frame(view.tets, x, view.face_set("ENDO"), grid, uptake=np.repeat(uptake, per), blood=blood,
-                       background=background, fwhm=fwhm)
+                       background=background, fwhm=fwhm, supersample=supersample)
     return expected_counts(act, grid, CPM)
 
 
@@ -54,7 +56,7 @@ def _wobble(x, amp=1.5):
 def test_agrees_with_renderer_at_clinical_settings():
     """The phantom's default mesh (P2, 12 × 6 × 2), placed off-axis and deformed, 6.4 mm voxels,
     FWHM 10 mm, a 0.4 defect: max |projector − render_frame| < 1 % of the peak counts (measured
-    0.45–0.7 %; render_frame's own supersample-3 error is 0.65 %, docs/projector.md)."""
+    0.33 %; render_frame's own supersample-3 sampling error is of the same size, docs/projector.md)."""
     mesh = lv_mesh(n_circ=12, n_long=6, n_trans=2, order=2)
     x = _wobble(_placed(mesh))
     grid = _grid_around(x, 6.4, 20.0)
@@ -71,13 +73,13 @@ def test_agrees_with_renderer_at_clinical_settings():
 
 def test_agrees_with_renderer_at_finer_settings():
     """A coarse linear LV (large tets) at 3.2 mm voxels, FWHM 6 mm and a brighter blood pool:
-    still < 1 % of the peak (measured ≈ 0.85 % against render_frame's default, 0.5 % against its
-    supersample-6 rendering)."""
+    < 1 % of the peak against render_frame at supersample 6 (measured 0.53 %; against its default
+    supersample 3: 0.87 %, of which 0.85 % is render_frame's own sampling error across columns)."""
     mesh = lv_mesh(n_circ=12, n_long=6, n_trans=2, order=1)
     x = _wobble(_placed(mesh, axis=(0.0, 1.0, 0.3), roll=0.0))
     grid = _grid_around(x, 3.2, 12.0)
     u = _uptake(mesh, 1)
-    ref = _reference(mesh, x, grid, u, 0.3, 0.1, 6.0)
+    ref = _reference(mesh, x, grid, u, 0.3, 0.1, 6.0, supersample=6)
     pr = Projector(mesh, grid, fwhm=6.0)
     c = np.asarray(pr(jnp.asarray(x, jnp.float32), Activity.make(u, 0.3, 0.1, 6.0, CPM)))
     err = np.abs(c - ref).max() / ref.max()
@@ -166,8 +168,7 @@ def test_gradient_parameters_finite_differences(small, x64, name):
     d = jnp.asarray(rng.standard_normal(np.shape(base)))
     ana = float(jnp.sum(g * d))
     h = 1e-4 * (10.0 if name == "fwhm" else 1.0)
-    shifted = lambda s: jax.tree_util.tree_map(lambda v: v, act).__class__(  # noqa: E731
-        **{**act.__dict__, name: base + s * d})
+    shifted = lambda s: dataclasses.replace(act, **{name: base + s * d})  # noqa: E731
     fd = (float(loss(shifted(h))) - float(loss(shifted(-h)))) / (2 * h)
     assert abs(ana) > 0
     assert abs(ana - fd) <= 1e-6 * abs(fd) + 1e-9, (name, ana, fd)
