@@ -90,7 +90,10 @@ class ViewOptions:
     configs/bench_effects.toml); ``patch_slack``: capacity factor over the largest of the trial
     placements, so the patch can go anywhere on the tool nodes with the same shapes.
     ``tool_radius``/``tool_stiffness``: used when the config has no tool effect (else the
-    config's).  ``dtype``: "float32" (the real-time precision, DESIGN.md decision 5) or "float64".
+    config's).  ``tool_speed``: the most the tool's centre moves per unit of simulated time
+    [length/time] towards where the user put it — a hand cannot jump, and this soft tissue
+    (Table 1, ρ = 1: shear-wave speed sqrt(μ/ρ) = 0.04 mm per time unit) inverts an element
+    when a 1 mm jump of the tool hits it within a couple of time units.  ``dtype``: "float32" (the real-time precision, DESIGN.md decision 5) or "float64".
     ``speed``: simulated time per wall second (1 = real time).  ``chunk_max``: most steps in one
     compiled call.  ``fps``: most surface updates per second sent to the browser."""
 
@@ -103,13 +106,14 @@ class ViewOptions:
     patch_trials: int = 4
     tool_radius: float = 3.0
     tool_stiffness: float = 1.0
+    tool_speed: float = 0.02
     dtype: str = "float32"
     speed: float = 1.0
     chunk_max: int = 2000
     fps: float = 30.0
 
     def check(self) -> None:
-        for key in ("patch_radius", "patch_spacing", "tool_radius", "tool_stiffness", "speed", "fps",
+        for key in ("patch_radius", "patch_spacing", "tool_radius", "tool_stiffness", "tool_speed", "speed", "fps",
                     "patch_slack"):
             v = getattr(self, key)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -123,7 +127,7 @@ class ViewOptions:
 # ------------------------------------------------------------------------------ traced pieces
 def _tool_force(xl, c, R, k):
     """SphereTool's penalty law at points ``xl (..., 3)`` for a traced centre ``c (3,)``."""
-    d = xl - c
+    d = xl - jnp.reshape(c, (1,) * (xl.ndim - 1) + (3,))
     r = jnp.sqrt(jnp.sum(d * d, axis=-1, keepdims=True))
     safe = jnp.where(r > 0, r, 1.0)
     return k * jnp.maximum(R - r, 0.0) * d / safe
@@ -361,8 +365,10 @@ class Session:
                 self.disc, self._maps, self.patch_centre = self.model.disc, None, None
                 self.x, self.v = st.x, st.v
             self.t = 0.0
-            self.tool = self.start_centre.copy()
-            self._tool_prev = self.tool.copy()
+            self.tool = self.start_centre.copy()  # where the user wants the tool
+            self.tool_at = self.tool.copy()  # where it is (moves towards self.tool at tool_speed)
+            if not hasattr(self, "tool_speed"):
+                self.tool_speed = float(self.options.tool_speed)
             self.reason, self.element, self.message = OK, -1, ""
             self.reaction = np.zeros(3)
             self.steps = 0
@@ -441,7 +447,7 @@ class Session:
         if not self.patch_enabled:
             return
         xs = np.asarray(self._shown_x)[self.tool_nodes]
-        d = np.linalg.norm(xs - self.tool, axis=1)
+        d = np.linalg.norm(xs - self.tool_at, axis=1)
         j = int(np.argmin(d))
         R, h = self.tool_radius, self.options.patch_spacing
         rest = self.X0[self.tool_nodes[j]]
@@ -467,12 +473,16 @@ class Session:
             if self._solver is None:
                 self._solver = self._prepare(self.disc, self.model.params(self.params), jnp.asarray(self.dt, self.dtype),
                                              self.x, self.v, jnp.asarray(self.t, self.dtype))
-            c0 = jnp.asarray(self._tool_prev, self.dtype)
-            c1 = jnp.asarray(self.tool, self.dtype)
+            n = min(n, self.options.chunk_max)
+            gap = self.tool - self.tool_at
+            reach = self.tool_speed * n * self.dt
+            dist = float(np.linalg.norm(gap))
+            tool_to = self.tool.copy() if dist <= reach else self.tool_at + gap * (reach / dist)
+            c0 = jnp.asarray(self.tool_at, self.dtype)
+            c1 = jnp.asarray(tool_to, self.dtype)
             x, v, t, reason, elem, reaction = self._chunk(
                 self.x, self.v, self._solver, self.model.params(self.params), jnp.asarray(self.dt, self.dtype),
-                jnp.asarray(self.t, self.dtype), jnp.asarray(min(n, self.options.chunk_max), jnp.int32), c0, c1,
-                self.disc)
+                jnp.asarray(self.t, self.dtype), jnp.asarray(n, jnp.int32), c0, c1, self.disc)
             reason = int(reason)
             if reason != OK:  # never show a bad state: stop on the last good one, say why
                 self.reason, self.element = reason, int(elem)
@@ -481,9 +491,9 @@ class Session:
                                 f"Δt = {self.dt:g} — lower Δt or stiffen the tissue, then reset")
                 return
             self.x, self.v, self.t = x, v, float(t)
-            self.steps += min(n, self.options.chunk_max)
+            self.steps += n
             self.reaction = np.asarray(reaction, np.float64)
-            self._tool_prev = self.tool.copy()
+            self.tool_at = tool_to
             if self.patch_centre is not None:
                 self._shown_x = np.asarray(self._shown(self.x, self._maps), np.float64)
             else:
@@ -492,7 +502,8 @@ class Session:
     def snapshot(self) -> dict:
         """What the screen shows: FE positions (the patch's field under it), time, tool, force."""
         with self._lock:
-            return {"x": self._shown_x, "t": self.t, "tool": self.tool.copy(), "reaction": self.reaction.copy(),
+            return {"x": self._shown_x, "t": self.t, "tool": self.tool_at.copy(), "target": self.tool.copy(),
+                    "reaction": self.reaction.copy(),
                     "steps": self.steps, "reason": self.reason, "message": self.message,
                     "patch": self.patch_centre is not None, "dt": self.dt, "params": self.params}
 
@@ -660,7 +671,9 @@ class ViewApp:
                                           point_size=0.008 * self._size, point_shape="circle", precision="float32")
         self._gizmo = sc.add_transform_controls("/tool", scale=0.3 * self._size, position=tuple(s.tool),
                                                 disable_rotations=True, depth_test=False)
-        sc.add_icosphere("/tool/sphere", radius=s.tool_radius, color=(60, 160, 255), opacity=0.6)
+        sc.add_icosphere("/tool/target", radius=0.08 * s.tool_radius, color=(60, 160, 255))
+        self._sphere = sc.add_icosphere("/tool_sphere", radius=s.tool_radius, color=(60, 160, 255), opacity=0.6,
+                                        position=tuple(s.tool_at))
 
         @self._gizmo.on_update
         def _(handle) -> None:
@@ -697,6 +710,9 @@ class ViewApp:
         lsp = math.log10(self.loop.speed) if self.loop.speed else 0.0
         self._speed = gui.add_slider("log₁₀ speed (sim time / wall s)", min=-1.0, max=3.0, step=0.05,
                                      initial_value=round(lsp, 2))
+        lts = math.log10(s.tool_speed)
+        self._tool_speed = gui.add_slider("log₁₀ tool speed (length / sim time)", min=round(lts - 2, 2),
+                                          max=round(lts + 2, 2), step=0.05, initial_value=round(lts, 2))
 
         @self._pause.on_update
         def _(_) -> None:
@@ -722,6 +738,7 @@ class ViewApp:
             handle.on_update(lambda _e, key=key, handle=handle: s.set_params(**{key: 10.0 ** handle.value}))
         self._dt.on_update(lambda _e: s.set_dt(10.0 ** self._dt.value))
         self._speed.on_update(lambda _e: setattr(self.loop, "speed", 10.0 ** self._speed.value))
+        self._tool_speed.on_update(lambda _e: setattr(s, "tool_speed", 10.0 ** self._tool_speed.value))
 
     # -------------------------------------------------------------- streaming
     def _publish(self) -> None:
@@ -739,7 +756,8 @@ class ViewApp:
                 with self.server.atomic():
                     mesh.vertices = xs
                     self._points.points = xs
-                    self._points.colors = _colours(u, max(0.5 * s.tool_radius, float(u.max())))
+                    self._points.colors = _colours(u, max(0.05, float(u.max())))
+                    self._sphere.position = tuple(float(c) for c in snap["tool"])
                 self.updates += 1
                 self.publish_log.append((time.perf_counter(), snap["steps"], snap["t"]))
                 if len(self.publish_log) > 4096:
@@ -759,6 +777,8 @@ class ViewApp:
             f"**{loop.rate:,.0f} steps/s** · real-time factor **{loop.rtf:.2f}** · {state}  \n"
             f"t = {snap['t']:.3f} · Δt = {snap['dt']:.3g} · {snap['steps']:,} steps  \n"
             f"contact force |F| = **{np.linalg.norm(F):.4g}** ({F[0]:.3g}, {F[1]:.3g}, {F[2]:.3g})  \n"
+            f"tool at ({snap['tool'][0]:.2f}, {snap['tool'][1]:.2f}, {snap['tool'][2]:.2f}) → target "
+            f"({snap['target'][0]:.2f}, {snap['target'][1]:.2f}, {snap['target'][2]:.2f})  \n"
             f"patch {patch} ({s.patch_moves} moves) · θ = ({p.lam:.3g}, {p.mu:.3g}, {p.phi:.3g}, {p.psi:.3g})  \n"
             f"mesh updates sent: {self.updates} · step traces: {s.traces['chunk']}")
         msg = snap["message"]
@@ -836,6 +856,8 @@ def add_view_parser(sub, epilog: str = "") -> None:
     v.add_argument("--dtype", default="float32", choices=("float32", "float64"),
                    help="precision of the state (default float32, the real-time precision)")
     v.add_argument("--speed", type=float, default=1.0, help="simulated time per wall second (default 1: real time)")
+    v.add_argument("--tool-speed", type=float, default=ViewOptions.tool_speed,
+                   help="most the tool moves per unit of simulated time (default %(default)s)")
     v.add_argument("--duration", type=float, help="stop after this many seconds (default: at Ctrl-C)")
     v.set_defaults(func=_cmd_view)
 
@@ -846,6 +868,6 @@ def _cmd_view(args) -> int:
     if args.duration is not None and not args.duration > 0:
         raise ViewError(f"--duration must be positive, got {args.duration}")
     opts = ViewOptions(patch=not args.no_patch, patch_radius=args.patch_radius, patch_spacing=args.patch_spacing,
-                       dtype=args.dtype, speed=args.speed)
+                       dtype=args.dtype, speed=args.speed, tool_speed=args.tool_speed)
     return serve(args.config, host=args.host, port=args.port, options=opts, duration=args.duration,
                  out=lambda m: print(m, flush=True))
