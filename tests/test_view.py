@@ -60,6 +60,7 @@ def _epi_point(s, z):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("view")  # one worker builds the session once
 def test_patch_follows_the_tool_without_compiling(session):
     from heartfem.app.view import PLACER_THREAD, compile_count
 
@@ -103,6 +104,7 @@ def test_patch_follows_the_tool_without_compiling(session):
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("view")  # one worker builds the session once
 def test_health_monitor_stops_an_unstable_run(session):
     s = session
     s.reset()
@@ -178,6 +180,7 @@ def _port_open(port: int) -> bool:
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("view")  # one worker builds the session once
 @pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="needs Debian's chromium (.ci/run installs it)")
 def test_browser_drags_the_tool_into_the_heart(session):
     sync_api = pytest.importorskip("playwright.sync_api")
