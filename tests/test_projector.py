@@ -52,23 +52,45 @@ def _wobble(x, amp=1.5):
 # --------------------------------------------------------------------------------------------
 
 
+def _oblique_grid(x, voxel, margin, axis=(0.3, -0.2, 1.0), roll=15.0):
+    """A grid whose index axes are rotated off the world axes (Grid.direction), about the heart."""
+    D = rotation_to(axis, roll)
+    xi = x @ D  # coordinates along the grid's axes
+    lo, hi = xi.min(axis=0), xi.max(axis=0)
+    n = np.ceil((hi - lo + 2 * margin) / voxel).astype(int)
+    origin = D @ (0.5 * (lo + hi) - 0.5 * (n - 1) * voxel)
+    return Grid(tuple(n), (voxel,) * 3, tuple(origin), tuple(map(tuple, D)))
+
+
 @pytest.mark.filterwarnings("ignore:to_quadratic")
-def test_agrees_with_renderer_at_clinical_settings():
+@pytest.mark.parametrize("oblique", [False, True], ids=["aligned-grid", "oblique-grid"])
+def test_agrees_with_renderer_at_clinical_settings(oblique):
     """The phantom's default mesh (P2, 12 × 6 × 2), placed off-axis and deformed, 6.4 mm voxels,
-    FWHM 10 mm, a 0.4 defect: max |projector − render_frame| < 1 % of the peak counts (measured
-    0.33 %; render_frame's own supersample-3 sampling error is of the same size, docs/projector.md)."""
+    FWHM 10 mm, a 0.4 defect: max |projector − render_frame| < 1 % of the peak counts.
+
+    Measured (docs/projector.md): 0.33 % against render_frame's default on the aligned grid;
+    against render_frame at supersample 6 (closer to its continuum model) 0.15 % and 0.33 %. The
+    default's own sampling error across its ray columns reaches 0.9 % for some orientations of
+    the heart to the grid (then the projector is the closer of the two to the continuum), so the
+    oblique grid is compared with supersample 6 only."""
     mesh = lv_mesh(n_circ=12, n_long=6, n_trans=2, order=2)
     x = _wobble(_placed(mesh))
-    grid = _grid_around(x, 6.4, 20.0)
+    grid = _oblique_grid(x, 6.4, 20.0) if oblique else _grid_around(x, 6.4, 20.0)
     u = _uptake(mesh)
-    ref = _reference(mesh, x, grid, u, 0.15, 0.1, 10.0)
     pr = Projector(mesh, grid, fwhm=10.0)
     assert pr.oversample == 3  # render_frame's fine grid
     c = np.asarray(pr(jnp.asarray(x, jnp.float32), Activity.make(u, 0.15, 0.1, 10.0, CPM)))
-    err = np.abs(c - ref).max() / ref.max()
-    print(f"clinical: max error {100 * err:.3f} % of peak; totals {c.sum() / ref.sum() - 1:+.1e}")
-    assert err < 0.01
-    assert abs(c.sum() / ref.sum() - 1) < 2e-3
+    fine = _reference(mesh, x, grid, u, 0.15, 0.1, 10.0, supersample=6)
+    err6 = np.abs(c - fine).max() / fine.max()
+    print(f"clinical ({'oblique' if oblique else 'aligned'}): max error {100 * err6:.3f} % of peak vs supersample 6; "
+          f"totals {c.sum() / fine.sum() - 1:+.1e}")
+    assert err6 < 0.006
+    assert abs(c.sum() / fine.sum() - 1) < 2e-3
+    if not oblique:
+        ref = _reference(mesh, x, grid, u, 0.15, 0.1, 10.0)
+        err = np.abs(c - ref).max() / ref.max()
+        print(f"clinical: max error {100 * err:.3f} % of peak vs render_frame's default")
+        assert err < 0.01
 
 
 def test_agrees_with_renderer_at_finer_settings():
