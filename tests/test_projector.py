@@ -109,6 +109,30 @@ def test_agrees_with_renderer_at_finer_settings():
     assert err < 0.01
 
 
+def test_reproduces_a_phantom_study_from_its_truth():
+    """make_phantom's noise-free study (a small quasi-static LV with a 0.4 defect, 4 gates, the
+    default scanner at 24³): the projector on the stored truth (its linear mesh, per-frame
+    positions, uptake and the scanner's settings) gives the stored expected counts to < 1 % of the
+    peak in every gate (measured 0.18–0.36 %)."""
+    from identify.config import PhantomConfig
+    from identify.phantom import make_phantom
+
+    cfg = PhantomConfig(geometry={"n_circ": 8, "n_long": 4, "n_trans": 1, "order": 1},
+                        cycle={"frames": 4, "dynamics": "quasistatic", "substeps": 2},
+                        scanner={"matrix": 24, "noise": False}, uptake={"defect": {"factor": 0.4}})
+    study = make_phantom(cfg)
+    truth = study.truth
+    fwhm = study.meta["fwhm_mm"]
+    pr = Projector(truth.mesh(), study.grid, fwhm=fwhm)
+    act = Activity.make(truth.uptake, cfg.uptake.blood, cfg.uptake.background, fwhm, study.meta["counts_per_ml"])
+    c = np.asarray(pr.frames(jnp.asarray(truth.x, jnp.float32), act))
+    ref = np.asarray(truth.expected, np.float64)
+    err = np.abs(c - ref).max(axis=(1, 2, 3)) / ref.max()
+    print("phantom study: max error per gate [% of peak]", np.round(100 * err, 3).tolist())
+    assert np.all(err < 0.01)
+    np.testing.assert_allclose(c.sum(axis=(1, 2, 3)), ref.sum(axis=(1, 2, 3)), rtol=2e-3)
+
+
 # --------------------------------------------------------------------------------------------
 # small problems (float64): totals, gradients, gates
 # --------------------------------------------------------------------------------------------
