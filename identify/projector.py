@@ -60,6 +60,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jaxtyping import Array, Float
 
 from heartfem.mesh import TetMesh
 from heartfem.resources import check_memory
@@ -389,21 +390,22 @@ class Projector:
 
     # ---- public, checked entry points ----------------------------------------------------------
 
-    def __call__(self, x, act: Activity):
+    def __call__(self, x: Float[Array, "N 3"], act: Activity) -> Float[Array, "X Y Z"]:
         """Expected counts (X, Y, Z) of one gate at positions ``x (N, 3)`` [mm] (jit-compiled;
         differentiable in ``x`` and every field of ``act``; checked when the values are concrete)."""
         x = self._check_positions(x, ndim=2)
         self.check_activity(act)
         return self._one(x, act)
 
-    def frames(self, xs, act: Activity):
+    def frames(self, xs: Float[Array, "F N 3"], act: Activity) -> Float[Array, "F X Y Z"]:
         """(F, X, Y, Z) expected counts of ``xs (F, N, 3)``, one gate per position array."""
         xs = self._check_positions(xs, ndim=3)
         self.check_activity(act)
         check_memory(self.estimate_bytes(xs.shape[0]), f"projecting {xs.shape[0]} gates")
         return self._frames(xs, act)
 
-    def gated(self, xs, weights, act: Activity):
+    def gated(self, xs: Float[Array, "T N 3"], weights: Float[Array, "G T"],
+              act: Activity) -> Float[Array, "G X Y Z"]:
         """(G, X, Y, Z) gate means ``Σ_t W[g, t] · counts(xs[t])`` of sub-gate meshes ``xs (T, N, 3)``
         with weights ``W (G, T)`` (rows summing to 1, e.g. heartfem.stepping.window_weights)."""
         xs = self._check_positions(xs, ndim=3)
@@ -435,7 +437,7 @@ class Projector:
         if bad.any():
             first = np.unravel_index(int(np.argmax(bad)), xn.shape)
             where = f"node {first[-2]}" + (f" of mesh {first[0]}" if ndim == 3 else "")
-            raise ProjectorError(f"positions hold {int(bad.sum() )} non-finite value(s) (NaN or inf), the "
+            raise ProjectorError(f"positions hold {int(bad.sum())} non-finite value(s) (NaN or inf), the "
                                  f"first at {where}")
         ij = self.grid.to_index(xn.reshape(-1, 3))
         lo, hi = ij.min(axis=0), ij.max(axis=0)
