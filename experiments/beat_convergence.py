@@ -33,8 +33,9 @@ surfaces, as identify's fit builds its mesh from the reconstructed ones) measure
 with their errors against the limit of the ``reference`` series — the check that the fit's
 discretization is within 1 % of the limit.
 
-``formulation``: an entry with ``formulation = "fbar"`` asks for the locking-free linear tet; it
-is reported as skipped (with the reason) while :class:`heartfem.scene.Scene` has no such option.
+``formulation``: passed to :class:`heartfem.scene.Scene` (through ``CycleModel(formulation=...)``):
+``"anp"`` is the locking-free linear tet (average nodal pressure, issue 17 item 2); a formulation
+the Scene does not know is reported as skipped, with the reason.
 """
 
 from __future__ import annotations
@@ -66,7 +67,7 @@ QUANTITIES = ("ef", "apex_mm", "thickening")
 
 class Series(Strict):
     """One discretization: ``name``, element ``order`` (1, 2), ``formulation`` (None: the standard
-    displacement element; "fbar": the locking-free linear tet, once heartfem has it), the nested
+    displacement element; "anp": heartfem's locking-free linear tet), the nested
     structured meshes ``meshes`` ([n_circ, n_long, n_trans] each, coarse to fine)."""
 
     name: str

@@ -77,10 +77,10 @@ class GeometryConfig(Strict):
     endo: Pair = HUMAN_LV["endo"]
     epi: Pair = HUMAN_LV["epi"]
     base_z: float = HUMAN_LV["base_z"]
-    n_circ: int = Field(12, ge=3)
-    n_long: int = Field(6, ge=2)
+    n_circ: int = Field(24, ge=3)
+    n_long: int = Field(12, ge=2)
     n_trans: int = Field(2, ge=1)
-    order: Literal[1, 2] = 2
+    order: Literal[1, 2] = 1
 
     @model_validator(mode="after")
     def _nested(self):
@@ -222,12 +222,21 @@ class ThetaConfig(Strict):
     psi: float = Field(gt=0)
 
 
+#: The fit job's built-in patient's truth mesh (issue 17 item 7): the default phantom's geometry as
+#: structured quadratic tets, 12 × 6 × 2 cells (792 ten-node tets, 1385 nodes) — finer than, and
+#: different from, the fit's ~400-tet advancing-front P2 mesh (docs/beat_convergence.md). A
+#: phantom config's own default stays linear (24 × 12 × 2) so studies made by ``identify phantom``
+#: and the configs that name it are unchanged.
+FIT_PHANTOM_GEOMETRY = {"n_circ": 12, "n_long": 6, "n_trans": 2, "order": 2}
+
+
 class StudyConfig(Strict):
     """Where the observations come from: ``file`` (a study file), else ``phantom`` (a phantom
-    config: a path to its TOML relative to this file, or the phantom's tables inline)."""
+    config: a path to its TOML relative to this file, or the phantom's tables inline; default the
+    default phantom with :data:`FIT_PHANTOM_GEOMETRY`, a quadratic truth)."""
 
     file: Optional[str] = None
-    phantom: Optional[str | dict] = None
+    phantom: Optional[str | dict] = Field(default_factory=lambda: {"geometry": dict(FIT_PHANTOM_GEOMETRY)})
     fwhm: Optional[float] = Field(None, gt=0)
     rr: Optional[float] = Field(None, gt=0)
 
