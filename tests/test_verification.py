@@ -99,7 +99,8 @@ def test_thick_sphere_nearly_incompressible_locks_linear_tets(x64):
 @pytest.mark.slow
 def test_thick_sphere_at_nu_0499_within_one_percent_on_quadratic_tets(x64):
     """Issue 17's test: the Lamé sphere at ν = 0.499 within 1 % on P2 — level 2 (6336 tets, 9522
-    nodes, 4 layers through the wall): measured −0.10 % INNER, −0.68 % OUTER (~60 s alone on the
-    2-core VM).  Four layers through the wall are needed: level 1 (two layers) is −2.1 % / −3.9 %."""
+    nodes, 4 layers through the wall): measured −0.10 % INNER, −0.68 % OUTER (126 s of CPU, 114
+    user + 12 system; 20 min of wall time on the VM shared tenfold).  Four layers through the wall
+    are needed: level 1 (two layers) is −2.1 % / −3.9 %."""
     fine = _lame_sphere(2, nu=0.499, order=2)
     assert abs(fine["INNER"]) < 0.01 and abs(fine["OUTER"]) < 0.01
