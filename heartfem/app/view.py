@@ -36,7 +36,6 @@ import threading
 import time
 import types
 import warnings
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -110,7 +109,7 @@ class ViewOptions:
     dtype: str = "float32"
     speed: float = 1.0
     chunk_max: int = 2000
-    fps: float = 30.0
+    fps: float = 60.0
 
     def check(self) -> None:
         for key in ("patch_radius", "patch_spacing", "tool_radius", "tool_stiffness", "tool_speed", "speed", "fps",
@@ -216,7 +215,6 @@ class Session:
         base = Scene(mesh, others, density=cfg.material.density, damping=cfg.material.damping, dtype=dtype,
                      law=cfg.material.elastic_law(), formulation=cfg.material.formulation)
         self.refinement = None
-        self._keep = None
         if options.patch:
             self.refinement = self._size_refinement(base)
             scene = dataclasses.replace(base, refinement=self.refinement, refinement_centre=tuple(self._trial[0]))
@@ -688,7 +686,6 @@ class ViewApp:
     # -------------------------------------------------------------- panel
     def _build_panel(self) -> None:
         s, gui = self.session, self.server.gui
-        o = s.options
         gui.configure_theme(control_width="large", show_share_button=False)
         self._status = gui.add_markdown("**physics** starting…")
         self._message = gui.add_markdown("")
