@@ -67,7 +67,7 @@ from heartfem.resources import check_memory
 
 from .spect import FWHM_TO_SIGMA, Grid
 
-__all__ = ["ProjectorError", "Activity", "Projector", "tet_subdivision", "triangle_subdivision"]
+__all__ = ["ProjectorError", "Activity", "Projector", "crop_grid", "tet_subdivision", "triangle_subdivision"]
 
 
 class ProjectorError(ValueError):
@@ -205,6 +205,25 @@ def _blur_bin_matrix(n: int, f: int, s, margin: int):
     G = G.at[:, 0].set(left).at[:, nf - 1].set(right)
     B = np.kron(np.eye(n), np.full((1, f), 1.0 / f))
     return jnp.asarray(B, s.dtype) @ G
+
+
+def crop_grid(grid: Grid, points, margin: float) -> tuple[Grid, tuple[slice, slice, slice]]:
+    """The sub-grid of ``grid`` (the same voxels) holding ``points (…, 3)`` [mm] plus ``margin`` [mm]
+    on every side, and the index slices that cut a study's images to it (``images[:, *slices]``).
+
+    Projecting on the crop costs less (the fine grid shrinks); with ``margin`` ≳ 2 FWHM the crop
+    equals the full grid's counts cut to it to rounding, and the voxels outside hold only the
+    background (tests/test_projector.py).
+    """
+    ij = grid.to_index(np.asarray(points, np.float64).reshape(-1, 3))
+    pad = float(margin) / np.asarray(grid.spacing)
+    lo = np.maximum(np.floor(ij.min(axis=0) - pad).astype(int), 0)
+    hi = np.minimum(np.ceil(ij.max(axis=0) + pad).astype(int), np.asarray(grid.shape) - 1)
+    if np.any(hi < lo):
+        raise ProjectorError(f"crop_grid: the points lie outside the grid {grid.shape}")
+    origin = grid.to_world(lo.astype(np.float64))
+    sub = Grid(tuple((hi - lo + 1).tolist()), grid.spacing, tuple(origin.tolist()), grid.direction)
+    return sub, tuple(slice(int(a), int(b) + 1) for a, b in zip(lo, hi))
 
 
 # --------------------------------------------------------------------------------------------

@@ -10,7 +10,7 @@ import pytest
 from heartfem.mesh import cavity_volume
 from heartfem.stepping import window_weights
 from identify.phantom import linear_view, lv_mesh, rotation_to
-from identify.projector import Activity, Projector, ProjectorError, tet_subdivision, triangle_subdivision
+from identify.projector import Activity, Projector, ProjectorError, crop_grid, tet_subdivision, triangle_subdivision
 from identify.spect import Grid, expected_counts, render_frame
 
 CPM = 500.0
@@ -234,6 +234,24 @@ def test_gates_and_no_recompilation(small, x64):
     pr(xs[0], _act(mesh, blood=0.4, fwhm=12.0, uptake=np.full(mesh.n_tets, 0.7)))
     pr(xs[2], _act(mesh, background=0.05))
     assert pr._one._cache_size() == n0
+
+
+def test_cropped_grid_equals_the_full_grid_cut(small, x64):
+    """crop_grid: the projector on a crop (margin 2.5 FWHM) = the full grid's counts cut to it;
+    outside the crop the full grid holds only the background."""
+    mesh, x0, grid, pr = small
+    act = _act(mesh)
+    x = _wobble(x0, 1.0)
+    big = Grid(tuple(n + 6 for n in grid.shape), grid.spacing, tuple(grid.to_world([-3.0, -3.0, -3.0])))
+    sub, sl = crop_grid(big, x, 25.0)
+    assert sub.same_as(crop_grid(big, x, 25.0)[0]) and sub.shape[0] < big.shape[0]
+    cropped = np.asarray(Projector(mesh, sub, fwhm=10.0)(x, act))
+    whole = np.asarray(Projector(mesh, big, fwhm=10.0)(x, act))
+    np.testing.assert_allclose(cropped, whole[sl], rtol=1e-7)
+    outside = whole.copy()
+    outside[sl] = np.nan
+    bg = 0.1 * CPM * grid.voxel_volume / 1000.0
+    np.testing.assert_allclose(outside[np.isfinite(outside)], bg, rtol=1e-7)
 
 
 def test_malformed_input_refused(small):
