@@ -236,7 +236,8 @@ class Projector:
 
     Args:
         mesh: the rest mesh (order 1 or 2) with the face set ``endo`` (outward from the wall, into
-            the cavity); only its topology is used (plus the rest orientation of its tets).
+            the cavity); its topology is used, and its rest shape only to orient the tets and size
+            the quadrature (positions come with each call).
         grid: the study's voxel grid.
         fwhm: the nominal PSF FWHM [mm]; fixes the fine grid (``oversample``) as render_frame
             does, and the memory estimate. The FWHM used is the traced ``Activity.fwhm``.
