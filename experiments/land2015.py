@@ -350,27 +350,12 @@ def newton(model, params, load_steps: int, *, tol: float = 1e-8, max_iter: int =
     quadratic phase) and crawls (≈ 36 iterations an increment on problem 1, against 6 here); and
     its increments are fixed, where the LV's first increments need to be small."""
     import jax.numpy as jnp
-    import scipy.sparse as sp
     import scipy.sparse.linalg as spla
-    from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+    from heartfem.stepping.static import BandedSolver
 
     residual, tangent, free = equilibrium_equations(model, params)
-    order = []  # the tangent's reverse Cuthill–McKee permutation, found once (its pattern is fixed)
-
-    def _solve(K, b):
-        """K⁻¹ b by SuperLU on the band-ordered tangent.  scipy's spsolve (COLAMD) fills a P2
-        tangent ~4× more and is ~12× slower (8820 dofs: 14.5 M factor entries, 8.7 s, against
-        4.0 M and 0.7 s banded, measured on the 2-core VM)."""
-        K = sp.csr_matrix(K)
-        if not order:
-            order.append(reverse_cuthill_mckee(K, symmetric_mode=False))
-        p = order[0]
-        y = np.empty_like(b)
-        try:
-            y[p] = spla.splu(K[p][:, p].tocsc(), permc_spec="NATURAL").solve(b[p])
-        except RuntimeError:  # an exactly singular tangent: the increment fails and is halved
-            y[:] = np.nan
-        return y
+    _solve = BandedSolver()  # SuperLU on the tangent's band ordering (found once: its pattern is fixed)
 
     n = model.disc.n_nodes
     t = jnp.asarray(0.0, model.dtype)

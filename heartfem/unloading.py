@@ -36,6 +36,7 @@ from .elements import p2_shape_grad, tet_rule
 from .forces import point_forces
 from .jacobian import assemble_sparse, local_jacobians
 from .laws import params_like
+from .stepping.static import BandedSolver
 
 __all__ = ["unload", "UnloadingError", "reference_force", "pulled_back_frames"]
 
@@ -149,6 +150,7 @@ def _solve(prob: _Problem, p, load_steps: int, tol: float, max_iter: int):
     X = prob.x
     scale = float(np.linalg.norm(prob.r_free(prob.x, 1.0, p) - prob.r_free(prob.x, 0.0, p))) or 1.0
     size = float(np.ptp(np.asarray(prob.x), axis=0).max())
+    banded = BandedSolver()
     for k in range(1, load_steps + 1):
         s = k / load_steps
         r = prob.r_free(X, s, p)
@@ -162,7 +164,7 @@ def _solve(prob: _Problem, p, load_steps: int, tol: float, max_iter: int):
             if it == max_iter:
                 raise UnloadingError(f"unload: Newton did not converge at load step {k}/{load_steps}: |r| = {rn:.3e} "
                                      f"after {it} iterations (target {tol * scale:.3e}); use more load_steps")
-            dx = spla.spsolve(prob.tangent(X, p), -r)
+            dx = banded(prob.tangent(X, p), -r)
             full = np.zeros(X.size)
             full[prob.free] = dx
             X = X + jnp.asarray(full.reshape(X.shape))
