@@ -16,6 +16,7 @@ one module per idea:
   and the signed surface-distance residuals;
 - :mod:`identify.fit`: Levenberg–Marquardt, optax L-BFGS and Adam, multi-start, Laplace uncertainty;
 - :mod:`identify.regional`: per-region θ fields fitted by reverse mode;
+- :mod:`identify.projector`: the differentiable gated-SPECT projector (expected counts of a mesh);
 - :mod:`identify.job`: the main job ``identify fit`` (:func:`run_fit`);
 - :mod:`identify.figures`: the per-study and per-fit figures;
 - :mod:`identify.cli`: the ``identify`` command;
@@ -37,6 +38,7 @@ from .observe import (
     volume_waveform,
 )
 from .phantom import gated_cycle, lv_mesh, make_phantom
+from .projector import Activity, Projector, ProjectorError, crop_grid
 from .spect import Grid, GroundTruth, Study, StudyError, poisson_counts, render_frame, voxelize
 from .surfaces import LVAxis, Reconstruction, compare_to_truth, find_axis, reconstruct
 
@@ -49,5 +51,5 @@ __all__ = [
     "make_phantom", "lv_mesh", "gated_cycle",
     "CycleModel", "CycleSpec", "Observation", "residuals", "residual_function", "signed_distance", "volume_waveform",
     "Problem", "FitResult", "Uncertainty", "levenberg_marquardt", "multistart", "laplace",
-    "run_fit",
+    "run_fit", "Projector", "Activity", "ProjectorError", "crop_grid",
 ]
