@@ -43,7 +43,6 @@ import numpy as np
 
 from .. import efg
 from ..effects import SphereTool
-from ..laws import Params
 from ..scene import Model, Scene
 from ..stepping import OK, REASONS, State
 
@@ -241,7 +240,7 @@ class Session:
         self.traces = {"prepare": 0, "chunk": 0, "swap": 0, "shown": 0}
         self._placer = _Placer(self.model) if self.model.patch is not None else None
         self._build_functions()
-        self.params = Params(cfg.material.lam, cfg.material.mu, cfg.material.phi, cfg.material.psi)
+        self.params = cfg.params()  # θ of the config's law (Params(λ, μ, φ, ψ) for the paper's SVK)
         self.dt = float(cfg.time.dt)
         self.reset()
         self.warm_up()
@@ -381,11 +380,13 @@ class Session:
         with self._lock:
             self.tool = c
 
-    def set_params(self, lam=None, mu=None, phi=None, psi=None) -> None:
+    def set_params(self, **values) -> None:
+        """New components of θ by name (``lam=…, mu=…`` for :class:`~heartfem.laws.Params`)."""
         with self._lock:
-            p = self.params
-            self.params = Params(p.lam if lam is None else float(lam), p.mu if mu is None else float(mu),
-                                 p.phi if phi is None else float(phi), p.psi if psi is None else float(psi))
+            bad = sorted(set(values) - set(self.params._fields))
+            if bad:
+                raise ViewError(f"θ of this law has {self.params._fields}, not {bad}")
+            self.params = self.params._replace(**{k: float(v) for k, v in values.items() if v is not None})
             self._solver = None
 
     def set_dt(self, dt: float) -> None:
@@ -622,7 +623,7 @@ def _colours(u: np.ndarray, scale: float) -> np.ndarray:
     return c.astype(np.uint8)
 
 
-_SLIDERS = (("lam", "λ"), ("mu", "μ"), ("phi", "φ"), ("psi", "ψ"))
+_LABELS = {"lam": "λ", "mu": "μ", "phi": "φ", "psi": "ψ"}
 
 
 class ViewApp:
@@ -696,7 +697,8 @@ class ViewApp:
         self._tool_input = gui.add_vector3("Tool centre", tuple(float(v) for v in s.tool), step=0.05)
         with gui.add_folder("Tissue θ (log₁₀ sliders)"):
             self._theta = {}
-            for key, label in _SLIDERS:
+            for key in s.params._fields:
+                label = _LABELS.get(key, key)
                 v0 = float(getattr(s.params, key))
                 lv = math.log10(v0) if v0 > 0 else -8.0
                 self._theta[key] = gui.add_slider(f"log₁₀ {label}", min=round(lv - 2, 2), max=round(lv + 2, 2),
@@ -768,6 +770,7 @@ class ViewApp:
         s, loop = self.session, self.loop
         F = snap["reaction"]
         p = snap["params"]
+        theta = ", ".join(f"{k} {float(getattr(p, k)):.3g}" for k in p._fields)
         state = "paused" if loop.paused else ("**stopped**" if s.stopped else "running")
         patch = ("on at " + ", ".join(f"{v:.2f}" for v in s.patch_centre)) if snap["patch"] else "off"
         self._status.content = (
@@ -776,7 +779,7 @@ class ViewApp:
             f"contact force |F| = **{np.linalg.norm(F):.4g}** ({F[0]:.3g}, {F[1]:.3g}, {F[2]:.3g})  \n"
             f"tool at ({snap['tool'][0]:.2f}, {snap['tool'][1]:.2f}, {snap['tool'][2]:.2f}) → target "
             f"({snap['target'][0]:.2f}, {snap['target'][1]:.2f}, {snap['target'][2]:.2f})  \n"
-            f"patch {patch} ({s.patch_moves} moves) · θ = ({p.lam:.3g}, {p.mu:.3g}, {p.phi:.3g}, {p.psi:.3g})  \n"
+            f"patch {patch} ({s.patch_moves} moves) · θ: {theta}  \n"
             f"mesh updates sent: {self.updates} · step traces: {s.traces['chunk']}")
         msg = snap["message"]
         self._message.content = (f"⚠ **{msg}** — press Reset" if s.stopped else (msg or ""))
