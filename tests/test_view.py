@@ -7,11 +7,12 @@
   page loads with no request leaving 127.0.0.1, the panel shows a physics rate, the tool is moved
   through the panel's own "Tool centre" input (a 3D-gizmo drag in a WebGL canvas cannot be scripted
   reliably), the surface positions streamed over the websocket change, the patch follows the tool,
-  and the screenshot (docs/view.png) is not blank; the app stops cleanly (threads ended, port closed).
+  and the screenshot (docs/view.png with HEARTFEM_UPDATE_DOCS=1) is not blank; the app stops cleanly (threads ended, port closed).
 """
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import threading
@@ -182,7 +183,7 @@ def _port_open(port: int) -> bool:
 @pytest.mark.slow
 @pytest.mark.xdist_group("view")  # one worker builds the session once
 @pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="needs Debian's chromium (.ci/run installs it)")
-def test_browser_drags_the_tool_into_the_heart(session):
+def test_browser_drags_the_tool_into_the_heart(session, tmp_path):
     sync_api = pytest.importorskip("playwright.sync_api")
     from heartfem.app.view import ViewApp
 
@@ -236,7 +237,10 @@ def test_browser_drags_the_tool_into_the_heart(session):
                     time.sleep(0.25)
                 assert s.tool[0] == pytest.approx(11.7) and np.allclose(s.tool_at, s.tool), (s.tool, s.tool_at)
                 time.sleep(2.0)  # let the wall answer
-                shot = page.screenshot(path=str(ROOT / "docs/view.png"))
+                # the README's picture is refreshed only on request (HEARTFEM_UPDATE_DOCS=1): a test
+                # run leaves the tracked tree as it found it
+                out = ROOT / "docs/view.png" if os.environ.get("HEARTFEM_UPDATE_DOCS") == "1" else tmp_path / "view.png"
+                shot = page.screenshot(path=str(out))
                 text = page.inner_text("body")
             finally:
                 browser.close()
