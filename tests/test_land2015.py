@@ -34,13 +34,13 @@ def _x64(fn):
 @pytest.fixture(scope="module")
 def beam():
     """Problem 1's reported z of (10, 0.5, 1) [mm] by (order, n, κ/C): linear tets at n = 1, 2, 4
-    (κ/C = 1000) and κ/C = 10, 100 at n = 4; quadratic tets at n = 1, 2 (κ/C = 1000) — ≈ 60 s on
+    (κ/C = 1000) and κ/C = 10, 100 at n = 2; quadratic tets at n = 1, 2 (κ/C = 1000) — ≈ 60 s on
     2 cores, more when they are shared."""
 
     def compute():
         out = {}
-        for order, n, ratio, steps in ((1, 1, 1000.0, 2), (1, 2, 1000.0, 2), (1, 4, 1000.0, 2), (1, 4, 100.0, 2),
-                                       (1, 4, 10.0, 2), (2, 1, 1000.0, 16), (2, 2, 1000.0, 16)):
+        for order, n, ratio, steps in ((1, 1, 1000.0, 2), (1, 2, 1000.0, 2), (1, 4, 1000.0, 2), (1, 2, 100.0, 2),
+                                       (1, 2, 10.0, 2), (2, 1, 1000.0, 16), (2, 2, 1000.0, 16)):
             mesh, clamp = L.beam_mesh(n, order)
             row = L.solve_problem(1, mesh, kappa_over_C=ratio, load_steps=steps, clamp=clamp)
             assert "failed" not in row, row
@@ -87,9 +87,10 @@ def test_problem1_linear_tets_converge_from_below(beam):
 
 
 def test_problem1_deflection_falls_as_the_bulk_penalty_grows(beam):
-    """At a fixed mesh (n = 4) the answer depends on κ/C — the signature of volumetric locking —
-    and monotonically: κ/C = 10, 100, 1000 give 3.76, 2.25, 1.28 mm (measured)."""
-    z = [beam[1, 4, r] for r in (10.0, 100.0, 1000.0)]
+    """At a fixed mesh (n = 2) the answer depends on κ/C — the signature of volumetric locking —
+    and monotonically: κ/C = 10, 100, 1000 give 2.771, 1.514, 1.130 mm (measured; 3.76, 2.25, 1.28
+    at n = 4)."""
+    z = [beam[1, 2, r] for r in (10.0, 100.0, 1000.0)]
     assert z[0] > z[1] > z[2]
     assert z[2] - 1.0 < 0.35 * (z[0] - 1.0)
 

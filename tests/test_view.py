@@ -230,8 +230,15 @@ def test_browser_drags_the_tool_into_the_heart(session, tmp_path):
                 # 11.7, 1.2 mm into the lateral wall at mid-ventricle (Table 1's push)
                 tool_x = page.locator("input[type=text]").nth(0)
                 assert abs(float(tool_x.input_value()) - s.start_centre[0]) < 1e-6
-                tool_x.fill("11.7")
-                tool_x.press("Enter")
+                for _ in range(4):  # a loaded machine can drop the first edit: retry until the app has it
+                    tool_x.fill("11.7")
+                    tool_x.press("Enter")
+                    tool_x.blur()
+                    seen = time.monotonic() + 8
+                    while time.monotonic() < seen and s.tool[0] != pytest.approx(11.7):
+                        time.sleep(0.2)
+                    if s.tool[0] == pytest.approx(11.7):
+                        break
                 deadline = time.monotonic() + 40
                 while time.monotonic() < deadline and not (np.allclose(s.tool_at, s.tool) or s.stopped):
                     time.sleep(0.25)
