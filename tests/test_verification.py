@@ -1,11 +1,12 @@
 """Known answers from the literature (MODEL.md §8): column frequency, Lamé thick sphere."""
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import heartfem as hf
 from heartfem import stability
-from heartfem.stepping.static import solve_static
+from heartfem.stepping.static import BandedSolver, equilibrium_equations, solve_static
 
 from experiments.land2015 import newton
 
@@ -40,7 +41,7 @@ def test_modes_refuse_a_count_outside_the_free_dofs(x64):
             stability.modes(model, hf.Params(1.0, 1.0), k=k)
 
 
-def _lame_sphere(level, a=1.0, b=2.0, E=1000.0, nu=0.3, p=1.0, order=1, formulation="standard", **kw):
+def _lame_sphere(level, a=1.0, b=2.0, E=1000.0, nu=0.3, p=1.0, order=1, formulation="standard", linear=False, **kw):
     """Relative errors of the mean radial displacement on INNER and OUTER against Lamé's solution
     (MODEL.md §8).  ``order=2``: 10-node tets whose mid-edge nodes on every concentric layer of the
     shell (INNER, OUTER and the transmural layers between) lie on their sphere.  Linear-elastic
@@ -64,6 +65,15 @@ def _lame_sphere(level, a=1.0, b=2.0, E=1000.0, nu=0.3, p=1.0, order=1, formulat
     if order == 1 and formulation == "standard":
         model = hf.Scene(mesh, tuple(effects), damping=False, dtype="float64").compile()
         x = solve_static(model, hf.Params(lam, mu), load_steps=1).x
+    elif linear:  # Lamé's problem is linear: one Newton step from rest (the linearised equilibrium)
+        model = hf.Scene(mesh, tuple(effects), damping=False, dtype="float64",
+                         formulation=formulation).compile(hf.BDF2(inertia=False))
+        residual, tangent, free = equilibrium_equations(model, hf.Params(lam, mu))
+        X0 = jnp.asarray(X)
+        r = np.asarray(residual(X0, 1.0, 0.0)).reshape(-1)[free]
+        du = np.zeros(X.size)
+        du[free] = BandedSolver()(tangent(X0, 1.0, 0.0), -r)
+        x = X + du.reshape(X.shape)
     else:  # the band-ordered sparse LU of the Land experiment's Newton: spsolve's ordering fills P2 ~4× more
         model = hf.Scene(mesh, tuple(effects), damping=False, dtype="float64",
                          formulation=formulation).compile(hf.BDF2(inertia=False))
@@ -99,8 +109,9 @@ def test_thick_sphere_nearly_incompressible_locks_linear_tets(x64):
 @pytest.mark.slow
 def test_thick_sphere_at_nu_0499_within_one_percent_on_quadratic_tets(x64):
     """Issue 17's test: the Lamé sphere at ν = 0.499 within 1 % on P2 — level 2 (6336 tets, 9522
-    nodes, 4 layers through the wall): measured −0.10 % INNER, −0.68 % OUTER (126 s of CPU, 114
-    user + 12 system; 20 min of wall time on the VM shared tenfold).  Four layers through the wall
-    are needed: level 1 (two layers) is −2.1 % / −3.9 %."""
-    fine = _lame_sphere(2, nu=0.499, order=2)
+    nodes, 4 layers through the wall), linear elasticity as Lamé's solution is (one Newton step
+    from rest, ~38 s here): measured −0.13 % INNER, −0.65 % OUTER (the full SVK Newton: −0.10 % /
+    −0.68 %, 126 s of CPU).  Four layers through the wall are needed: level 1 (two layers) is
+    −2.1 % / −3.9 %."""
+    fine = _lame_sphere(2, nu=0.499, order=2, linear=True)  # linear elasticity: one Newton step from rest
     assert abs(fine["INNER"]) < 0.01 and abs(fine["OUTER"]) < 0.01
