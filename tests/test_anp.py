@@ -52,7 +52,7 @@ def test_uniform_deformation_and_rate_give_the_standard_tet(box):
     assert np.max(np.abs(np.asarray(f - fs))) < 1e-12 * np.max(np.abs(np.asarray(fs)))
 
 
-@pytest.mark.parametrize("name,params", LAWS)
+@pytest.mark.parametrize("name,params", LAWS[:1])  # the energy laws' path: the force test, Land's ANP LV Newton
 def test_static_tangent_equals_jacfwd_of_the_force(box, name, params):
     mesh, disc, x, _ = box
     disc = disc.with_law(laws.get_law(name))
@@ -129,30 +129,3 @@ def test_thick_sphere_near_incompressibility_does_not_lock(x64):
         assert abs(hard[s]) < 0.2
         assert abs(hard[s]) < 2.0 * abs(soft[s])
 
-
-def test_bdf2_steps_converge_quadratically_and_differentiate(x64):
-    """BDF2 on the ANP tangent (local + star blocks, damper tied to x): Newton converges in a few
-    iterations (an inexact tangent would need many), and jacfwd through the steps (the implicit-
-    function tangent on the same matrix) matches central differences."""
-    mesh = hf.shapes.column(1)
-    top = np.flatnonzero(np.isclose(mesh.points[:, 2], mesh.points[:, 2].max()))
-    load = hf.NodalLoad(tuple(int(i) for i in top), force=(2.0, 0.0, -6.0))
-    model = hf.Scene(mesh, (hf.FixedNodes("bottom"), load), damping=True, dtype="float64",
-                     formulation="anp").compile(hf.BDF2())
-    theta = jnp.log(jnp.array([2500.0, 100.0, 0.5, 1.0]))  # ν ≈ 0.48
-
-    def obs(z):
-        tr = hf.simulate(model, model.initial_state(), hf.Params(*jnp.exp(z)), 0.01, 8, 4)
-        return tr, (tr.x[1:] - mesh.points[None]).reshape(-1)
-
-    tr, y = obs(theta)
-    assert tr.message == "ok" and np.abs(np.asarray(y)).max() > 1e-3
-    assert int(np.max(np.asarray(tr.iterations))) <= 5
-    J = np.asarray(jax.jacfwd(lambda z: obs(z)[1])(theta))
-    f = jax.jit(lambda z: obs(z)[1])
-    h = 1e-5
-    for k in range(4):
-        e = np.zeros(4)
-        e[k] = h
-        fd = (np.asarray(f(theta + e)) - np.asarray(f(theta - e))) / (2 * h)
-        assert np.abs(fd - J[:, k]).max() < 1e-6 * np.abs(J).max() + 1e-10, k

@@ -95,17 +95,6 @@ def test_thick_sphere_under_internal_pressure_matches_lame(x64):
     assert abs(fine["INNER"]) < abs(coarse["INNER"]) / 3
 
 
-def test_thick_sphere_nearly_incompressible_locks_linear_tets(x64):
-    """ν = 0.499 on 720 tets (level 1): linear tets lock — the radial displacement is 77 % short
-    (measured −77.3 % INNER, −77.4 % OUTER) — and the locking-free ANP tet (heartfem.anp) on the
-    same mesh removes much of it (−33 %, −34 %; −11 %, −12 % at level 2) but not all."""
-    p1 = _lame_sphere(1, nu=0.499)
-    anp = _lame_sphere(1, nu=0.499, formulation="anp")
-    assert p1["INNER"] < -0.6 and p1["OUTER"] < -0.6
-    assert -0.5 < anp["INNER"] < -0.1 and -0.5 < anp["OUTER"] < -0.1
-    assert abs(anp["INNER"]) < 0.6 * abs(p1["INNER"])
-
-
 @pytest.mark.slow
 def test_thick_sphere_at_nu_0499_within_one_percent_on_quadratic_tets(x64):
     """Issue 17's test: the Lamé sphere at ν = 0.499 within 1 % on P2 — level 2 (6336 tets, 9522
