@@ -71,7 +71,7 @@ def waveform(times, values, dtype) -> Callable:
     return w
 
 
-def _nodes(mesh, spec: NodeSpec, what: str) -> np.ndarray:
+def resolve_nodes(mesh, spec: NodeSpec, what: str) -> np.ndarray:
     if isinstance(spec, str):
         if spec == "surface":
             return np.unique(mesh.boundary_faces_quadratic())  # mid-edge nodes too, on a quadratic mesh
@@ -172,7 +172,7 @@ class FixedNodes(Effect):
     components: tuple[int, ...] = (0, 1, 2)
 
     def bind(self, mesh, mass, dtype):
-        idx = _nodes(mesh, self.nodes, "FixedNodes")
+        idx = resolve_nodes(mesh, self.nodes, "FixedNodes")
         if idx.size == 0:
             raise ValueError(f"FixedNodes({self.nodes!r}) selects no node")
         comps = sorted(set(int(c) for c in self.components))
@@ -203,7 +203,7 @@ class NodalLoad(Effect):
     values: tuple[float, ...] = (1.0,)
 
     def bind(self, mesh, mass, dtype):
-        idx = _nodes(mesh, self.nodes, "NodalLoad")
+        idx = resolve_nodes(mesh, self.nodes, "NodalLoad")
         if idx.size == 0:
             raise ValueError(f"NodalLoad({self.nodes!r}) selects no node")
         w = waveform(self.times, self.values, dtype)
@@ -362,7 +362,7 @@ class SphereTool(Effect):
     def bind(self, mesh, mass, dtype):
         if not (self.radius > 0 and self.stiffness > 0):
             raise ValueError(f"SphereTool: radius and stiffness must be positive, got {self.radius}, {self.stiffness}")
-        idx = _nodes(mesh, self.nodes, "SphereTool")
+        idx = resolve_nodes(mesh, self.nodes, "SphereTool")
         c = waveform(self.times, np.asarray(self.centers, np.float64).reshape(-1, 3), dtype)
         R, k = self.radius, self.stiffness
 

@@ -51,7 +51,7 @@ __all__ = [
 
 # Local faces of a positively oriented tet (v0, v1, v2, v3): face k is opposite vertex k and its
 # right-hand-rule normal points away from vertex k, i.e. out of the tet.
-_TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
+TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
 _TET_EDGES = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
 # Pairs of local faces (k, l) meeting along a tet edge (all six pairs).
 _FACE_PAIRS = np.array([[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]], dtype=np.int64)
@@ -79,11 +79,11 @@ def _signed_volumes(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
 
 def _face_normals(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     """(E, 4, 3) outward normals, of length 2 × face area, of the 4 faces of each tet."""
-    p = points[tets[:, _TET_FACES]]  # (E, 4, 3 vertices, 3 coords)
+    p = points[tets[:, TET_FACES]]  # (E, 4, 3 vertices, 3 coords)
     return np.cross(p[:, :, 1] - p[:, :, 0], p[:, :, 2] - p[:, :, 0])
 
 
-def _lookup_rows(table: np.ndarray, query: np.ndarray) -> np.ndarray:
+def lookup_rows(table: np.ndarray, query: np.ndarray) -> np.ndarray:
     """Index of each row of ``query`` (Q, k) in ``table`` (T, k; rows unique), −1 when absent."""
     if len(query) == 0:
         return np.zeros(0, dtype=np.int64)
@@ -95,7 +95,7 @@ def _lookup_rows(table: np.ndarray, query: np.ndarray) -> np.ndarray:
     return where[inv[len(table) :]]
 
 
-def _fmt_list(values, limit: int = _MAX_LISTED) -> str:
+def format_list(values, limit: int = _MAX_LISTED) -> str:
     values = list(values)
     text = ", ".join(str(v) for v in values[:limit])
     return text + (f", … ({len(values)} in all)" if len(values) > limit else "")
@@ -114,7 +114,7 @@ def _as_points(points) -> np.ndarray:
         raise MeshError(f"points: a tet mesh needs at least 4 points, got {len(pts)}")
     bad = np.flatnonzero(~np.isfinite(pts).all(axis=1))
     if len(bad):
-        raise MeshError(f"points: non-finite coordinates at node(s) {_fmt_list(bad)}")
+        raise MeshError(f"points: non-finite coordinates at node(s) {format_list(bad)}")
     return pts
 
 
@@ -165,7 +165,7 @@ def _check_quadratic(points: np.ndarray, tets: np.ndarray) -> dict:
         raise MeshError(
             f"tet {e}: the mid node {mids[bad[0]]} of edge ({a}, {b}) differs from the mid node "
             f"{edge_mid[eid[bad[0]]]} another tet gives that edge; neighbouring quadratic tets must "
-            f"share mid-edge nodes (tets with such edges: {_fmt_list(np.unique(bad // 6))})"
+            f"share mid-edge nodes (tets with such edges: {format_list(np.unique(bad // 6))})"
         )
     if len(np.unique(edge_mid)) != len(edge_mid):
         u, c = np.unique(edge_mid, return_counts=True)
@@ -179,7 +179,7 @@ def _check_quadratic(points: np.ndarray, tets: np.ndarray) -> dict:
         e = bad[0]
         raise MeshError(
             f"quadratic tet {e} (nodes {tets[e].tolist()}) folds: det J = {det[e]:.6g} <= 0 inside "
-            f"it (curved tets that fold: {_fmt_list(bad)}); move its mid-edge nodes closer to the chords"
+            f"it (curved tets that fold: {format_list(bad)}); move its mid-edge nodes closer to the chords"
         )
     bary, w = tet_rule(3)  # det J is cubic in λ: exact
     vol = np.linalg.det(p2_jacobians(points, tets, bary)) @ w / 6.0
@@ -205,7 +205,7 @@ def _check_repeated_vertices(tets: np.ndarray) -> None:
         e = rep[0]
         raise MeshError(
             f"tet {e} is degenerate: repeated vertex in nodes {tets[e].tolist()}, volume 0 "
-            f"(degenerate tets: {_fmt_list(rep)})"
+            f"(degenerate tets: {format_list(rep)})"
         )
 
 
@@ -216,7 +216,7 @@ def _face_topology(tets: np.ndarray) -> dict:
     ``boundary_tets`` (B,) owning tet of each, ``boundary_keys`` (B, 3) sorted vertex triples,
     ``n_interior`` the number of faces shared by two tets.
     """
-    faces = tets[:, _TET_FACES].reshape(-1, 3)
+    faces = tets[:, TET_FACES].reshape(-1, 3)
     keys = np.sort(faces, axis=1)
     _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
     inv = inv.reshape(-1)
@@ -225,7 +225,7 @@ def _face_topology(tets: np.ndarray) -> dict:
         f = np.flatnonzero(per_face > 2)[0]
         owners = np.flatnonzero(inv == inv[f]) // 4
         raise MeshError(
-            f"face {keys[f].tolist()} is shared by {per_face[f]} tets ({_fmt_list(owners)}); "
+            f"face {keys[f].tolist()} is shared by {per_face[f]} tets ({format_list(owners)}); "
             "a conforming mesh shares each interior face between exactly two tets"
         )
     b = np.flatnonzero(per_face == 1)
@@ -317,7 +317,7 @@ class TetMesh:
             e = bad[0]
             raise MeshError(
                 f"tet {e} (nodes {tets[e].tolist()}) has non-positive volume {vol[e]:.6g} "
-                f"(tets with volume <= 0: {_fmt_list(bad)}); build the mesh with "
+                f"(tets with volume <= 0: {format_list(bad)}); build the mesh with "
                 "TetMesh.from_arrays(..., fix_orientation=True) to re-orient inverted tets"
             )
         set_ = object.__setattr__
@@ -392,7 +392,7 @@ class TetMesh:
             raise MeshError(
                 f"tet {e} (nodes {t[e].tolist()}) is degenerate: |volume| {abs(vol[e]):.6g} <= "
                 f"{min_volume_ratio:g} x mean |volume| {np.mean(np.abs(vol)):.6g} "
-                f"(degenerate tets: {_fmt_list(degenerate)})"
+                f"(degenerate tets: {format_list(degenerate)})"
             )
         inverted = np.flatnonzero(vol < 0)
         if len(inverted):
@@ -400,7 +400,7 @@ class TetMesh:
                 e = inverted[0]
                 raise MeshError(
                     f"tet {e} (nodes {t[e].tolist()}) is inverted: volume {vol[e]:.6g} < 0 "
-                    f"(inverted tets: {_fmt_list(inverted)}); pass "
+                    f"(inverted tets: {format_list(inverted)}); pass "
                     "fix_orientation=True to swap two vertices of each"
                 )
             t = t.copy()
@@ -410,7 +410,7 @@ class TetMesh:
                 t[inverted, 1], t[inverted, 2] = t[inverted, 2], t[inverted, 1].copy()
             warnings.warn(
                 f"re-oriented {len(inverted)} of {len(t)} tets with negative volume "
-                f"(tets {_fmt_list(inverted)})",
+                f"(tets {format_list(inverted)})",
                 stacklevel=2,
             )
         bare = cls(pts, t)
@@ -446,13 +446,13 @@ class TetMesh:
         f = _as_index_array(faces, what, 3)
         _check_range(f, len(self.points), what, "face")
         topo = self._topology()
-        idx = _lookup_rows(topo["boundary_keys"], np.sort(f, axis=1))
+        idx = lookup_rows(topo["boundary_keys"], np.sort(f, axis=1))
         missing = np.flatnonzero(idx < 0)
         if len(missing):
             k = missing[0]
             raise MeshError(
                 f"{what}: face {k} (nodes {f[k].tolist()}) is not a boundary face of the mesh "
-                f"(faces of the set not on the boundary: {_fmt_list(missing)})"
+                f"(faces of the set not on the boundary: {format_list(missing)})"
             )
         if not reorient and len(f):
             b = topo["boundary_faces"][idx]
@@ -464,7 +464,7 @@ class TetMesh:
                 k = inward[0]
                 raise MeshError(
                     f"{what}: face {k} (nodes {f[k].tolist()}) points into the body "
-                    f"(inward faces: {_fmt_list(inward)}); use TetMesh.from_arrays or with_sets to "
+                    f"(inward faces: {format_list(inward)}); use TetMesh.from_arrays or with_sets to "
                     "re-orient face sets"
                 )
         return np.unique(idx)
@@ -495,7 +495,7 @@ class TetMesh:
         if self.tets.shape[1] == 4:
             return faces
         pairs = np.sort(faces[:, TRI6_EDGES], axis=2).reshape(-1, 2)
-        idx = _lookup_rows(self._cache["edges"], pairs)
+        idx = lookup_rows(self._cache["edges"], pairs)
         return np.concatenate([faces, self._cache["edge_mid"][idx].reshape(-1, 3)], axis=1)
 
     def face_set_quadratic(self, name: str) -> np.ndarray:
@@ -550,7 +550,7 @@ class TetMesh:
         mid = 0.5 * (p[edges[:, 0]] + p[edges[:, 1]])
         bf = self.boundary_faces()
         bedges = np.unique(np.sort(bf[:, TRI6_EDGES].reshape(-1, 2), axis=1), axis=0)
-        bidx = _lookup_rows(edges, bedges)
+        bidx = lookup_rows(edges, bedges)
         if project is not None and len(bidx):
             new = np.asarray(project(mid[bidx].copy(), p[bedges[:, 0]], p[bedges[:, 1]]), dtype=np.float64)
             if new.shape != (len(bidx), 3) or not np.isfinite(new).all():
@@ -560,7 +560,7 @@ class TetMesh:
                 )
         n = self.n_nodes
         local = np.sort(self.tets[:, P2_EDGES], axis=2).reshape(-1, 2)
-        eid = _lookup_rows(edges, local).reshape(-1, 6)
+        eid = lookup_rows(edges, local).reshape(-1, 6)
         tets = np.concatenate([self.tets, n + eid], axis=1)
         if project is not None and len(bidx):
             chord = mid[bidx].copy()

@@ -44,6 +44,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from .mesh import MeshError, TetMesh
+from .xdmf_io import is_dolfin_xdmf, read_dolfin_xdmf, read_meshio_file, write_dolfin_xdmf
 
 __all__ = ["read_mesh", "write_mesh"]
 
@@ -161,7 +162,6 @@ def read_mesh(path: str | os.PathLike, *, markers: Mapping | None = None,
     """
     import meshio
 
-    from .xdmf_io import is_dolfin_xdmf, read_dolfin_xdmf
 
     path = os.fspath(path)
     if not os.path.isfile(path):
@@ -173,7 +173,7 @@ def read_mesh(path: str | os.PathLike, *, markers: Mapping | None = None,
     if markers is not None:
         raise MeshError(f"{path}: markers name the facet markers of a FEniCS-style XDMF file (a tet grid plus "
                         "a grid of marked facets); this file is not one")
-    m = _meshio_read(path, meshio)
+    m = read_meshio_file(path, meshio)
     types = [b.type for b in m.cells]
     higher = sorted(set(types) & set(_HIGHER_ORDER_TETS))
     if higher:
@@ -203,34 +203,6 @@ def read_mesh(path: str | os.PathLike, *, markers: Mapping | None = None,
     return mesh.compact()
 
 
-def _meshio_read(path: str, meshio):
-    """meshio.read with the format chosen from the extension and every failure as MeshError.
-
-    The format's own reader (``meshio.gmsh.read``, ``meshio.vtu.read``, ...) is called directly:
-    ``meshio.read`` tries e.g. ANSYS before gmsh for .msh, prints each failure and calls
-    ``sys.exit`` when none works.
-    """
-    ext = os.path.splitext(path)[1].lower()
-    formats = ["gmsh"] if ext == ".msh" else meshio.extension_to_filetypes.get(ext)
-    if not formats:
-        raise MeshError(
-            f"{path}: unsupported mesh format {ext or '(no extension)'!r}; use .msh, .vtu or "
-            ".xdmf (or another extension meshio reads)"
-        )
-    reasons = []
-    for fmt in formats:
-        reader = getattr(getattr(meshio, fmt, None), "read", None)
-        if reader is None:
-            reasons.append(f"as {fmt}: no meshio reader")
-            continue
-        try:
-            return reader(path)
-        except Exception as exc:  # meshio raises ReadError, ValueError, KeyError, ... on bad files
-            why = str(exc) or f"not a valid {fmt} file"
-            reasons.append(f"as {fmt}: {type(exc).__name__}: {why}")
-    raise MeshError(f"{path}: cannot read mesh ({'; '.join(reasons)})")
-
-
 def write_mesh(path: str | os.PathLike, mesh: TetMesh, *, binary: bool | None = None,
                layout: str | None = None, markers: Mapping | None = None) -> None:
     """Write ``mesh`` with its sets so that :func:`read_mesh` gives them back exactly.
@@ -254,7 +226,6 @@ def write_mesh(path: str | os.PathLike, mesh: TetMesh, *, binary: bool | None = 
         if ext != ".xdmf" or layout is None:
             raise MeshError(f"{path}: layout and markers write FEniCS-style XDMF: give a .xdmf path and "
                             "layout='dolfinx' or 'dolfin'")
-        from .xdmf_io import write_dolfin_xdmf
 
         return write_dolfin_xdmf(path, mesh, layout=layout, markers=markers)
     if ext == ".msh":

@@ -57,10 +57,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .mesh import MeshError, TetMesh, _fmt_list, _lookup_rows
+from .mesh import MeshError, TetMesh, format_list, lookup_rows
 
 __all__ = ["is_dolfin_xdmf", "read_dolfin_xdmf", "write_dolfin_xdmf", "describe_xdmf", "xdmf_fields",
-           "read_field", "XdmfField"]
+           "read_field", "XdmfField", "read_meshio_file"]
 
 _XI = "http://www.w3.org/2001/XInclude"
 #: XDMF topology type (lower case) → (dimension, nodes per cell)
@@ -69,6 +69,34 @@ _TOPOLOGY = {"tetrahedron": (3, 4), "tetrahedron_10": (3, 10), "tet_10": (3, 10)
 _UNMARKED_MAX = (np.iinfo(np.uint32).max, np.iinfo(np.uint64).max, np.iinfo(np.int32).max,
                  np.iinfo(np.int64).max)
 
+
+
+def read_meshio_file(path: str, meshio):
+    """meshio.read with the format chosen from the extension and every failure as MeshError.
+
+    The format's own reader (``meshio.gmsh.read``, ``meshio.vtu.read``, ...) is called directly:
+    ``meshio.read`` tries e.g. ANSYS before gmsh for .msh, prints each failure and calls
+    ``sys.exit`` when none works.
+    """
+    ext = os.path.splitext(path)[1].lower()
+    formats = ["gmsh"] if ext == ".msh" else meshio.extension_to_filetypes.get(ext)
+    if not formats:
+        raise MeshError(
+            f"{path}: unsupported mesh format {ext or '(no extension)'!r}; use .msh, .vtu or "
+            ".xdmf (or another extension meshio reads)"
+        )
+    reasons = []
+    for fmt in formats:
+        reader = getattr(getattr(meshio, fmt, None), "read", None)
+        if reader is None:
+            reasons.append(f"as {fmt}: no meshio reader")
+            continue
+        try:
+            return reader(path)
+        except Exception as exc:  # meshio raises ReadError, ValueError, KeyError, ... on bad files
+            why = str(exc) or f"not a valid {fmt} file"
+            reasons.append(f"as {fmt}: {type(exc).__name__}: {why}")
+    raise MeshError(f"{path}: cannot read mesh ({'; '.join(reasons)})")
 
 def _local(tag: str) -> str:
     return tag.rsplit("}", 1)[-1]
@@ -475,10 +503,10 @@ def _build(lay: _Layout, names: dict | None, source: str | None) -> TetMesh:
         for name, (_v, dim) in names.items():
             (face_parts if dim == 2 else node_parts if dim == 0 else {}).setdefault(name, [])
     # boundary faces of the vertex tets (facets are named by their vertices)
-    from .mesh import _TET_FACES
+    from .mesh import TET_FACES
 
     vt = tets[:, :4]
-    keys = np.sort(vt[:, _TET_FACES].reshape(-1, 3), axis=1)
+    keys = np.sort(vt[:, TET_FACES].reshape(-1, 3), axis=1)
     uniq, counts = np.unique(keys, axis=0, return_counts=True)
     for gw, grid, dim, cells, values, aname in lay.tag_grids:
         if dim == 3:
@@ -504,7 +532,7 @@ def _build(lay: _Layout, names: dict | None, source: str | None) -> TetMesh:
                 name = f"marker_{int(v)}" if dim == 2 else f"vertex_marker_{int(v)}"
             if dim == 2:
                 tri = cells[rows, :3]
-                where = _lookup_rows(uniq, np.sort(tri, axis=1))
+                where = lookup_rows(uniq, np.sort(tri, axis=1))
                 shared = np.where(where >= 0, counts[np.maximum(where, 0)], 0)
                 off = np.flatnonzero(shared != 1)
                 if len(off):
@@ -513,7 +541,7 @@ def _build(lay: _Layout, names: dict | None, source: str | None) -> TetMesh:
                     raise MeshError(
                         f"{path}: {gw}: marked facet {r} (nodes {cells[r, :3].tolist()}, value {int(v)}, set "
                         f"{name!r}) is not a boundary face of the tets: it is {why} ({len(off)} such facet(s) "
-                        f"with this value: rows {_fmt_list(rows[off])}); face sets must lie on the boundary")
+                        f"with this value: rows {format_list(rows[off])}); face sets must lie on the boundary")
                 face_parts.setdefault(name, []).append(tri)
             elif dim == 0:
                 node_parts.setdefault(name, []).append(cells[rows, 0])
@@ -688,10 +716,9 @@ def read_field(spec: str, mesh=None) -> tuple[np.ndarray, str | None]:
                         return arr, a.get("Center", "Node")
         finally:
             doc.close()
-    from .meshio_io import _meshio_read
     import meshio
 
-    m = _meshio_read(file, meshio)
+    m = read_meshio_file(file, meshio)
     if name in m.point_data:
         return np.asarray(m.point_data[name], np.float64), "Node"
     if name in m.cell_data:
@@ -777,9 +804,9 @@ def write_dolfin_xdmf(path, mesh: TetMesh, *, layout: str = "dolfinx", markers: 
     else:
         topo_p, geom_p = "/Mesh/0/mesh/topology", "/Mesh/0/mesh/geometry"
         # a MeshFunction has a value for every facet, 0 on interior and unmarked ones
-        from .mesh import _TET_FACES
+        from .mesh import TET_FACES
 
-        allf = mesh.vertex_tets[:, _TET_FACES].reshape(-1, 3)
+        allf = mesh.vertex_tets[:, TET_FACES].reshape(-1, 3)
         _, first, cnt = np.unique(np.sort(allf, axis=1), axis=0, return_index=True, return_counts=True)
         interior = np.sort(first[cnt == 2])
         f_cells = np.concatenate([faces, mesh._quadratic_faces(allf[interior])])

@@ -19,7 +19,7 @@ import heartfem as hf
 from heartfem.app.cli import main
 from heartfem.discretize import quadrature_points
 from heartfem.fibres import frames_from_spec, read_fibres
-from heartfem.mesh import _TET_FACES, MeshError
+from heartfem.mesh import TET_FACES, MeshError
 from heartfem.meshio_io import read_mesh, write_mesh
 from heartfem.xdmf_io import describe_xdmf, is_dolfin_xdmf, xdmf_fields
 
@@ -47,7 +47,7 @@ def _facets(mesh, rng):
 
 def _all_facets(mesh):
     """Every facet of the tets once (a legacy MeshFunction's entities) and whether it is interior."""
-    faces = mesh.tets[:, _TET_FACES].reshape(-1, 3)
+    faces = mesh.tets[:, TET_FACES].reshape(-1, 3)
     _, first, counts = np.unique(np.sort(faces, axis=1), axis=0, return_index=True, return_counts=True)
     return faces[first], counts == 2
 

@@ -190,8 +190,8 @@ class Session:
         spec = tool.nodes if tool else "surface"
         # the tool's node set through SphereTool's own resolution (bind checks it)
         probe = SphereTool(self.tool_radius, self.tool_stiffness, (0.0,), ((0.0, 0.0, 0.0),), spec)
-        from ..effects import _nodes  # the same node-spec rules as every effect
-        idx = _nodes(mesh, probe.nodes, "SphereTool")
+        from ..effects import resolve_nodes  # the same node-spec rules as every effect
+        idx = resolve_nodes(mesh, probe.nodes, "SphereTool")
         if idx.size == 0:
             raise ViewError(f"{cfg.source}: the tool's node set {spec!r} is empty")
         self.tool_nodes = np.asarray(idx)
