@@ -16,6 +16,7 @@ from typing import Annotated, Literal, Optional
 import numpy as np
 from pydantic import BeforeValidator, Field, model_validator
 
+from heartfem.app.config import MeshFileKeys
 from heartfem.app.schema import Strict, read_toml, validated
 
 __all__ = [
@@ -241,13 +242,28 @@ class StudyConfig(Strict):
     rr: Optional[float] = Field(None, gt=0)
 
 
-class MeshConfig(Strict):
+class MeshConfig(MeshFileKeys):
     """The fit's wall mesh: ``elements`` target tets of the advancing front from the frame-0
     surfaces, ``order`` 1 (4-node tets) or 2 (10-node tets, mid-edge nodes on the smoothed
-    surfaces: docs/beat_convergence.md shows linear tets far from converged on this beat)."""
+    surfaces: docs/beat_convergence.md shows linear tets far from converged on this beat).
+
+    Or a mesh of the user's: ``path`` (relative to this file; any file :func:`heartfem.read_mesh`
+    reads, FEniCS-style XDMF included), with ``markers`` (its facet values → ENDO, EPI, BASE) and
+    ``facets`` (its facet markers in a second file) — the keys of ``heartfem run``'s ``[mesh]``
+    (:class:`heartfem.app.config.MeshFileKeys`). That mesh is in the study's world (scanner)
+    coordinates [mm] and keeps its own order; ``elements`` and ``order`` do not apply to it."""
 
     elements: int = Field(400, ge=50)
     order: Literal[1, 2] = 2
+
+    @model_validator(mode="after")
+    def _file_keeps_its_own(self):
+        # a value other than the default (a dumped config, re-read, carries the defaults)
+        given = [k for k in ("elements", "order") if getattr(self, k) != type(self).model_fields[k].default]
+        if self.path is not None and given:
+            raise ValueError(f"mesh.{given[0]} sets the advancing-front mesh built from the surfaces, not "
+                             f"a mesh read from mesh.path (which keeps its own size and order): remove mesh.{given[0]} or mesh.path")
+        return self
 
 
 class ForwardConfig(Strict):

@@ -2,7 +2,9 @@
 
     study (a synthetic phantom with known θ, or a user's file)
       → surfaces per frame (identify.surfaces.reconstruct)
-      → wall mesh from the frame-0 surfaces by advancing front (heartfem.shapes.from_surfaces)
+      → wall mesh from the frame-0 surfaces by advancing front (heartfem.shapes.from_surfaces),
+        or the user's own mesh read from ``mesh.path`` (in the study's world coordinates, checked
+        against the frame-0 surfaces: :func:`file_mesh`)
       → the cycle simulated for θ (identify.observe.CycleModel) → residuals to the surfaces
       → fit (identify.fit: Levenberg–Marquardt from several starts by default)
       → Laplace uncertainty, summary.json, fitted trajectory (HDF5, XDMF), loss curve, figure.
@@ -15,10 +17,12 @@ key (:class:`~identify.config.FitConfigError`).
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
 import time
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import jax
@@ -27,6 +31,7 @@ import numpy as np
 
 from heartfem import Params, Trajectory
 from heartfem._compat import moved_names
+from heartfem.app.config import resolve_file
 from heartfem.app.results import ResultsFolder
 from heartfem.app.schema import jsonable
 from heartfem.resources import BYTES_PER_TET, check_memory
@@ -39,12 +44,20 @@ from .figures import fit_figure, loss_figure
 from .fit import NAMES, SYMBOLS, Problem, laplace, multistart, spread_starts
 from .formats import read_study
 from .observe import (CycleModel, CycleSpec, Observation, check_gates, correlation_inflation, heart_frame,
-                      residual_function)
+                      residual_function, signed_distance)
 from .phantom import make_phantom
 from .regional import fit_defect, regional_params, true_regions
 from .surfaces import reconstruct
 
-__all__ = ["run_fit", "FitReport"]
+__all__ = ["run_fit", "FitReport", "file_mesh", "MESH_FILE_TOLERANCE", "MESH_FILE_SETS"]
+
+MESH_FILE_TOLERANCE = 2.0
+"""How far a ``mesh.path`` mesh's ENDO and EPI nodes may lie from the frame-0 reconstructed
+surfaces: RMS, in voxels of the study (:func:`file_mesh`)."""
+
+#: the face sets the cycle model needs of a mesh (identify.observe.CycleModel: the ENDO pressure,
+#: the ENDO/EPI residuals, the BASE support); an APEX node set is used when there is one
+MESH_FILE_SETS = ("ENDO", "EPI", "BASE")
 
 # moved names, kept one release: the config schemas are identify.config
 __getattr__ = moved_names(__name__, {name: "identify.config" for name in (
@@ -113,8 +126,9 @@ def run_fit(cfg: FitConfig | None = None, out: str | os.PathLike | None = None, 
     if not jax.config.jax_enable_x64:
         raise RuntimeError("identification runs in float64: enable jax_enable_x64 before run_fit "
                            "(the identify command does)")
-    check_memory(4.0 * (10.0 if cfg.mesh.order == 2 else 1.0) * BYTES_PER_TET * cfg.mesh.elements, f"mesh.elements = {cfg.mesh.elements:,}: the wall mesh",
-                 "ask for fewer elements")
+    if cfg.mesh.path is None:  # a mesh file's size is checked once it is read (file_mesh)
+        check_memory(4.0 * (10.0 if cfg.mesh.order == 2 else 1.0) * BYTES_PER_TET * cfg.mesh.elements,
+                     f"mesh.elements = {cfg.mesh.elements:,}: the wall mesh", "ask for fewer elements")
     if out is None:
         return _run_fit(cfg, None, None, folder, progress, log, verbose)
     with ResultsFolder(out, overwrite=overwrite) as rf:
@@ -164,12 +178,19 @@ def _run_fit(cfg, dest, out, folder, progress, log, verbose) -> FitReport:
     stage("surfaces")
     axis = heart_frame(rec)
     f0 = rec.frames[0]
-    mesh = from_surfaces((axis.to_local(f0.endo.vertices), f0.endo.triangles),
-                         (axis.to_local(f0.epi.vertices), f0.epi.triangles), n_elements=cfg.mesh.elements,
-                         order=cfg.mesh.order,
-                         progress=lambda k, h, n: say(f"    mesh try {k}: size h = {h:.3g} mm → {n} tets "
-                                                      f"(target {cfg.mesh.elements})"),
-                         log=None if dest is None else dest / "gmsh.log", verbose=verbose)
+    if cfg.mesh.path is not None:
+        mesh, mesh_info = file_mesh(cfg, folder, rec, axis, float(np.mean(study.grid.spacing)))
+        say(f"    mesh {mesh_info['path']}: {mesh.n_tets} tets, {mesh.n_nodes} nodes, order {mesh.order}; "
+            f"RMS distance to the frame-0 surfaces ENDO {mesh_info['rest_rms_mm']['ENDO']:.2f} mm, "
+            f"EPI {mesh_info['rest_rms_mm']['EPI']:.2f} mm")
+    else:
+        mesh = from_surfaces((axis.to_local(f0.endo.vertices), f0.endo.triangles),
+                             (axis.to_local(f0.epi.vertices), f0.epi.triangles), n_elements=cfg.mesh.elements,
+                             order=cfg.mesh.order,
+                             progress=lambda k, h, n: say(f"    mesh try {k}: size h = {h:.3g} mm → {n} tets "
+                                                          f"(target {cfg.mesh.elements})"),
+                             log=None if dest is None else dest / "gmsh.log", verbose=verbose)
+        mesh_info = {"source": "advancing front"}
     stage("mesh")
 
     # 4. forward model and observations
@@ -232,7 +253,7 @@ def _run_fit(cfg, dest, out, folder, progress, log, verbose) -> FitReport:
         seconds=seconds, n_frames=int(F), loss=float(best.loss), method=best.method, reason=best.reason,
         iterations=int(best.iterations), converged=bool(best.converged), sigma_mm=unc.sigma,
         n_residuals=int(best.r.size), statements=unc.statements, uncertainty=unc.as_dict(),
-        stages=stages, evaluations=problem.evaluations, residual_correlation=corr_info, mesh={"tets": mesh.n_tets, "nodes": mesh.n_nodes, "order": mesh.order},
+        stages=stages, evaluations=problem.evaluations, residual_correlation=corr_info, mesh={"tets": mesh.n_tets, "nodes": mesh.n_nodes, "order": mesh.order, **mesh_info},
         starts=[{"initial": dict(zip(NAMES, np.exp(r.start).tolist())), "estimate": dict(zip(NAMES, r.theta.tolist())),
                  "loss": r.loss, "reason": r.reason, "iterations": r.iterations} for r in best.runs],
         loss_history=[float(v) for v in best.history], runs_history=[[float(v) for v in r.history] for r in best.runs],
@@ -246,6 +267,97 @@ def _run_fit(cfg, dest, out, folder, progress, log, verbose) -> FitReport:
         with open(Path(dest) / "summary.json", "w") as fh:
             json.dump(jsonable(dict(summary)), fh, indent=1)
     return summary
+
+
+def _sha256(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _data_files(path: Path) -> list[Path]:
+    """The HDF5 files an XDMF file's ``Format="HDF"`` data items name (they hold its arrays)."""
+    if path.suffix.lower() != ".xdmf":
+        return []
+    try:
+        root = ET.parse(path).getroot()
+    except (ET.ParseError, OSError):
+        return []
+    names = {(e.text or "").strip().partition(":")[0].strip() for e in root.iter()
+             if e.tag.rsplit("}", 1)[-1] == "DataItem" and e.get("Format") == "HDF"}
+    files = [Path(n) if Path(n).is_absolute() else path.parent / n for n in sorted(names) if n]
+    return [f for f in files if f.is_file()]
+
+
+def _file_record(path: Path) -> dict:
+    """``{"path", "sha256"}`` of a file, with ``"data"`` {name: sha256} of the HDF5 files an XDMF names."""
+    rec = {"path": str(path.resolve()), "sha256": _sha256(path)}
+    data = _data_files(path)
+    if data:
+        rec["data"] = {str(f.resolve()): _sha256(f) for f in data}
+    return rec
+
+
+def file_mesh(cfg: FitConfig, folder: Path | None, rec, axis, voxel: float,
+              tolerance: float = MESH_FILE_TOLERANCE) -> tuple[TetMesh, dict]:
+    """The wall mesh of ``cfg.mesh.path`` (read as ``heartfem run`` reads one: ``markers``,
+    ``facets``; relative to the config's ``folder``), moved into the heart frame of ``axis``.
+
+    The file's nodes are in the study's world (scanner) coordinates [mm] — the frame of its images
+    and of the surfaces reconstructed from them — and any order (4- or 10-node tets). Refused with
+    a :class:`~identify.config.FitConfigError` naming the file: a missing file; a missing or empty
+    face set of :data:`MESH_FILE_SETS` (listing the sets found); ENDO or EPI nodes whose RMS
+    distance to the frame-0 reconstructed surfaces ``rec.frames[0]`` exceeds ``tolerance`` voxels
+    (``voxel`` [mm]: the study's), giving the distances, and saying so when the mesh fits those
+    surfaces in the heart frame instead. Returns (mesh in the heart frame, summary record: source,
+    path, sha256 of the file and of the HDF5 files it names, the RMS distances [mm])."""
+    where = f"fit config {cfg.name!r}"
+    world = cfg.mesh.read(folder, source=where, error=FitConfigError)
+    path = cfg.mesh.resolve_path(folder)
+    missing = [k for k in MESH_FILE_SETS if len(world.face_sets.get(k, ())) == 0]
+    if missing:
+        hint = "" if cfg.mesh.markers is not None else " (a FEniCS XDMF's facet values are named by mesh.markers = {ENDO = 1, EPI = 2, BASE = 3})"
+        raise FitConfigError(
+            f"{path}: the fit needs the face sets {', '.join(MESH_FILE_SETS)}; "
+            + ", ".join(f"{k} is {'empty' if k in world.face_sets else 'missing'}" for k in missing)
+            + f" (face sets found: {sorted(world.face_sets) or 'none'}; node sets: {sorted(world.node_sets) or 'none'})"
+            + hint)
+    check_memory(4.0 * (10.0 if world.order == 2 else 1.0) * BYTES_PER_TET * world.n_tets,
+                 f"mesh.path {path}: {world.n_tets:,} tets", "give a coarser mesh")
+    f0 = rec.frames[0]
+    surfaces = {"ENDO": f0.endo, "EPI": f0.epi}
+
+    def rms(points):  # RMS distance [mm] of each set's nodes to the frame-0 surface of its name (heart frame)
+        out = {}
+        for k, s in surfaces.items():
+            tris = axis.to_local(s.vertices)[np.asarray(s.triangles)]
+            d = signed_distance(jnp.asarray(points[world.face_set_nodes(k)]), jnp.asarray(tris))
+            out[k] = float(np.sqrt(np.mean(np.square(np.asarray(d)))))
+        return out
+
+    local = axis.to_local(world.points)
+    dist = rms(local)
+    limit = tolerance * voxel
+    if not all(v <= limit for v in dist.values()):  # NaN too
+        as_local = rms(np.asarray(world.points))
+        lo, hi = np.asarray(world.points).min(axis=0), np.asarray(world.points).max(axis=0)
+        both = np.concatenate([f0.endo.vertices, f0.epi.vertices])
+        msg = (f"{path}: the mesh's surfaces lie far from the study's frame-0 surfaces: RMS distance of its ENDO "
+               f"nodes {dist['ENDO']:.3g} mm, EPI nodes {dist['EPI']:.3g} mm (at most {tolerance:g} voxels "
+               f"= {limit:.3g} mm); the mesh must be in the study's world (scanner) coordinates in mm. "
+               f"Its nodes span {np.round(lo, 1).tolist()} to {np.round(hi, 1).tolist()}, the surfaces "
+               f"{np.round(both.min(axis=0), 1).tolist()} to {np.round(both.max(axis=0), 1).tolist()}")
+        if all(v <= limit for v in as_local.values()):
+            msg += (f"; it does fit them in the heart frame (RMS {as_local['ENDO']:.3g} / {as_local['EPI']:.3g} mm): "
+                    "give it in world coordinates (identify.surfaces.LVAxis.to_world)")
+        raise FitConfigError(msg)
+    mesh = TetMesh(local, world.tets, dict(world.node_sets), dict(world.face_sets))
+    info = {"source": "file", **_file_record(path), "rest_rms_mm": dist}
+    if cfg.mesh.facets is not None:
+        info["facets"] = _file_record(resolve_file(cfg.mesh.facets, folder))
+    return mesh, info
 
 
 def _write_outputs(out: Path, summary, cfg, model, axis, best, rec, obs) -> None:

@@ -219,7 +219,7 @@ def test_missing_set_and_empty_box_name_the_key(tmp_path, x64):
     with pytest.raises(ConfigError, match=r"^d: effects\[0\]: the box lo = \[5.0, 5.0, 5.0\].* holds no node"):
         cfg.build_scene()
     cfg = RunConfig.from_dict({**cfg.resolved(), "effects": [{"kind": "fixed", "nodes": [0, 99]}]}, source="d")
-    with pytest.raises(ConfigError, match=r"^d: effects\[0\]\.nodes: node index 99 out of range"):
+    with pytest.raises(ConfigError, match=r"^d: effects\[0\]\.nodes: node indices must lie in \[0, \d+\), got 0\.\.99$"):
         cfg.build_scene()
 
 

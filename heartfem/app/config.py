@@ -73,12 +73,14 @@ from ..meshio_io import read_mesh
 from ..scene import Scene
 from ..stepping import DIFFRAX_SCHEMES, INTEGRATORS
 from ..laws import get_law, Params
-from ..effects import FixedNodes, Gravity, NodalLoad, Pressure, SphereTool
+from ..effects import FixedNodes, Gravity, NodalLoad, Pressure, SphereTool, resolve_nodes
 
 __all__ = [
     "ConfigError",
     "RunConfig",
     "MeshConfig",
+    "MeshFileKeys",
+    "resolve_file",
     "MaterialConfig",
     "TimeConfig",
     "OutputConfig",
@@ -205,14 +207,64 @@ def _plain(value) -> bool:
     return value is None or isinstance(value, (str, int))
 
 
-class MeshConfig(Strict):
-    """``shape`` (with ``options`` for ``heartfem.shapes.<shape>``) or ``path`` to a mesh file."""
+def resolve_file(path, base_dir=None) -> Path:
+    """A config's file name made absolute against ``base_dir`` (the config file's folder)."""
+    p = Path(path).expanduser()
+    if not p.is_absolute() and base_dir is not None:
+        p = Path(base_dir) / p
+    return p
+
+
+class MeshFileKeys(Strict):
+    """The keys that name a mesh file — ``path``, ``markers``, ``facets`` — and its reading; the
+    ``[mesh]`` tables of ``heartfem run`` (:class:`MeshConfig`) and of ``identify fit``
+    (:class:`identify.config.MeshConfig`) both build on it.
+
+    ``path``: the mesh file, relative to the config file's folder (:func:`heartfem.read_mesh`);
+    ``markers``: a FEniCS XDMF's facet marker values → face-set names (``{ENDO = 1, EPI = 2}``);
+    ``facets``: its facet markers in a second file (relative likewise).
+    """
+
+    path: str | None = None
+    markers: dict[str, int] | None = None
+    facets: str | None = None
+
+    @model_validator(mode="after")
+    def _markers_need_a_path(self):
+        if self.path is None and (self.markers is not None or self.facets is not None):
+            raise ValueError("mesh.markers and mesh.facets name the facet markers of a mesh file: give mesh.path")
+        return self
+
+    def resolve_path(self, base_dir=None) -> Path | None:
+        """``path`` made absolute against ``base_dir`` (the config file's folder), or None."""
+        return None if self.path is None else resolve_file(self.path, base_dir)
+
+    def read(self, base_dir=None, source: str = "<config>", error: type[Exception] = ConfigError):
+        """``heartfem.read_mesh(path, markers=, facets=)`` with both files resolved against
+        ``base_dir``. A missing file or an unreadable mesh raises ``error`` naming ``source``,
+        the key (``mesh.path`` / ``mesh.facets``) and the file looked for."""
+        path = self.resolve_path(base_dir)
+        if path is None:
+            raise error(f"{source}: mesh.path: no mesh file given")
+        if not path.is_file():
+            raise error(f"{source}: mesh.path: {self.path}: no such mesh file (looked for {path})")
+        facets = None
+        if self.facets is not None:
+            facets = resolve_file(self.facets, base_dir)
+            if not facets.is_file():
+                raise error(f"{source}: mesh.facets: {self.facets}: no such file (looked for {facets})")
+        try:
+            return read_mesh(path, markers=self.markers, facets=facets)
+        except MeshError as exc:
+            raise error(f"{source}: mesh.path: {exc}") from None
+
+
+class MeshConfig(MeshFileKeys):
+    """``shape`` (with ``options`` for ``heartfem.shapes.<shape>``) or ``path`` to a mesh file
+    (with ``markers`` and ``facets``: :class:`MeshFileKeys`)."""
 
     shape: Literal["column", "ellipsoid_shell", "lv_ellipsoid"] | None = None
-    path: str | None = None
     options: dict[str, Any] = Field(default_factory=dict, validate_default=True)
-    markers: dict[str, int] | None = None  # a FEniCS XDMF's facet marker values → face-set names
-    facets: str | None = None  # its facet markers in a second file (relative to the config file)
 
     @field_validator("options")
     @classmethod
@@ -245,18 +297,7 @@ class MeshConfig(Strict):
             )
         if self.path is not None and self.options:
             raise ValueError("mesh.options apply to a built-in shape, not to mesh.path")
-        if self.path is None and (self.markers is not None or self.facets is not None):
-            raise ValueError("mesh.markers and mesh.facets name the facet markers of a mesh file: give mesh.path")
         return self
-
-    def resolve_path(self, base_dir=None) -> Path | None:
-        """``path`` made absolute against ``base_dir`` (the config file's folder), or None."""
-        if self.path is None:
-            return None
-        p = Path(self.path).expanduser()
-        if not p.is_absolute() and base_dir is not None:
-            p = Path(base_dir) / p
-        return p
 
     def build(self, base_dir=None, source: str = "<config>"):
         """The TetMesh: ``heartfem.shapes.<shape>(**options)`` or ``heartfem.read_mesh(path)``.
@@ -269,20 +310,7 @@ class MeshConfig(Strict):
                 return _shape_function(self.shape)(**self.options)
             except (TypeError, ValueError) as exc:  # MeshError is a ValueError
                 raise ConfigError(f"{source}: mesh.options: {self.shape}(): {exc}") from None
-        path = self.resolve_path(base_dir)
-        if not path.is_file():
-            raise ConfigError(f"{source}: mesh.path: {self.path}: no such mesh file (looked for {path})")
-        facets = None
-        if self.facets is not None:
-            facets = Path(self.facets).expanduser()
-            if not facets.is_absolute() and base_dir is not None:
-                facets = Path(base_dir) / facets
-            if not facets.is_file():
-                raise ConfigError(f"{source}: mesh.facets: {self.facets}: no such file (looked for {facets})")
-        try:
-            return read_mesh(path, markers=self.markers, facets=facets)
-        except MeshError as exc:
-            raise ConfigError(f"{source}: mesh.path: {exc}") from None
+        return self.read(base_dir, source)
 
 
 class MaterialConfig(Strict):
@@ -446,7 +474,7 @@ class FixedRegionEffect(_Effect):
         inside = np.all((p >= np.asarray(self.lo)) & (p <= np.asarray(self.hi)), axis=1)
         if self.nodes is not None:
             allowed = np.zeros(mesh.n_nodes, dtype=bool)
-            allowed[_resolve_nodes(mesh, self.nodes)] = True
+            allowed[resolve_nodes(mesh, self.nodes, "fixed_region")] = True
             inside &= allowed
         return np.flatnonzero(inside)
 
@@ -529,19 +557,6 @@ EffectConfig = Annotated[
 ]
 
 
-def _resolve_nodes(mesh, spec) -> np.ndarray:
-    """Node indices of a spec, with the rules of heartfem.effects (MeshError if a set is missing)."""
-    if isinstance(spec, str):
-        if spec == "surface":
-            return np.unique(mesh.boundary_faces())
-        return np.asarray(mesh.node_set(spec))
-    idx = np.asarray(spec, dtype=np.int64)
-    if idx.max() >= mesh.n_nodes:
-        bad = int(idx[idx >= mesh.n_nodes][0])
-        raise MeshError(f"node index {bad} out of range: the mesh has {mesh.n_nodes} nodes")
-    return np.unique(idx)
-
-
 # --------------------------------------------------------------------------------------------
 # the run config
 # --------------------------------------------------------------------------------------------
@@ -616,14 +631,15 @@ class RunConfig(Strict):
         for i, e in enumerate(self.effects):
             key = f"effects[{i}]"
             spec = getattr(e, e._set_key) if e._set_key else None
+            where = f"{key}.{e._set_key}"
             try:
                 if e._set_key == "faces":
                     if len(mesh.face_set(spec)) == 0:
                         raise MeshError(f"face set {spec!r} is empty")
-                elif spec is not None and len(_resolve_nodes(mesh, spec)) == 0:
+                elif spec is not None and len(resolve_nodes(mesh, spec, where)) == 0:
                     raise MeshError(f"node set {spec!r} is empty")
-            except MeshError as exc:
-                raise self._error(f"{key}.{e._set_key}", exc) from None
+            except ValueError as exc:  # MeshError (a missing set) or resolve_nodes' index range
+                raise self._error(where, str(exc).removeprefix(f"{where}: ")) from None
             if isinstance(e, FixedRegionEffect) and len(e.select(mesh)) == 0:
                 lo, hi = mesh.points.min(axis=0), mesh.points.max(axis=0)
                 raise self._error(
