@@ -126,6 +126,8 @@ def run_fit(cfg: FitConfig | None = None, out: str | os.PathLike | None = None, 
     if not jax.config.jax_enable_x64:
         raise RuntimeError("identification runs in float64: enable jax_enable_x64 before run_fit "
                            "(the identify command does)")
+    if cfg.mesh.path is not None and not cfg.mesh.resolve_path(folder).is_file():  # before any work
+        cfg.mesh.read(folder, source=f"fit config {cfg.name!r}", error=FitConfigError)  # raises: no such file
     if cfg.mesh.path is None:  # a mesh file's size is checked once it is read (file_mesh)
         check_memory(4.0 * (10.0 if cfg.mesh.order == 2 else 1.0) * BYTES_PER_TET * cfg.mesh.elements,
                      f"mesh.elements = {cfg.mesh.elements:,}: the wall mesh", "ask for fewer elements")
