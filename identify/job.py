@@ -7,7 +7,8 @@
         against the frame-0 surfaces: :func:`file_mesh`)
       → the cycle simulated for θ (identify.observe.CycleModel) → residuals to the surfaces
       → fit (identify.fit: Levenberg–Marquardt from several starts by default)
-      → Laplace uncertainty, summary.json, fitted trajectory (HDF5, XDMF), loss curve, figure.
+      → Laplace uncertainty, summary.json, fitted trajectory (HDF5, XDMF), loss curve, figure;
+        with the trajectory the observed surfaces (observed.h5) and the counts (study.h5) for ``identify view``.
 
 :class:`~identify.config.FitConfig` (:mod:`identify.config`) is the TOML file
 (``configs/identify_heart.toml`` documents every key; every key has a default, so an empty file —
@@ -17,6 +18,7 @@ key (:class:`~identify.config.FitConfigError`).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -42,9 +44,10 @@ from heartfem.shapes import from_surfaces
 from .config import FitConfig, FitConfigError, PhantomConfig, PhantomConfigError, load_phantom_config
 from .figures import fit_figure, loss_figure
 from .fit import NAMES, SYMBOLS, Problem, laplace, multistart, spread_starts
-from .formats import read_study
+from .formats import read_study, write_study, write_surfaces
+from .geometry import point_to_surface
 from .observe import (CycleModel, CycleSpec, Observation, check_gates, correlation_inflation, heart_frame,
-                      residual_function, signed_distance)
+                      residual_function)
 from .phantom import make_phantom
 from .regional import fit_defect, regional_params, true_regions
 from .surfaces import reconstruct
@@ -264,7 +267,7 @@ def _run_fit(cfg, dest, out, folder, progress, log, verbose) -> FitReport:
     if regional is not None:
         summary["regional"] = regional
     if dest is not None:
-        _write_outputs(Path(dest), summary, cfg, model, axis, best, rec, obs)
+        _write_outputs(Path(dest), summary, cfg, model, axis, best, rec, obs, study)
         summary["seconds"] = time.perf_counter() - tic0
         with open(Path(dest) / "summary.json", "w") as fh:
             json.dump(jsonable(dict(summary)), fh, indent=1)
@@ -331,19 +334,14 @@ def file_mesh(cfg: FitConfig, folder: Path | None, rec, axis, voxel: float,
     f0 = rec.frames[0]
     surfaces = {"ENDO": f0.endo, "EPI": f0.epi}
 
-    def rms(points):  # RMS distance [mm] of each set's nodes to the frame-0 surface of its name (heart frame)
-        out = {}
-        for k, s in surfaces.items():
-            tris = axis.to_local(s.vertices)[np.asarray(s.triangles)]
-            d = signed_distance(jnp.asarray(points[world.face_set_nodes(k)]), jnp.asarray(tris))
-            out[k] = float(np.sqrt(np.mean(np.square(np.asarray(d)))))
-        return out
+    def rms(points):  # RMS distance [mm] of each set's nodes to the frame-0 surface of its name (world)
+        return {k: float(np.sqrt(np.mean(point_to_surface(points[world.face_set_nodes(k)], s.vertices,
+                                                          s.triangles) ** 2))) for k, s in surfaces.items()}
 
-    local = axis.to_local(world.points)
-    dist = rms(local)
+    dist = rms(np.asarray(world.points))
     limit = tolerance * voxel
     if not all(v <= limit for v in dist.values()):  # NaN too
-        as_local = rms(np.asarray(world.points))
+        as_local = rms(axis.to_world(world.points))
         lo, hi = np.asarray(world.points).min(axis=0), np.asarray(world.points).max(axis=0)
         both = np.concatenate([f0.endo.vertices, f0.epi.vertices])
         msg = (f"{path}: the mesh's surfaces lie far from the study's frame-0 surfaces: RMS distance of its ENDO "
@@ -355,14 +353,14 @@ def file_mesh(cfg: FitConfig, folder: Path | None, rec, axis, voxel: float,
             msg += (f"; it does fit them in the heart frame (RMS {as_local['ENDO']:.3g} / {as_local['EPI']:.3g} mm): "
                     "give it in world coordinates (identify.surfaces.LVAxis.to_world)")
         raise FitConfigError(msg)
-    mesh = TetMesh(local, world.tets, dict(world.node_sets), dict(world.face_sets))
+    mesh = TetMesh(axis.to_local(world.points), world.tets, dict(world.node_sets), dict(world.face_sets))
     info = {"source": "file", **_file_record(path), "rest_rms_mm": dist}
     if cfg.mesh.facets is not None:
         info["facets"] = _file_record(resolve_file(cfg.mesh.facets, folder))
     return mesh, info
 
 
-def _write_outputs(out: Path, summary, cfg, model, axis, best, rec, obs) -> None:
+def _write_outputs(out: Path, summary, cfg, model, axis, best, rec, obs, study) -> None:
     out.mkdir(parents=True, exist_ok=True)
     reg = summary.get("regional")
     if reg and "estimate" in reg:  # the regional model is the better one: its trajectory is written
@@ -385,6 +383,10 @@ def _write_outputs(out: Path, summary, cfg, model, axis, best, rec, obs) -> None
                                  "regions": reg["regions"]}
         write_hdf5(out / "fitted.h5", world, traj, attrs=attrs)
         write_xdmf(out / "fitted.xdmf", world, traj)
+        # what the fit was fitted to, so the folder can be viewed on its own (identify view):
+        # the observed surfaces of every gate and the counts (the ground truth is in summary.json)
+        write_surfaces(out / "observed.h5", rec)
+        write_study(out / "study.h5", dataclasses.replace(study, truth=None))
     if cfg.output.figures:
         loss_figure(summary, out / "loss.png")
         fit_figure(rec, axis, model, x, obs, out / "surfaces.png", title=summary["name"])
