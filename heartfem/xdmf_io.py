@@ -102,6 +102,20 @@ def _local(tag: str) -> str:
     return tag.rsplit("}", 1)[-1]
 
 
+def _data_item(element):
+    """The first ``<DataItem>`` child of ``element`` (a Topology, Geometry or Attribute), or None."""
+    return next((c for c in element if _local(c.tag) == "DataItem"), None)
+
+
+def _dims(item, where: str) -> tuple[int, ...]:
+    """A DataItem's ``Dimensions`` as ints (``()`` without the attribute or without an item)."""
+    text = (item.get("Dimensions") or "") if item is not None else ""
+    try:
+        return tuple(int(d) for d in text.split())
+    except ValueError:
+        raise MeshError(f"{where}: DataItem Dimensions {text!r} are not whole numbers") from None
+
+
 # --------------------------------------------------------------------------------------------
 # the document: grids, references, data items
 # --------------------------------------------------------------------------------------------
@@ -194,7 +208,7 @@ class _Doc:
             raise MeshError(f"{self.path}: {where}: no <DataItem>")
         if item.get("Reference"):
             item = self.xpath(item.text or "", where)
-        dims = tuple(int(d) for d in (item.get("Dimensions") or "").split())
+        dims = _dims(item, f"{self.path}: {where}")
         fmt = item.get("Format", "XML")
         text = (item.text or "").strip()
         if fmt == "HDF":
@@ -245,7 +259,7 @@ def _topology(doc: _Doc, grid, where: str):
     if kind.lower() not in _TOPOLOGY:
         return (None, kind, None)
     dim, k = _TOPOLOGY[kind.lower()]
-    item = next((c for c in topo if _local(c.tag) == "DataItem"), None)
+    item = _data_item(topo)
     cells = doc.data(item, f"{where} Topology").reshape(-1, k)
     if cells.size and not np.issubdtype(cells.dtype, np.integer):
         if not np.all(cells == np.round(cells)):
@@ -253,11 +267,10 @@ def _topology(doc: _Doc, grid, where: str):
     return dim, k, cells.astype(np.int64)
 
 
-def _scalar_dims(attribute) -> bool:
+def _scalar_dims(attribute, where: str) -> bool:
     """Whether an Attribute's DataItem has one value per entity (Dimensions ``n`` or ``n 1``)."""
-    item = next((c for c in attribute if _local(c.tag) == "DataItem"), None)
-    dims = (item.get("Dimensions") or "").split() if item is not None else []
-    return len(dims) <= 1 or (len(dims) == 2 and dims[1] == "1")
+    dims = _dims(_data_item(attribute), where)
+    return len(dims) <= 1 or (len(dims) == 2 and dims[1] == 1)
 
 
 def _grid_name(grid, i: int) -> str:
@@ -322,7 +335,7 @@ def _parse(doc: _Doc) -> _Layout:
     gtype = geom.get("GeometryType", geom.get("Type", "XYZ"))
     if gtype != "XYZ":
         raise MeshError(f"{doc.path}: {where}: GeometryType {gtype!r}; heartfem needs 3-D points (XYZ)")
-    item = next((c for c in geom if _local(c.tag) == "DataItem"), None)
+    item = _data_item(geom)
     points = np.asarray(doc.data(item, f"{where} Geometry"), np.float64).reshape(-1, 3)
     lay = _Layout(doc, mg, mesh_i, geom, points, topo[mesh_i][2])
     _collect_tags(doc, grids, topo, lay, skip=mesh_i, geom=geom)
@@ -342,17 +355,18 @@ def _collect_tags(doc: _Doc, grids, topo, lay: _Layout, *, skip=None, geom=None,
             if gg is None:
                 continue
         else:
-            other = doc.data(next((c for c in gg if _local(c.tag) == "DataItem"), None), f"{gw} Geometry")
+            other = doc.data(_data_item(gg), f"{gw} Geometry")
             if other.size != points.size or not np.allclose(other.reshape(-1, 3), points):
                 if external:
                     raise MeshError(f"{gw}: its geometry ({other.size // 3} points) is not the mesh's "
                                     f"({len(points)} points of {lay.doc.path}); the facets must index the mesh's points")
                 continue  # another mesh's grid
         attrs = [a for a in _attributes(doc, g, gw) if a.get("Center", "Node") == "Cell"
-                 and a.get("AttributeType", "Scalar") == "Scalar" and _scalar_dims(a)]
+                 and a.get("AttributeType", "Scalar") == "Scalar"
+                 and _scalar_dims(a, f"{doc.path}: {gw} Attribute {a.get('Name')!r}")]
         for a in attrs:
             aw = f"{gw} Attribute {a.get('Name')!r}"
-            values = doc.data(next((c for c in a if _local(c.tag) == "DataItem"), None), aw)
+            values = doc.data(_data_item(a), aw)
             if values.size != len(topo[i][2]):
                 raise MeshError(f"{doc.path}: {aw}: {values.size} values for the grid's {len(topo[i][2])} cells")
             lay.tag_grids.append((aw, g, topo[i][0], topo[i][2], values.reshape(-1), a.get("Name") or gw))
@@ -614,8 +628,7 @@ def xdmf_fields(path) -> list[XdmfField]:
             for a in g:
                 if _local(a.tag) != "Attribute":
                     continue
-                item = next((c for c in a if _local(c.tag) == "DataItem"), None)
-                dims = tuple(int(d) for d in ((item.get("Dimensions") if item is not None else "") or "").split())
+                dims = _dims(_data_item(a), f"{path}: Attribute {a.get('Name')!r}")
                 if a.get("AttributeType") == "Vector" or (len(dims) == 2 and dims[1] == 3):
                     name = a.get("Name") or "?"
                     out.append(XdmfField(name, a.get("Center", "Node"), dims, g.get("Name") or "", f"{path}:{name}"))
@@ -711,7 +724,7 @@ def read_field(spec: str, mesh=None) -> tuple[np.ndarray, str | None]:
                             raise MeshError(f"{spec}: a dolfin checkpoint function (write_checkpoint) holds dofs, "
                                             f"not values; give its HDF5 group (FILE.h5:/GROUP) or write it with "
                                             "XDMFFile.write (values per node)")
-                        item = next((c for c in a if _local(c.tag) == "DataItem"), None)
+                        item = _data_item(a)
                         arr = np.asarray(doc.data(item, f"Attribute {pick[0].name!r}"), np.float64)
                         return arr, a.get("Center", "Node")
         finally:

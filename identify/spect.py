@@ -48,7 +48,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from heartfem._compat import moved_names
-from heartfem.mesh import TetMesh, cavity_volume
+from heartfem.mesh import TET_FACES, TetMesh, cavity_volume
 
 __all__ = [
     "StudyError",
@@ -65,10 +65,6 @@ __all__ = [
 
 FWHM_TO_SIGMA = 1.0 / math.sqrt(8.0 * math.log(2.0))
 """σ = FWHM × FWHM_TO_SIGMA for a Gaussian (≈ 0.4247)."""
-
-# Local faces of a positively oriented tet, normal out of the tet (as in heartfem.mesh).
-_TET_FACES = np.array([[1, 2, 3], [0, 3, 2], [0, 1, 3], [0, 2, 1]], dtype=np.int64)
-
 
 _MOVED = {name: "identify.formats" for name in ("read_study", "write_study", "read_hdf5", "write_hdf5", "read_nifti",
                                                 "write_nifti", "read_dicom", "write_dicom", "FORMAT", "VERSION")}
@@ -272,7 +268,7 @@ def _crossings(V, tri, area2, lo_a, lo_b, nb, count, s, shape):
 
 def _boundary_faces(tets: np.ndarray) -> np.ndarray:
     """Outward boundary triangles (B, 3) of positively oriented tets (E, 4)."""
-    faces = tets[:, _TET_FACES].reshape(-1, 3)
+    faces = tets[:, TET_FACES].reshape(-1, 3)
     keys = np.sort(faces, axis=1)
     _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
     return faces[counts[inv.reshape(-1)] == 1]

@@ -490,6 +490,12 @@ def test_inline_xml_data_and_mismatched_dimensions(lv, tmp_path, rng):
     with pytest.raises(MeshError, match=rf"Attribute 'facet_tags'.*Dimensions {len(facets) + 1} 1 but the data holds "
                                         rf"{len(facets)} values"):
         read_mesh(path)
+    # Dimensions that are not numbers: one check (heartfem.xdmf_io._dims) for data items and attributes alike
+    for before, where in ((f'Dimensions="{len(facets)} 1"', "Attribute 'facet_tags'"),
+                          (f'Dimensions="{lv.n_nodes} 3"', "Geometry")):
+        path.write_text(text.replace(before, 'Dimensions="n 1"'))
+        with pytest.raises(MeshError, match=rf"lv\.xdmf: .*{where}.*: DataItem Dimensions 'n 1' are not whole numbers"):
+            read_mesh(path)
 
 
 def test_separate_facet_file_as_meshio_converts_for_legacy_dolfin(lv, tmp_path, rng):
