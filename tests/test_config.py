@@ -197,6 +197,20 @@ def test_build_scene_maps_effects(tmp_path, x64):
     assert model.integrator.name == "symplectic"
 
 
+def test_surface_nodes_of_a_quadratic_mesh_include_the_mid_edge_nodes():
+    """A config's ``nodes = "surface"`` is heartfem.effects' rule (resolve_nodes): on a 10-node mesh
+    every node of the boundary faces, the mid-edge nodes with the corners (as the effects select)."""
+    cfg = RunConfig.from_dict({"name": "p2", "mesh": {"shape": "column", "options": {"order": 2}},
+                               "material": {"lam": 250.0, "mu": 100.0}, "time": {"dt": 0.001, "t_end": 0.002},
+                               "effects": [{"kind": "fixed_region", "lo": [-1, -1, -1], "hi": [2, 2, 9],
+                                            "nodes": "surface"}]}, source="p2")
+    mesh = cfg.build_mesh()
+    surface = np.unique(mesh.boundary_faces_quadratic())
+    assert mesh.order == 2 and len(surface) > len(np.unique(mesh.boundary_faces()))
+    assert np.array_equal(cfg.effects[0].select(mesh), surface)
+    assert cfg.build_effects(mesh)[0].nodes == tuple(int(i) for i in surface)
+
+
 def test_missing_set_and_empty_box_name_the_key(tmp_path, x64):
     cfg = load_config(write(tmp_path, BASE + EFFECTS.replace('nodes = "top"', 'nodes = "topp"')))
     with pytest.raises(ConfigError) as exc:
