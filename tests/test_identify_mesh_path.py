@@ -122,6 +122,9 @@ def test_refusals_name_the_file_and_the_problem(study):
     hf.write_mesh(folder / "local.xdmf", local, layout="dolfinx", markers=MARKERS)
     with pytest.raises(FitConfigError, match=r"local\.xdmf: .* it does fit them in the heart frame"):
         file_mesh(_cfg("local.xdmf", markers=MARKERS), folder, rec, axis, voxel)
+    # a facet file that is not there: the key and the file looked for
+    with pytest.raises(FitConfigError, match=r"mesh\.facets: gone\.xdmf: no such file \(looked for .*gone\.xdmf\)"):
+        file_mesh(_cfg("local.xdmf", facets="gone.xdmf"), folder, rec, axis, voxel)
 
 
 def test_a_missing_mesh_file_is_refused_before_any_work(tmp_path):
