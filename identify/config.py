@@ -261,8 +261,9 @@ class MeshConfig(MeshFileKeys):
         # a value other than the default (a dumped config, re-read, carries the defaults)
         given = [k for k in ("elements", "order") if getattr(self, k) != type(self).model_fields[k].default]
         if self.path is not None and given:
-            raise ValueError(f"mesh.{given[0]} sets the advancing-front mesh built from the surfaces, not "
-                             f"a mesh read from mesh.path (which keeps its own size and order): remove mesh.{given[0]} or mesh.path")
+            raise ValueError(f"mesh.{given[0]} sets the advancing-front mesh built from the surfaces, not a mesh "
+                             f"read from mesh.path (which keeps its own size and order): remove mesh.{given[0]} "
+                             "or mesh.path")
         return self
 
 

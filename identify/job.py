@@ -48,7 +48,7 @@ from .formats import read_study, write_study, write_surfaces
 from .geometry import point_to_surface
 from .observe import (CycleModel, CycleSpec, Observation, check_gates, correlation_inflation, heart_frame,
                       residual_function)
-from .phantom import make_phantom
+from .phantom import cached_phantom
 from .regional import fit_defect, regional_params, true_regions
 from .surfaces import reconstruct
 
@@ -169,7 +169,8 @@ def _run_fit(cfg, dest, out, folder, progress, log, verbose) -> FitReport:
         study = read_study(p)
         truth = study.truth  # a synthetic study file keeps its ground truth; a patient's has none
     else:
-        study = make_phantom(_phantom_config(cfg, folder))
+        study, how = cached_phantom(_phantom_config(cfg, folder))  # the same config and code: the same study
+        say(f"  the synthetic study: {how} (cache {cache_dir('phantoms')})")
         truth = study.truth
     if cfg.fit.regions is not None and cfg.fit.regions.source == "truth" and truth is None:
         raise FitConfigError(f"fit.regions.source = 'truth' needs a synthetic study with ground truth; "
@@ -323,7 +324,8 @@ def file_mesh(cfg: FitConfig, folder: Path | None, rec, axis, voxel: float,
     path = cfg.mesh.resolve_path(folder)
     missing = [k for k in MESH_FILE_SETS if len(world.face_sets.get(k, ())) == 0]
     if missing:
-        hint = "" if cfg.mesh.markers is not None else " (a FEniCS XDMF's facet values are named by mesh.markers = {ENDO = 1, EPI = 2, BASE = 3})"
+        hint = ("" if cfg.mesh.markers is not None else
+                " (a FEniCS XDMF's facet values are named by mesh.markers = {ENDO = 1, EPI = 2, BASE = 3})")
         raise FitConfigError(
             f"{path}: the fit needs the face sets {', '.join(MESH_FILE_SETS)}; "
             + ", ".join(f"{k} is {'empty' if k in world.face_sets else 'missing'}" for k in missing)
