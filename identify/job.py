@@ -48,7 +48,7 @@ from .formats import read_study, write_study, write_surfaces
 from .geometry import point_to_surface
 from .observe import (CycleModel, CycleSpec, Observation, check_gates, correlation_inflation, heart_frame,
                       residual_function)
-from .phantom import cached_phantom
+from .phantom import make_phantom
 from .regional import fit_defect, regional_params, true_regions
 from .surfaces import reconstruct
 
@@ -169,8 +169,7 @@ def _run_fit(cfg, dest, out, folder, progress, log, verbose) -> FitReport:
         study = read_study(p)
         truth = study.truth  # a synthetic study file keeps its ground truth; a patient's has none
     else:
-        study, how = cached_phantom(_phantom_config(cfg, folder))  # the same config and code: the same study
-        say(f"  the synthetic study: {how} (cache {cache_dir('phantoms')})")
+        study = make_phantom(_phantom_config(cfg, folder))
         truth = study.truth
     if cfg.fit.regions is not None and cfg.fit.regions.source == "truth" and truth is None:
         raise FitConfigError(f"fit.regions.source = 'truth' needs a synthetic study with ground truth; "
