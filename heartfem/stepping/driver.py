@@ -74,7 +74,9 @@ class Trajectory(NamedTuple):
     iteration did not converge (:data:`REASONS`; :attr:`message`).  After a failure
     :func:`simulate` stops stepping: later frames repeat the failed one.  ``iterations (S,)``: the
     most solver iterations a step took since the previous frame (1 for explicit schemes, 0 at
-    frame 0 and for frames not stepped).
+    frame 0 and for frames not stepped).  ``extra``: what the integrator records per frame
+    (:meth:`Integrator.record`, leaves (S, ...)), or None — e.g. BDF2 with a circulation gives a
+    :class:`heartfem.circulation.CirculationRecord` (cavity pressure, volume, arterial pressure, phase).
     """
 
     t: jax.Array
@@ -84,6 +86,7 @@ class Trajectory(NamedTuple):
     reason: jax.Array = np.int32(0)
     bad_element: jax.Array = np.int32(-1)
     iterations: jax.Array | None = None
+    extra: object = None
 
     @property
     def final(self) -> State:
@@ -129,6 +132,11 @@ class Integrator:
     #: continued in pieces must then carry it (``simulate(solver_state=…)``); else ``init`` of
     #: (θ, Δt) gives it again
     carries_state: bool = False
+
+    def record(self, solver_state):
+        """What a saved frame keeps of the solver state (a pytree of arrays; ``Trajectory.extra``),
+        or None (the default: nothing)."""
+        return None
 
     def bind(self, model) -> "Integrator":
         """This scheme set up for one compiled model (default: itself)."""
@@ -205,6 +213,8 @@ def _simulate(model, state0, params, dt, n_steps, save_every=1, t0=0.0, checkpoi
     solver0 = integ.init(model, state0, params, dt, t0) if solver_state is None else solver_state
     ok = jnp.int32(OK)
     none = StepInfo(ok, jnp.int32(0))
+    record = getattr(integ, "record", None) or (lambda s: None)
+    rec0 = record(solver0)
 
     def one(carry, _):
         state, solver, t, info = carry
@@ -229,12 +239,13 @@ def _simulate(model, state0, params, dt, n_steps, save_every=1, t0=0.0, checkpoi
         else:  # no health check: the frames' result codes are the steps' own (NOT_CONVERGED)
             st, solver, t, info = advance((st, solver, t))
             reason = info.status
-        return (st, solver, t, reason, elem), (t, st.x, st.v, reason, info.iterations)
+        return (st, solver, t, reason, elem), (t, st.x, st.v, reason, info.iterations, record(solver))
 
     r0, e0 = model.health(state0) if monitor else (ok, jnp.int32(-1))
     init = (state0, solver0, t0, r0, e0)
-    (_, solver, _, reason, elem), (ts, xs, vs, rs, its) = jax.lax.scan(block, init, None,
-                                                                        length=n_steps // save_every)
+    (_, solver, _, reason, elem), (ts, xs, vs, rs, its, recs) = jax.lax.scan(block, init, None,
+                                                                              length=n_steps // save_every)
+    extra = None if rec0 is None else jax.tree.map(lambda a, b: jnp.concatenate([jnp.asarray(a)[None], b]), rec0, recs)
     ts = jnp.concatenate([t0[None], ts])
     xs = jnp.concatenate([state0.x[None], xs])
     vs = jnp.concatenate([state0.v[None], vs])
@@ -247,7 +258,7 @@ def _simulate(model, state0, params, dt, n_steps, save_every=1, t0=0.0, checkpoi
         bad = codes != OK
         reason = jnp.where(jnp.any(bad), codes[jnp.argmax(bad)], OK).astype(jnp.int32)
     first_bad = jnp.where(jnp.any(bad), jnp.argmax(bad), -1)
-    return Trajectory(ts, xs, vs, first_bad, reason, elem, its), (solver if return_solver_state else None)
+    return Trajectory(ts, xs, vs, first_bad, reason, elem, its, extra), (solver if return_solver_state else None)
 
 
 def check_trajectory_memory(n_frames: int, n_nodes: int, dtype, where: str = "simulate",

@@ -48,10 +48,13 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .. import anp
+from .. import circulation as circ
 from ..discretize import consistent_mass, element_masses
+from ..effects import Pressure
 from ..forces import internal_force, point_forces
 from ..jacobian import local_jacobians
 from ..laws import Params, params_like
+from ..mesh import cavity_volume_function
 from .driver import NOT_CONVERGED, OK, ConvergenceError, Integrator, State, StepInfo
 
 __all__ = ["BDF2", "ConvergenceError"]
@@ -180,6 +183,11 @@ class BDF2(Integrator):
             ``"consistent"`` (``M_ab = ρ ∫ N_a N_b``, :func:`heartfem.discretize.element_masses`, in
             the residual and the tangent; the model's effects then load with its row sums, the
             consistent body force, so a free body under gravity falls rigidly).
+        circulation: a :class:`heartfem.circulation.Windkessel`: the pressure in the cavity its
+            ``faces`` bound becomes an unknown of each step, coupled to the cavity volume through
+            the valves' phase (the bordered Newton system of :meth:`_BoundBDF2.step`); the run's
+            ``Trajectory.extra`` is then a :class:`heartfem.circulation.CirculationRecord` (p, V,
+            p_art, phase, valve flows per frame).  None (the default): no 0D closure.
 
     The compiled model's held components (``FixedNodes``) stay at their rest positions; its
     damping flag decides whether φ, ψ act.  FE scenes only (no refinement patch).  Stable at any
@@ -193,6 +201,7 @@ class BDF2(Integrator):
     exact_tangent: bool = True
     reverse: bool = True
     mass_matrix: str = "lumped"
+    circulation: circ.Windkessel | None = None
     name: ClassVar[str] = "bdf2"
     damped_formula: ClassVar[str] = "none (A-stable)"
 
@@ -201,6 +210,9 @@ class BDF2(Integrator):
             raise ValueError(f"order must be 1 (backward Euler) or 2 (BDF2), got {self.order}")
         if self.mass_matrix not in ("lumped", "consistent"):
             raise ValueError(f"mass_matrix must be 'lumped' or 'consistent', got {self.mass_matrix!r}")
+        if self.circulation is not None and not isinstance(self.circulation, circ.Windkessel):
+            raise TypeError(f"BDF2.circulation must be a heartfem.circulation.Windkessel or None, "
+                            f"got {type(self.circulation).__name__}")
 
     @property
     def courant_factor(self) -> float:  # an implicit step is not bounded by the explicit limit
@@ -258,8 +270,17 @@ class _BoundBDF2(Integrator):
             self._mass_coo = (jnp.asarray(M.row, jnp.int32), jnp.asarray(M.col, jnp.int32), jnp.asarray(M.data, model.dtype))
         else:
             self._mass_support = np.arange(n)[:, None]
+        self.circulation = spec.circulation
+        cavity_support = []
+        if self.circulation is not None:  # the cavity pressure's unit force on its faces and the closed volume
+            faces = self.circulation.faces
+            unit = Pressure(faces).bind(model.mesh, np.asarray(model.disc.mass), dtype)  # p = 1: ∂f/∂p
+            (self._cavity_faces, self._cavity_fn), = unit.terms
+            self._cavity_force = unit.force
+            self._volume = cavity_volume_function(model.mesh, faces)
+            cavity_support = [np.asarray(self._cavity_faces)]
         self.pattern = _pattern(sup0 + [s for s, _, _ in self.terms] + [s for s, _, _ in self.rate_terms]
-                                + [self._mass_support], n, self.free)
+                                + [self._mass_support] + cavity_support, n, self.free)
         self._csr_rows = np.repeat(np.arange(self.pattern.n), np.diff(self.pattern.indptr)).astype(np.int32)
         pts = np.asarray(model.mesh.points)
         self.xtol = float(tol) * float(np.linalg.norm(pts.max(0) - pts.min(0)))
@@ -269,6 +290,10 @@ class _BoundBDF2(Integrator):
         self._proj = jnp.asarray(np.random.default_rng(0).uniform(0.5, 1.5, (2, self.pattern.nnz)), dtype)
         self._solve = jax.custom_jvp(self._newton)
         self._solve.defjvp(self._newton_jvp)
+        if self.circulation is not None:
+            self.ptol = float(tol) * self.circulation.tolerance_scale
+            self._solve_c = jax.custom_jvp(self._newton_c)
+            self._solve_c.defjvp(self._newton_c_jvp)
 
     def damped_limit(self, spec) -> float:
         return math.inf
@@ -307,8 +332,9 @@ class _BoundBDF2(Integrator):
     def _embed(self, x0, y_free):
         return x0.reshape(-1).at[self._free].set(y_free, unique_indices=True).reshape(x0.shape)
 
-    def tangent_values(self, x, hx, p: Params, t, dt, alpha):
-        """CSR data (nnz,) of ``∂R/∂x`` on the free dofs, from ``jax.jacfwd`` blocks."""
+    def tangent_values(self, x, hx, p: Params, t, dt, alpha, cavity_pressure=None):
+        """CSR data (nnz,) of ``∂R/∂x`` on the free dofs, from ``jax.jacfwd`` blocks; with a
+        circulation, ``cavity_pressure`` p adds the follower-pressure stiffness ``−p ∂g/∂x``."""
         m = self.model
         disc = m.disc
         sup, grad, w = disc.supports[0], disc.grads[0], disc.weights[0]
@@ -340,6 +366,9 @@ class _BoundBDF2(Integrator):
                                            (x.shape[0], 3, 3)).reshape(-1))
         else:
             blocks.append(jnp.zeros(9 * x.shape[0], x.dtype))
+        if cavity_pressure is not None:
+            unit = lambda xl: self._cavity_fn(xl, t)  # noqa: E731
+            blocks.append(-(cavity_pressure * local_jacobians(unit, x[jnp.asarray(self._cavity_faces)])).reshape(-1))
         data = jnp.concatenate(blocks)
         return jnp.zeros(self.pattern.nnz + 1, x.dtype).at[jnp.asarray(self.pattern.slots)].add(data)[:-1]
 
@@ -453,6 +482,177 @@ class _BoundBDF2(Integrator):
         zero_m = (jnp.zeros_like(m[0]), jnp.zeros_like(m[1]))
         return (x, it, m), (dx, jnp.zeros_like(it), zero_m)
 
+    # ------------------------------------------------------------------ the 0D closure: the cavity pressure
+    def _residual_c(self, x, pc, hx, hv, p, t, dt, alpha):
+        """``R(x) − p g(x)`` (N, 3): the step's residual with the cavity pressure ``pc`` on the
+        cavity's faces (``g`` the unit-pressure force, ∂f/∂p)."""
+        return self.residual(x, hx, hv, p, t, dt, alpha) - pc * self._cavity_force(x, None, t)
+
+    def _cavity_terms(self, x, pc, t, cin, alpha, dt):
+        """The border of the Newton matrix at (x, p): ``g`` (free) the unit-pressure force, ``c``
+        (free) = ∂s/∂x = (∂s/∂V) ∇V(x), ``d`` = ∂s/∂p, and the phase's row ``s`` itself."""
+        phase, prm, hV, hpa, Vc = cin
+        g = self._free_vec(self._cavity_force(x, None, t))
+        V, dV = jax.value_and_grad(self._volume)(x)
+
+        def row(V_, p_):
+            return circ.phase_residual(V_, p_, phase, prm, hV, hpa, Vc, alpha, dt)
+
+        sV, sp = jax.grad(row, argnums=(0, 1))(V, pc)
+        return g, sV * self._free_vec(dV), sp, row(V, pc)
+
+    def _newton_c(self, guess, pguess, mat, hx, hv, p, t, dt, alpha, cin):
+        """Chord–Newton on (x, p) for a step with the 0D closure (:meth:`_chord_newton_c`)."""
+        return self._chord_newton_c(guess, pguess, mat, hx, hv, p, t, dt, alpha, cin, tangent_at_end=False)
+
+    def _chord_newton_c(self, guess, pguess, mat, hx, hv, p, t, dt, alpha, cin, *, tangent_at_end: bool):
+        """:meth:`_chord_newton` with the cavity pressure p as one more unknown: each iteration
+        solves the bordered system
+
+            [K  −g] [Δx]     [r]
+            [cᵀ  d] [Δp] = − [s]
+
+        by block elimination with the one (chord) factorisation of K — a = −K⁻¹r and b = K⁻¹g
+        in one solve of two right-hand sides, then ``Δp = −(s + cᵀa)/(d + cᵀb)``, ``Δx = a + Δp b``.
+        It stops when the largest Δx is below ``xtol`` and |Δp| below ``ptol``.  Returns
+        (x*, p*, iterations as a float — ``max_iter + 1`` if not converged —, chord matrix)."""
+        scale = self.xtol / self.ptol  # |Δp| measured in xtol's units
+
+        def going(it, step):
+            return (it < self.max_iter) & (step > self.xtol)
+
+        def cond(c):
+            *_, it, step, _, ended = c
+            return going(it, step) | (tangent_at_end & ~ended)
+
+        def body(c):
+            x, pc, m, it, step_prev, slow, _ = c
+            ending = ~going(it, step_prev)
+            m = jax.lax.cond(slow | ending, lambda: self.factor(self.tangent_values(x, hx, p, t, dt, alpha, pc)),
+                             lambda: m)
+
+            def newton_step():
+                r = self._free_vec(self._residual_c(x, pc, hx, hv, p, t, dt, alpha))
+                g, c_row, d, s = self._cavity_terms(x, pc, t, cin, alpha, dt)
+                # one callback, one factorisation, two right-hand sides (the matrix with a batch axis of 1)
+                ab = self._linear_solve((m[0][None], m[1][None]), jnp.stack([-r, g]))
+                a, b = ab[0], ab[1]
+                dp = -(s + jnp.dot(c_row, a)) / (d + jnp.dot(c_row, b))
+                return a + dp * b, dp
+
+            def no_step():
+                return jnp.zeros(self.free.size, x.dtype), jnp.zeros((), x.dtype)
+
+            dx, dp = jax.lax.cond(ending, no_step, newton_step) if tangent_at_end else newton_step()
+            step = jnp.maximum(jnp.max(jnp.abs(dx)), scale * jnp.abs(dp))
+            step = jnp.where(jnp.isfinite(step), step, 0.0)  # a NaN ends the loop; the caller sees it
+            x_new = self._embed(x, self._free_vec(x) + dx)
+            return (jnp.where(ending, x, x_new), jnp.where(ending, pc, pc + dp), m, jnp.where(ending, it, it + 1),
+                    jnp.where(ending, step_prev, step), step > self.contraction * step_prev, ending)
+
+        inf = jnp.asarray(jnp.inf, guess.dtype)
+        fresh = ~jnp.all(jnp.isfinite(mat[0]))
+        init = (guess, pguess, mat, jnp.asarray(0, jnp.int32), inf, fresh, jnp.asarray(False))
+        x, pc, m, it, step, _, _ = jax.lax.while_loop(cond, body, init)
+        bad = (step > self.xtol) | ~jnp.all(jnp.isfinite(x)) | ~jnp.isfinite(pc)
+        return x, pc, jnp.where(bad, self.max_iter + 1, it).astype(x.dtype), m
+
+    def _newton_c_jvp(self, primals, tangents):
+        """The implicit-function derivative of (x*, p*) through the same bordered system as
+        Newton's: ``[K −g; cᵀ d] [dx; dp] = −[∂R · d(hx, hv, θ, t, Δt); ∂s · d(params, hV, hpa,
+        V_closed, Δt)]`` at (x*, p*), K the exact tangent there; solved by block elimination (two
+        refined K solves), and transposed (two Kᵀ solves) for reverse mode."""
+        guess, pguess, mat, hx, hv, p, t, dt, alpha, cin = primals
+        _, _, _, dhx, dhv, dp, dt_t, ddt, _, dcin = tangents
+        phase, prm, hV, hpa, Vc = cin
+        _, dprm, dhV, dhpa, dVc = dcin
+        x, pc, it, m = self._chord_newton_c(*primals, tangent_at_end=self.exact_tangent)
+        xf = self._free_vec(x)
+
+        def r_in(hx, hv, p, t, dt):
+            return self._free_vec(self._residual_c(x, pc, hx, hv, p, t, dt, alpha))
+
+        _, dr = jax.jvp(r_in, (hx, hv, p, t, dt), (dhx, dhv, dp, dt_t, ddt))
+        V = self._volume(x)
+
+        def s_in(prm, hV, hpa, Vc, dt):
+            return circ.phase_residual(V, pc, phase, prm, hV, hpa, Vc, alpha, dt)
+
+        _, ds = jax.jvp(s_in, (prm, hV, hpa, Vc, dt), (dprm, dhV, dhpa, dVc, ddt))
+        g, c_row, d, _ = self._cavity_terms(x, pc, t, cin, alpha, dt)
+        if self.exact_tangent:
+            vals = m[0]
+            rows, cols = jnp.asarray(self._csr_rows), jnp.asarray(self.pattern.indices, jnp.int32)
+
+            def kmv(u):
+                return jax.ops.segment_sum(vals * u[cols], rows, num_segments=self.pattern.n, indices_are_sorted=True)
+        else:
+            def kmv(u):
+                return jax.jvp(lambda y: self._free_vec(self._residual_c(self._embed(x, y), pc, hx, hv, p, t, dt, alpha)),
+                               (xf,), (u,))[1]
+
+        def matvec(u):
+            ux, up = u
+            return kmv(ux) - g * up, jnp.dot(c_row, ux) + d * up
+
+        def solve(op, b):
+            bx, bs = b
+            K = lambda y: op((y, jnp.zeros((), y.dtype)))[0]  # noqa: E731
+            y1, y2 = self._refined_solve(m, K, bx, False), self._refined_solve(m, K, g, False)
+            pi = (bs - jnp.dot(c_row, y1)) / (d + jnp.dot(c_row, y2))
+            return y1 + pi * y2, pi
+
+        def transpose_solve(op_t, b):  # [Kᵀ c; −gᵀ d] [y; η] = [bx; bs]
+            bx, bs = b
+            KT = lambda y: op_t((y, jnp.zeros((), y.dtype)))[0]  # noqa: E731
+            z1, z2 = self._refined_solve(m, KT, bx, True), self._refined_solve(m, KT, c_row, True)
+            eta = (bs + jnp.dot(g, z1)) / (d + jnp.dot(g, z2))
+            return z1 - eta * z2, eta
+
+        du, dpc = jax.lax.custom_linear_solve(matvec, (-dr, -ds), solve=solve,
+                                              transpose_solve=transpose_solve if self.reverse else None)
+        dx = jnp.zeros_like(x).reshape(-1).at[self._free].set(du, unique_indices=True).reshape(x.shape)
+        zero_m = (jnp.zeros_like(m[0]), jnp.zeros_like(m[1]))
+        return (x, pc, it, m), (dx, dpc, jnp.zeros_like(it), zero_m)
+
+    def _step_c(self, state, solver_state, params, dt, t):
+        """One step with the 0D closure: the valves switch from the state at t (once, before
+        Newton), then (x, p) solve the structure and the phase's row together; V, dV/dt and the
+        arterial pressure follow from the solution (:mod:`heartfem.circulation`)."""
+        xp, vp, mat, first, dt_hist, cs = solver_state
+        first = first | (jnp.asarray(dt, dt_hist.dtype) != dt_hist)
+        cs = circ.switch_valves(cs)
+        x, v = state.x, state.v
+        bdf1 = first | (self.order == 1)
+        alpha = jnp.where(bdf1, 1.0, 1.5).astype(x.dtype)
+        hx = jnp.where(bdf1, -x, -2.0 * x + 0.5 * xp)
+        hv = jnp.where(bdf1, -v, -2.0 * v + 0.5 * vp)
+        hV = jnp.where(bdf1, -cs.V, -2.0 * cs.V + 0.5 * cs.V_prev)
+        hpa = jnp.where(bdf1, -cs.p_art, -2.0 * cs.p_art + 0.5 * cs.p_art_prev)
+        guess = jnp.where(first, x + dt * v, 2.0 * x - xp)
+        pguess = jnp.where(first, cs.p, 2.0 * cs.p - cs.p_prev)
+        mat = jax.tree.map(jax.lax.stop_gradient, mat)
+        cin = (cs.phase, cs.params, hV, hpa, cs.V_closed)
+        xn, pn, it, mat = self._solve_c(jax.lax.stop_gradient(guess), jax.lax.stop_gradient(pguess), mat, hx, hv,
+                                        params, t + dt, dt, alpha, cin)
+        vn = self._velocity(xn, hx, alpha, dt)
+        Vn = self._volume(xn)
+        dVdt = (alpha * Vn + hV) / dt
+        pa = circ.arterial_pressure(cs.phase, pn, dVdt, cs.params, hpa, alpha, dt)
+        cs = cs._replace(p=pn, p_prev=cs.p, p_art=pa, p_art_prev=cs.p_art, V=Vn, V_prev=cs.V, dVdt=dVdt)
+        it = jax.lax.stop_gradient(it).astype(jnp.int32)
+        status = jnp.where(it > self.max_iter, NOT_CONVERGED, OK).astype(jnp.int32)
+        return State(xn, vn), (x, v, mat, jnp.asarray(False), jnp.asarray(dt, dt_hist.dtype), cs), StepInfo(status, it)
+
+    def record(self, solver_state):
+        """With a circulation, the frame's :class:`heartfem.circulation.CirculationRecord`; else None."""
+        if self.circulation is None:
+            return None
+        cs = solver_state[-1]
+        zero = jnp.zeros_like(cs.dVdt)
+        return circ.CirculationRecord(cs.p, cs.V, cs.p_art, cs.phase, jnp.where(cs.phase == circ.FILLING, cs.dVdt, zero),
+                                      jnp.where(cs.phase == circ.EJECTION, -cs.dVdt, zero))
+
     def newton_step(self, x, x_prev, v, v_prev, mat, p: Params, t_next, dt, first):
         """One step from (xₙ, xₙ₋₁, vₙ, vₙ₋₁) to (xₙ₊₁, vₙ₊₁) at ``t_next`` with the chord matrix
         ``mat``; returns (x, v, iterations, chord matrix).
@@ -469,16 +669,34 @@ class _BoundBDF2(Integrator):
         return xn, self._velocity(xn, hx, alpha, dt), jax.lax.stop_gradient(it).astype(jnp.int32), mat
 
     # ------------------------------------------------------------------ the driver's protocol
-    def init(self, model, state0, params, dt, t0):
+    def init(self, model, state0, params, dt, t0, circulation=None):
         """``(x_prev, v_prev, chord matrix, first, Δt of the history)``: no history yet, and no chord
-        matrix (NaN data makes the first iteration assemble one)."""
+        matrix (NaN data makes the first iteration assemble one).  With a circulation, a sixth entry,
+        its :class:`heartfem.circulation.CirculationState` at the start; ``circulation`` (a
+        :class:`heartfem.circulation.CirculationParams`, traced) replaces the Windkessel's values
+        (:func:`heartfem.circulation.initial_solver_state`)."""
         x0 = state0.x
         mat0 = (jnp.full(self.pattern.nnz, jnp.nan, x0.dtype), jnp.zeros(2, x0.dtype))
-        return (x0, state0.v, mat0, jnp.asarray(True), jnp.asarray(dt, x0.dtype))
+        base = (x0, state0.v, mat0, jnp.asarray(True), jnp.asarray(dt, x0.dtype))
+        if self.circulation is None:
+            if circulation is not None:
+                raise ValueError("BDF2.init: circulation parameters given, but this BDF2 has no circulation")
+            return base
+        w, dtype = self.circulation, x0.dtype
+        prm = w.params(dtype) if circulation is None else circ.CirculationParams(
+            *(jnp.asarray(q, dtype) for q in circulation))
+        V0 = self._volume(x0)
+        p0 = prm.p_atrial if w.p0 is None else jnp.asarray(w.p0, dtype)
+        pa0 = jnp.asarray(w.p_art0, dtype)
+        cs = circ.CirculationState(jnp.asarray(w.phase_index, jnp.int32), p0, p0, pa0, pa0, V0, V0, V0,
+                                   jnp.zeros((), dtype), prm)
+        return base + (cs,)
 
     def step(self, model, state, solver_state, params, dt, t):
         """One step; a history made with another Δt (a run continued with a new step) restarts
         with backward Euler — the fixed-step BDF2 formula would be wrong there."""
+        if self.circulation is not None:
+            return self._step_c(state, solver_state, params, dt, t)
         xp, vp, mat, first, dt_hist = solver_state
         first = first | (jnp.asarray(dt, dt_hist.dtype) != dt_hist)
         xn, vn, it, mat = self.newton_step(state.x, xp, state.v, vp, mat, params, t + dt, dt, first)
