@@ -87,7 +87,7 @@ def test_a_quadratic_file_mesh_is_moved_into_the_heart_frame(study):
     """A 10-node mesh keeps its order and its nodes; in the heart frame its base lies on z = 0 (the
     frame's origin is on the valve plane) and its apex at −z."""
     folder, H, rec, voxel = study
-    world = _placed(lv_mesh(n_circ=8, n_long=4, n_trans=1, order=2), H)
+    world = _placed(lv_mesh(n_circ=10, n_long=5, n_trans=1, order=2), H)  # fine enough for no folding warning
     hf.write_mesh(folder / "wall2.xdmf", world, layout="dolfinx", markers=MARKERS)
     axis = heart_frame(rec)
     mesh, info = file_mesh(_cfg("wall2.xdmf", markers=MARKERS), folder, rec, axis, voxel)
