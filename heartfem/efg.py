@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import itertools
 from functools import lru_cache
 
 import jax
@@ -71,6 +72,20 @@ def weight_function(r, kind: str = "cubic"):
     else:
         raise ValueError(f"unknown MLS weight {kind!r}; choose 'cubic' or 'quartic'")
     return jnp.where(inside, w, 0.0), jnp.where(inside, dw, 0.0)
+
+
+def _weight_host(r: np.ndarray, kind: str = "cubic") -> np.ndarray:
+    """:func:`weight_function`'s ``w(r)`` in numpy, for the host-side set-up of a patch (a jnp
+    call there compiles a new small XLA program for every new array shape: a placement's point
+    and neighbour counts differ each time)."""
+    r = np.asarray(r, np.float64)
+    if kind == "cubic":
+        w = np.where(r <= 0.5, 2 / 3 - 4 * r**2 + 4 * r**3, 4 / 3 - 4 * r + 4 * r**2 - (4 / 3) * r**3)
+    elif kind == "quartic":
+        w = 1 - 6 * r**2 + 8 * r**3 - 3 * r**4
+    else:
+        raise ValueError(f"unknown MLS weight {kind!r}; choose 'cubic' or 'quartic'")
+    return np.where(r < 1.0, w, 0.0)
 
 
 def _basis(y, center, scale):
@@ -140,20 +155,37 @@ def neighbours(points: np.ndarray, particles: np.ndarray, radii: np.ndarray, cap
     ``|x − x_I| < d_I``.  Raises :class:`EFGError` naming the point when a support overflows the
     capacity or holds fewer than 4 particles."""
     tree = cKDTree(particles)
-    rmax = float(np.max(radii))
-    out = np.full((len(points), capacity), -1, dtype=np.int32)
-    for m, lst in enumerate(tree.query_ball_point(points, rmax)):
-        lst = np.asarray(lst, dtype=np.int64)
-        if lst.size:
-            lst = lst[np.linalg.norm(points[m] - particles[lst], axis=1) < radii[lst]]
-        if lst.size < 4:
-            raise EFGError(f"MLS support of point {m} at {np.round(points[m], 6).tolist()} holds {lst.size} "
+    M = len(points)
+    rows, cand = _flat_lists(tree.query_ball_point(points, float(np.max(radii))))
+    inside = np.linalg.norm(points[rows] - particles[cand], axis=1) < radii[cand]
+    rows, cand = rows[inside], cand[inside]
+    counts = np.bincount(rows, minlength=M)
+    bad = np.flatnonzero((counts < 4) | (counts > capacity))
+    if bad.size:
+        m, n = int(bad[0]), int(counts[bad[0]])
+        if n < 4:
+            raise EFGError(f"MLS support of point {m} at {np.round(points[m], 6).tolist()} holds {n} "
                            "particles; at least 4 non-coplanar are needed (increase d_max or the particle density)")
-        if lst.size > capacity:
-            raise EFGError(f"MLS support of point {m} holds {lst.size} particles, more than the capacity "
-                           f"{capacity}; raise Refinement.support_capacity")
-        out[m, : lst.size] = np.sort(lst)
+        raise EFGError(f"MLS support of point {m} holds {n} particles, more than the capacity "
+                       f"{capacity}; raise Refinement.support_capacity")
+    order = np.lexsort((cand, rows))  # by point, then by particle index
+    rows, cand = rows[order], cand[order]
+    out = np.full((M, capacity), -1, dtype=np.int32)
+    out[rows, _slots(counts)] = cand
     return out
+
+
+def _flat_lists(lists) -> tuple[np.ndarray, np.ndarray]:
+    """``(row, item)`` pairs of a list of index lists (a KD-tree's ball query), as two arrays."""
+    counts = np.fromiter(map(len, lists), np.int64, len(lists))
+    items = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(counts.sum()))
+    return np.repeat(np.arange(len(lists)), counts), items
+
+
+def _slots(counts: np.ndarray) -> np.ndarray:
+    """The position of each item within its row, for items grouped by row with ``counts`` per row."""
+    starts = np.cumsum(counts) - counts
+    return np.arange(int(counts.sum())) - np.repeat(starts, counts)
 
 
 # --------------------------------------------------------------------------- quadrature
@@ -281,17 +313,19 @@ def _lattice_in_cells(X, tets, cells, h, offset=0.5):
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     Dm = np.swapaxes(P[:, 1:] - P[:, :1], 1, 2)
     inv = np.linalg.inv(Dm)
-    pts, host, bary = [], [], []
     tree = cKDTree(P.mean(axis=1))
     reach = float(np.max(np.linalg.norm(P - P.mean(axis=1, keepdims=True), axis=2)))
-    for gi, cand in enumerate(tree.query_ball_point(grid, reach)):
-        for c in cand:
-            lam = inv[c] @ (grid[gi] - P[c, 0])
-            l4 = np.concatenate([[1 - lam.sum()], lam])
-            if l4.min() >= -1e-12:
-                pts.append(grid[gi]), host.append(cells[c]), bary.append(l4)
-                break
-    return np.asarray(pts).reshape(-1, 3), np.asarray(host, int), np.asarray(bary).reshape(-1, 4)
+    # every (lattice point, candidate cell) pair at once; a point's host is its first candidate
+    # (in the tree's sorted order) that contains it
+    lists = tree.query_ball_point(grid, reach)
+    counts = np.fromiter(map(len, lists), np.int64, len(lists))
+    gi = np.repeat(np.arange(len(grid)), counts)
+    cand = np.fromiter(itertools.chain.from_iterable(lists), np.int64, int(counts.sum()))
+    lam = np.einsum("pij,pj->pi", inv[cand], grid[gi] - P[cand, 0])
+    l4 = np.concatenate([1 - lam.sum(axis=1, keepdims=True), lam], axis=1)
+    hit = np.flatnonzero(l4.min(axis=1) >= -1e-12)
+    first = hit[np.unique(gi[hit], return_index=True)[1]]
+    return grid[gi[first]].reshape(-1, 3), cells[cand[first]].astype(int), l4[first].reshape(-1, 4)
 
 
 def _surface_lattice(mesh, X, cells, removed_mask, h):
@@ -330,15 +364,16 @@ def _moment_conditioning(points, parts, radii, h, kind, tree=None):
     each of ``points (M,3)`` (0 where fewer than 4 particles cover it), on the host; ``tree``: a
     ``cKDTree`` of ``parts`` to reuse."""
     tree = cKDTree(parts) if tree is None else tree
-    lists = tree.query_ball_point(points, float(radii.max()))
-    K = max(1, max(len(lst) for lst in lists))
+    rows, items = _flat_lists(tree.query_ball_point(points, float(radii.max())))
+    counts = np.bincount(rows, minlength=len(points))
+    K = max(1, int(counts.max(initial=0)))
     nbr = np.zeros((len(points), K), np.int64)
     ok = np.zeros((len(points), K), bool)
-    for m, lst in enumerate(lists):
-        nbr[m, : len(lst)], ok[m, : len(lst)] = lst, True
+    cols = _slots(counts)
+    nbr[rows, cols], ok[rows, cols] = items, True
     d = points[:, None, :] - parts[nbr]
     r = np.linalg.norm(d, axis=-1) / radii[nbr]
-    w = np.where(ok, np.asarray(weight_function(r, kind)[0]), 0.0)
+    w = np.where(ok, _weight_host(r, kind), 0.0)
     P = np.concatenate([np.ones(d.shape[:2] + (1,)), -d / h], axis=-1)
     ev = np.linalg.eigvalsh(np.einsum("mk,mka,mkb->mab", w, P, P))
     return np.where(ev[:, -1] > 0, ev[:, 0] / np.where(ev[:, -1] > 0, ev[:, -1], 1.0), 0.0)
@@ -496,9 +531,8 @@ def build_patch(mesh, refinement: Refinement, centre, *, density: float = 1.0, d
         np.add.at(diag, sup, wq[:, None] * val**2)
         mass += density * wq.sum() * diag / diag.sum()
     elif ref.lumping == "shepard":  # particle share R = Σ_removed N_j split by Shepard functions
-        wI = np.where(valid, np.asarray(weight_function(np.linalg.norm(qx[:, None, :] - parts[np.maximum(nbr, 0)],
-                                                                       axis=-1) / radii[np.maximum(nbr, 0)],
-                                                        ref.weight)[0]), 0.0)
+        wI = np.where(valid, _weight_host(np.linalg.norm(qx[:, None, :] - parts[np.maximum(nbr, 0)], axis=-1)
+                                          / radii[np.maximum(nbr, 0)], ref.weight), 0.0)
         share = (qlam * rem_slot).sum(axis=1)  # (Q,)
         shep = wI / wI.sum(axis=1, keepdims=True)
         np.add.at(mass, sup[:Q, :4], density * qw[:, None] * val[:Q, :4])
