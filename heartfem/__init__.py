@@ -10,7 +10,8 @@ from ._compat import MOVED_MODULES, alias_modules
 alias_modules(MOVED_MODULES)  # old module paths keep working one release (DeprecationWarning)
 
 from .discretize import Discretization, QuadratureGroup, discretize, from_mesh, lumped_masses, tet_group  # noqa: E402
-from .effects import ActiveStress, FixedNodes, Gravity, NodalLoad, Pressure, RobinSupport, SphereTool
+from .effects import (ActiveStress, FixedNodes, Gravity, InteractiveTool, NodalLoad, Pressure, RobinSupport,
+                      SphereTool)
 from .forces import elastic_energy, internal_force, point_forces
 from .jacobian import element_jacobians, force_jacobian, nodal_blocks
 from .laws import SVK, ClampedSVK, Params, get_law, lame_from_young, young_poisson
@@ -36,7 +37,7 @@ __all__ = [
     "element_jacobians", "nodal_blocks", "force_jacobian",
     "State", "Integrator", "ForwardEuler", "SymplecticEuler", "SemiImplicit", "BDF2", "get_integrator",
     "stepping", "stability", "courant_dt", "DtLimit", "ConvergenceError",
-    "Gravity", "FixedNodes", "NodalLoad", "Pressure", "SphereTool", "ActiveStress", "RobinSupport",
+    "Gravity", "FixedNodes", "NodalLoad", "Pressure", "SphereTool", "InteractiveTool", "ActiveStress", "RobinSupport",
     "Scene", "Model", "Modes", "Trajectory", "simulate", "StabilityError",
     "ConfigError", "RunConfig", "load_config", "write_xdmf", "write_hdf5", "read_hdf5",
     "anp", "unload", "UnloadingError", "read_fibres",

@@ -18,7 +18,9 @@ table: a load ramped up and released is ``times=(0, 0.5, 0.5001), values=(0, 1, 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import threading
 from typing import Callable, Sequence
 
 import jax.numpy as jnp
@@ -36,6 +38,9 @@ __all__ = [
     "NodalLoad",
     "Pressure",
     "SphereTool",
+    "InteractiveTool",
+    "ToolBound",
+    "sphere_contact",
     "ActiveStress",
     "RobinSupport",
     "face_mass",
@@ -380,6 +385,97 @@ class SphereTool(Effect):
         """Tool centre at time(s) t, (…,3) numpy."""
         cs = np.asarray(self.centers, np.float64).reshape(-1, 3)
         return np.stack([np.interp(t, self.times, cs[:, d]) for d in range(3)], axis=-1)
+
+
+def sphere_contact(xl, c, R, k):
+    """Penalty contact of a rigid sphere (centre ``c (3,)``, radius ``R`` [length], stiffness ``k``
+    [force/length]) on points ``xl (..., 3)``: ``f = k (R − d) (x − c)/d`` inside the sphere, 0
+    outside (d = |x − c|); returns ``(..., 3)`` forces [force] — :class:`SphereTool`'s law."""
+    d = xl - jnp.reshape(c, (1,) * (xl.ndim - 1) + (3,))
+    r = jnp.sqrt(jnp.sum(d * d, axis=-1, keepdims=True))
+    safe = jnp.where(r > 0, r, 1.0)
+    return k * jnp.maximum(R - r, 0.0) * d / safe
+
+
+@dataclasses.dataclass(frozen=True)
+class InteractiveTool(Effect):
+    """A rigid sphere driven at run time: :class:`SphereTool`'s penalty contact whose centre (and,
+    if given, radius and stiffness) is a *traced input* of the compiled step instead of a path
+    baked into it — a user's hand, a haptic device, a controller.
+
+    ``radius`` R [length], ``stiffness`` k [force/length]: the nominal values (the explicit Δt
+    limit reads k); ``centre`` (3,): where the tool is when no input is given; ``nodes``: the set
+    it can touch.  :meth:`bind` returns a :class:`ToolBound` named ``"tool"`` (so a scene's EFG
+    patch gets the contact on its surface points too).  The input is given around the code that
+    *traces* the step, as an ordinary argument of the jitted function::
+
+        tool = next(b for b in model.bound if isinstance(b, ToolBound))
+
+        @jax.jit
+        def step(state, params, dt, t, c):          # c: (3,) traced
+            with tool.driven(c):
+                return model(state, params, dt, t)
+
+    A new ``c`` reuses the executable (DESIGN.md decision 2); ``driven`` holds the input per
+    thread and only while the block runs, so no tracer outlives its trace."""
+
+    radius: float
+    stiffness: float
+    centre: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    nodes: NodeSpec = "surface"
+
+    def bind(self, mesh, mass, dtype):
+        if not (self.radius > 0 and self.stiffness > 0):
+            raise ValueError(f"InteractiveTool: radius and stiffness must be positive, got {self.radius}, "
+                             f"{self.stiffness}")
+        c0 = np.asarray(self.centre, np.float64).reshape(-1)
+        if c0.size != 3 or not np.all(np.isfinite(c0)):
+            raise ValueError(f"InteractiveTool.centre must be three finite coordinates, got {self.centre}")
+        idx = resolve_nodes(mesh, self.nodes, "InteractiveTool")
+        bound = ToolBound("tool", penalty_omega=float(np.sqrt(self.stiffness / np.asarray(mass)[idx].min()))
+                          if idx.size else 0.0, penalty_k=float(self.stiffness))
+        bound.nodes, bound.defaults = idx, (jnp.asarray(c0, dtype), self.radius, self.stiffness)
+
+        def fn(xl, t):
+            c, R, k = bound.inputs()
+            return sphere_contact(xl, jnp.asarray(c, xl.dtype), R, k)
+
+        bound.force = _scatter(idx[:, None], mesh.n_nodes, fn)
+        bound.terms = [(idx[:, None], fn)]
+        return bound
+
+
+@dataclasses.dataclass
+class ToolBound(Bound):
+    """A bound :class:`InteractiveTool`: ``force``/``terms`` read the tool's inputs given by
+    :meth:`driven` (the effect's own values outside it); ``nodes``: the node indices it touches."""
+
+    nodes: np.ndarray | None = None
+    defaults: tuple = ()
+    _local: threading.local = dataclasses.field(default_factory=threading.local, repr=False)
+
+    def inputs(self) -> tuple:
+        """``(centre, radius, stiffness)`` in force now (traced inside a :meth:`driven` block)."""
+        stack = getattr(self._local, "stack", None)
+        return stack[-1] if stack else self.defaults
+
+    @contextlib.contextmanager
+    def driven(self, centre, radius=None, stiffness=None):
+        """Within the block the tool is at ``centre (3,)`` (and has ``radius``/``stiffness`` when
+        given): arrays, traced when the block runs under ``jax.jit``."""
+        c0, R0, k0 = self.defaults
+        stack = self._local.__dict__.setdefault("stack", [])
+        stack.append((centre, R0 if radius is None else radius, k0 if stiffness is None else stiffness))
+        try:
+            yield self
+        finally:
+            stack.pop()
+
+    def contact(self, points):
+        """The tool's forces ``(..., 3)`` on world points ``(..., 3)`` with the inputs in force
+        (for the reaction on the tool, ``−Σ f``)."""
+        c, R, k = self.inputs()
+        return sphere_contact(points, jnp.asarray(c, points.dtype), R, k)
 
 
 def twitch(peak: float, onset: float, duration: float, *, points: int = 33) -> tuple[tuple, tuple]:

@@ -128,3 +128,46 @@ def test_diffrax_reference_converges_with_symplectic_first_order(x64):
     assert int(imp.first_bad) == -1
     ref_x = ref.x[:2]
     assert float(jnp.abs(imp.x - ref_x).max()) < 1e-4 * float(jnp.abs(ref_x[-1] - ref_x[0]).max()) + 1e-7
+
+
+def test_interactive_tool_is_the_sphere_tool_with_a_traced_centre(x64):
+    """InteractiveTool's force and step equal SphereTool's at the same centre; a new centre (and
+    stiffness) given at run time reuses the compiled step (one trace), and no input outlives its block."""
+    from heartfem.effects import ToolBound
+
+    mesh = hf.shapes.column(2)
+    R, k, start = 0.5, 1e3, (0.5, 0.5, 5.0)
+    model = hf.Scene(mesh, (hf.FixedNodes("bottom"), hf.InteractiveTool(R, k, start, nodes="top")),
+                     dtype="float64").compile()
+    tool = next(b for b in model.bound if isinstance(b, ToolBound))
+    p = model.params(hf.Params(250.0, 100.0, 1.0, 1.0))
+    traces = []
+
+    @jax.jit
+    def run(x, v, c, kk):
+        traces.append(1)
+        with tool.driven(c, stiffness=kk):
+            st = model(hf.State(x, v), p, 1e-3, 0.0)
+            return model.external_force(x, v, 0.0), st.x, st.v
+
+    x0 = model.X + 0.01 * jnp.sin(model.X)
+    v0 = jnp.zeros_like(x0)
+    for i, c in enumerate(((0.5, 0.5, 4.3), (0.2, 0.7, 4.2), (0.9, 0.1, 4.4))):
+        ref = hf.Scene(mesh, (hf.FixedNodes("bottom"), hf.SphereTool(R, k, (0.0,), (c,), nodes="top")),
+                       dtype="float64").compile()
+        f, x1, v1 = run(x0, v0, jnp.asarray(c), jnp.asarray(k))
+        f_ref = ref.external_force(x0, v0, 0.0)
+        assert np.abs(np.asarray(f_ref)).max() > 1.0  # in contact
+        np.testing.assert_allclose(f, f_ref, rtol=1e-13, atol=1e-12)
+        if i == 0:  # the whole step too (symplectic Euler: the force enters v, then x)
+            st = jax.jit(lambda x, v: ref(hf.State(x, v), p, 1e-3, 0.0))(x0, v0)
+            np.testing.assert_allclose(x1, st.x, rtol=1e-13, atol=1e-14)
+            np.testing.assert_allclose(v1, st.v, rtol=1e-12, atol=1e-12)
+    f2, _, _ = run(x0, v0, jnp.asarray(c), jnp.asarray(2 * k))  # the stiffness is traced too
+    np.testing.assert_allclose(f2, 2 * np.asarray(f), rtol=1e-13, atol=1e-12)
+    assert len(traces) == 1
+    # outside a block: the effect's own centre (here off the column: no force), no tracer left behind
+    assert tool.inputs()[0] is tool.defaults[0]
+    assert float(jnp.abs(model.external_force(x0, v0, 0.0)).max()) == 0.0
+    with pytest.raises(ValueError, match="InteractiveTool: radius and stiffness"):
+        hf.Scene(mesh, (hf.InteractiveTool(0.0, k),)).compile()

@@ -19,10 +19,12 @@ Two layers, so the physics can be measured without a browser (experiments/bench_
   pause, reset).  The physics runs in its own thread at real time (``speed`` simulated time units
   per wall second; 1 = real time); the browser gets at most ``fps`` surface updates per second.
 
-The tool: penalty contact ``f_a = k (R − d) (x_a − c)/d`` on the config's tool nodes (and on the
-patch's surface points when a patch is active), exactly :class:`heartfem.effects.SphereTool`'s law
-with ``c`` the user's centre (interpolated linearly across each chunk so a jump of the mouse is
-not an impulse).  Reaction on the tool: ``−Σ f_a``.
+The tool: the config's :class:`heartfem.effects.SphereTool` (its radius, stiffness and node set)
+replaced by an :class:`heartfem.effects.InteractiveTool` — the same penalty contact
+``f_a = k (R − d) (x_a − c)/d`` on the tool nodes (and on the patch's surface points when a patch
+is active, through :meth:`heartfem.scene.Model.external_force`), with ``c`` the user's centre as a
+traced input (interpolated linearly across each chunk so a jump of the mouse is not an impulse).
+Reaction on the tool: ``−Σ f_a``.
 
 Compilations are counted (``jax.monitoring`` backend-compile events; :attr:`Session.compilations`)
 so a test can prove that moving the patch, or a new θ or Δt, compiles nothing.
@@ -42,11 +44,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import efg
-from ..effects import SphereTool
-from ..scene import Model, Scene
+from ..effects import InteractiveTool, SphereTool, ToolBound, resolve_nodes
+from ..scene import Scene
 from ..stepping import OK, REASONS, State
 
-__all__ = ["ViewError", "ViewOptions", "Session", "ViewApp", "compile_count", "serve"]
+__all__ = ["ViewError", "ViewOptions", "Session", "ViewApp", "compile_count", "serve", "free_port", "require_viser",
+           "warn_if_exposed", "start_server", "wait_until_stopped"]
 
 
 class ViewError(ValueError):
@@ -123,29 +126,6 @@ class ViewOptions:
 
 
 # ------------------------------------------------------------------------------ traced pieces
-def _tool_force(xl, c, R, k):
-    """SphereTool's penalty law at points ``xl (..., 3)`` for a traced centre ``c (3,)``."""
-    d = xl - jnp.reshape(c, (1,) * (xl.ndim - 1) + (3,))
-    r = jnp.sqrt(jnp.sum(d * d, axis=-1, keepdims=True))
-    safe = jnp.where(r > 0, r, 1.0)
-    return k * jnp.maximum(R - r, 0.0) * d / safe
-
-
-def _external(view, mask, R, k, x, v, t, c):
-    """The model's other effects plus the user's tool at ``c`` (mirrors Model.external_force)."""
-    base = Model.external_force(view, x, v, t)
-    N = view.n_fe
-    ft = _tool_force(x[:N], c, R, k) * mask
-    if view.patch is not None:
-        ft = ft * view.disc.active[:N]
-        ft = jnp.concatenate([ft, jnp.zeros_like(x[N:])])
-        surf = view.disc.surface
-        if surf is not None:
-            xs = surf.positions(x)
-            ft = ft + surf.spread(_tool_force(xs, c, R, k), x.shape[0])
-    return ft if base is None else base + ft
-
-
 def _maps_ns(maps, n_fe, capacity):
     """A stand-in :class:`heartfem.efg.Patch` for :func:`efg.activate` / :func:`efg.release` built
     from traced arrays (the Patch dataclass is not a pytree)."""
@@ -188,10 +168,7 @@ class Session:
         self.tool_radius = float(tool.radius) if tool else float(options.tool_radius)
         self.tool_stiffness = float(tool.stiffness) if tool else float(options.tool_stiffness)
         spec = tool.nodes if tool else "surface"
-        # the tool's node set through SphereTool's own resolution (bind checks it)
-        probe = SphereTool(self.tool_radius, self.tool_stiffness, (0.0,), ((0.0, 0.0, 0.0),), spec)
-        from ..effects import resolve_nodes  # the same node-spec rules as every effect
-        idx = resolve_nodes(mesh, probe.nodes, "SphereTool")
+        idx = resolve_nodes(mesh, spec, "InteractiveTool")  # the node-spec rules of every effect
         if idx.size == 0:
             raise ViewError(f"{cfg.source}: the tool's node set {spec!r} is empty")
         self.tool_nodes = np.asarray(idx)
@@ -205,12 +182,12 @@ class Session:
         self.mesh, self.X0 = mesh, X
         self.faces = np.asarray(mesh.boundary_faces(), np.int64)
         self.surface_nodes = np.unique(self.faces)
-        mask = np.zeros((mesh.n_nodes, 1))
-        mask[self.tool_nodes] = 1.0
         dtype = options.dtype
         if dtype == "float64" and not jax.config.jax_enable_x64:
             raise ViewError('--dtype float64 needs jax_enable_x64 (heartfem view enables it for float64)')
         self.dtype = jnp.dtype(dtype)
+        # the config's tool path replaced by the user-driven tool: its centre a traced input of the step
+        others = others + (InteractiveTool(self.tool_radius, self.tool_stiffness, tuple(start), spec),)
         base = Scene(mesh, others, density=cfg.material.density, damping=cfg.material.damping, dtype=dtype,
                      law=cfg.material.elastic_law(), formulation=cfg.material.formulation)
         self.refinement = None
@@ -224,7 +201,7 @@ class Session:
         if not getattr(self.model.integrator, "traces_disc", True) and options.patch:
             raise ViewError(f"the {self.integrator_name} integrator is bound to its discretization; the moving "
                             "patch needs an explicit scheme (semi_implicit, symplectic): use --no-patch")
-        self._mask = jnp.asarray(mask, self.dtype)
+        self._tool = next(b for b in self.model.bound if isinstance(b, ToolBound))
         self.n_fe = mesh.n_nodes
         if self.model.patch is not None:
             self._inactive = efg.inactive_patch(mesh, self.model.patch.refinement, density=cfg.material.density,
@@ -279,44 +256,40 @@ class Session:
                                    support_capacity=int(s[2]), surface_capacity=int(s[3]))
 
     def _build_functions(self):
-        model, R, k, mask = self.model, self.tool_radius, self.tool_stiffness, self._mask
+        model, tool = self.model, self._tool
         N = self.n_fe
         integ = model.integrator
 
         traces = self.traces
 
-        def bind(disc, c):
-            view = model.with_disc(disc)
-            view.external_force = lambda x, v, t: _external(view, mask, R, k, x, v, t, c)
-            return view
-
         def prepare(disc, params, dt, x, v, t):
             traces["prepare"] += 1
-            view = bind(disc, jnp.zeros(3, model.dtype))
-            return integ.init(view, State(x, v), params, dt, t)
+            with tool.driven(jnp.zeros(3, model.dtype)):
+                return integ.init(model.with_disc(disc), State(x, v), params, dt, t)
 
         def chunk(x, v, solver, params, dt, t, n, c0, c1, disc):
             """``n`` (traced) steps with the tool going from c0 to c1; then the health check and the
             tool's reaction (at c1)."""
             traces["chunk"] += 1
+            view = model.with_disc(disc)
+
             def body(i, carry):
                 x, v, t = carry
                 s = (i + 1).astype(model.dtype) / jnp.maximum(n, 1).astype(model.dtype)
-                view = bind(disc, c0 + s * (c1 - c0))
-                st, _, _ = integ.step(view, State(x, v), solver, params, dt, t)
+                with tool.driven(c0 + s * (c1 - c0)):  # the core effect, its centre traced
+                    st, _, _ = integ.step(view, State(x, v), solver, params, dt, t)
                 return st.x, st.v, t + dt
 
             x, v, t = jax.lax.fori_loop(0, n, body, (x, v, t))
-            view = bind(disc, c1)
             reason, elem = view.health(State(x, v))
-            f = _tool_force(x[:N], c1, R, k) * mask
-            if model.patch is not None:
-                f = f * disc.active[:N]
-                surf = disc.surface
-                reaction = -(jnp.sum(f, axis=0) + jnp.sum(_tool_force(surf.positions(x), c1, R, k) * surf.valid,
-                                                          axis=0))
-            else:
-                reaction = -jnp.sum(f, axis=0)
+            with tool.driven(c1):  # the reaction on the tool, −Σ f over its nodes and the patch's surface points
+                f = tool.force(x[:N], None, t)
+                if model.patch is not None:
+                    surf = disc.surface
+                    f = f * disc.active[:N]
+                    reaction = -(jnp.sum(f, axis=0) + jnp.sum(tool.contact(surf.positions(x)) * surf.valid, axis=0))
+                else:
+                    reaction = -jnp.sum(f, axis=0)
             return x, v, t, reason, elem, reaction
 
         self._prepare = jax.jit(prepare)
@@ -635,14 +608,9 @@ class ViewApp:
     """
 
     def __init__(self, session: Session, host: str = "127.0.0.1", port: int = 8080, speed: float | None = None):
-        import viser  # the optional [view] extra
-
         self.session = s = session
-        if port == 0:
-            port = _free_port(host)
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
-        self.host, self.port = host, self.server.get_port()
-        self.url = f"http://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{self.port}/"
+        self.server, self.port, self.url = start_server(host, port)
+        self.host = host
         self.loop = PhysicsLoop(s, speed=s.options.speed if speed is None else speed)
         self.updates = 0  # surface updates sent
         self.publish_log: list[tuple[float, int, float]] = []  # (wall time, steps, sim t) of each update
@@ -798,12 +766,52 @@ class ViewApp:
         self.server.stop()
 
 
-def _free_port(host: str) -> int:
+# ------------------------------------------------------------------------------ server helpers
+# shared by every browser view (heartfem view, identify view): one way to start, expose and stop
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port free on ``host`` now (what ``--port 0`` asks for)."""
     import socket
 
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
         sock.bind((host if host not in ("", "0.0.0.0") else "127.0.0.1", 0))
         return sock.getsockname()[1]
+
+
+def require_viser(command: str, extra: str = "heartfem[view]") -> None:
+    """Raise :class:`ViewError` (exit 2 at the command line) unless the optional viser is installed."""
+    try:
+        import viser  # noqa: F401
+    except ImportError as exc:
+        raise ViewError(f"{command} needs viser ({exc}); install it with: pip install '{extra}'") from None
+
+
+def warn_if_exposed(host: str, command: str) -> None:
+    """A warning when ``host`` lets other machines reach the app (anything but the loopback)."""
+    if host not in ("127.0.0.1", "localhost", "::1"):
+        warnings.warn(f"{command} is listening on {host}: anyone who can reach this machine can drive it",
+                      stacklevel=3)
+
+
+def start_server(host: str = "127.0.0.1", port: int = 8080):
+    """A viser server on ``host:port`` (``port`` 0: a free one) → ``(server, port, url)``; viser
+    serves its bundled client itself, nothing is fetched from the network."""
+    import viser  # the optional [view] extra
+
+    if not (0 <= int(port) < 65536):
+        raise ViewError(f"--port must be in 0..65535, got {port}")
+    server = viser.ViserServer(host=host, port=free_port(host) if port == 0 else int(port), verbose=False)
+    port = server.get_port()
+    return server, port, f"http://{'127.0.0.1' if host in ('0.0.0.0', '') else host}:{port}/"
+
+
+def wait_until_stopped(duration: float | None = None) -> None:
+    """Block until Ctrl-C, or for ``duration`` seconds (None: until Ctrl-C), then return."""
+    try:
+        end = None if duration is None else time.perf_counter() + duration
+        while end is None or time.perf_counter() < end:
+            time.sleep(0.2 if end is None else max(0.0, min(0.2, end - time.perf_counter())))
+    except KeyboardInterrupt:
+        pass
 
 
 # ------------------------------------------------------------------------------ the command
@@ -816,25 +824,16 @@ def serve(config=None, *, host: str = "127.0.0.1", port: int = 8080, options: Vi
     from .schema import x64
 
     options.check()
-    try:
-        import viser  # noqa: F401
-    except ImportError as exc:
-        raise ViewError(f"heartfem view needs viser ({exc}); install it with: pip install 'heartfem[view]'") from None
+    require_viser("heartfem view")
     cfg = load_config(config) if config else default_config()
-    if host not in ("127.0.0.1", "localhost", "::1"):
-        warnings.warn(f"heartfem view is listening on {host}: anyone who can reach this machine can drive it",
-                      stacklevel=2)
+    warn_if_exposed(host, "heartfem view")
     with x64(options.dtype == "float64"):
         out(f"heartfem view: compiling {cfg.name} ({cfg.source}) …")
         session = Session(cfg, options)
         app = ViewApp(session, host=host, port=port).start()
         out(f"heartfem view: open {app.url}  (Ctrl-C to stop)")
         try:
-            end = None if duration is None else time.perf_counter() + duration
-            while end is None or time.perf_counter() < end:
-                time.sleep(0.2 if end is None else max(0.0, min(0.2, end - time.perf_counter())))
-        except KeyboardInterrupt:
-            pass
+            wait_until_stopped(duration)
         finally:
             app.stop()
     out("heartfem view: stopped")
