@@ -145,6 +145,89 @@ def _p2_min_det(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
     return np.linalg.det(p2_jacobians(points, tets, checks)).min(axis=1)
 
 
+# Poisson ratio of the pseudo-elastic solid that carries the curved boundary into the interior:
+# near-incompressible keeps the boundary layer's volumes (the quality min/mean det J was best at
+# 0.45 of 0.3/0.45 on the coarse shells and LVs of docs/p2_meshing.md)
+_CURVE_NU = 0.45
+
+
+def _mid_stiffness(points: np.ndarray, tets: np.ndarray, n_vertices: int):
+    """Linear-elastic (E = 1, ν = :data:`_CURVE_NU`) stiffness of the straight-sided P2 mesh
+    ``points`` (N, 3), ``tets`` (E, 10), restricted to the mid-edge nodes: (3M, 3M) CSR over the
+    dofs ``3 (node − n_vertices) + component`` (the vertices are held, so their rows are not needed).
+    Degree-2 rule: exact for the quadratic-gradient products of a straight P2 tet."""
+    import scipy.sparse as sp
+
+    from .elements import p2_shape_grad
+
+    nu = _CURVE_NU
+    lam, mu = nu / ((1.0 + nu) * (1.0 - 2.0 * nu)), 0.5 / (1.0 + nu)
+    bary, w = tet_rule(2)
+    dN = p2_shape_grad(bary)[:, 4:, :]  # (q, 6, 3): the mid-node functions only
+    J = p2_jacobians(points, tets, bary)  # (E, q, 3, 3), constant on a straight tet
+    G = np.einsum("qkj,eqji->eqki", dN, np.linalg.inv(J))  # (E, q, 6, 3) ∇N [1/length]
+    wq = np.abs(np.linalg.det(J)) * w / 6.0  # (E, q) volume weights
+    E = len(tets)
+    Gw = (G * wq[:, :, None, None]).reshape(E, len(w), 18)
+    M = np.einsum("eqa,eqb->eab", Gw, G.reshape(E, len(w), 18)).reshape(E, 6, 3, 6, 3)  # Σ w G_ai G_bj
+    lap = np.einsum("eakbk->eab", M)
+    Ke = lam * M + mu * M.transpose(0, 1, 4, 3, 2) + mu * lap[:, :, None, :, None] * np.eye(3)[None, None, :, None, :]
+    dof = (3 * (tets[:, 4:, None] - n_vertices) + np.arange(3)).reshape(E, 18)
+    n = 3 * (len(points) - n_vertices)
+    return sp.csr_matrix((Ke.reshape(E, 324).ravel(), (np.repeat(dof, 18, axis=1).ravel(), np.tile(dof, (1, 18)).ravel())),
+                         shape=(n, n))
+
+
+def _pcg(A, b: np.ndarray, precond, rtol: float = 1e-10, maxiter: int | None = None) -> np.ndarray:
+    """Preconditioned conjugate gradients for SPD ``A`` from x = 0, to ``|r| ≤ rtol |b|``."""
+    x = np.zeros_like(b)
+    r = b.copy()
+    nb = np.linalg.norm(b)
+    if nb == 0.0:
+        return x
+    z = precond(r)
+    d = z.copy()
+    rz = r @ z
+    for _ in range(maxiter or 10 * len(b)):
+        Ad = A @ d
+        alpha = rz / (d @ Ad)
+        x += alpha * d
+        r -= alpha * Ad
+        if np.linalg.norm(r) <= rtol * nb:
+            break
+        z = precond(r)
+        rz, rz_old = r @ z, rz
+        d = z + (rz / rz_old) * d
+    return x
+
+
+def _interior_response(points: np.ndarray, tets: np.ndarray, n_vertices: int, fixed: np.ndarray):
+    """``solve(D (F, 3)) → (M − F, 3)``: the displacements of the free mid nodes (every mid node
+    not in ``fixed``, in increasing order) of the pseudo-elastic solid of :func:`_mid_stiffness`
+    whose fixed mid nodes ``fixed`` (F,) (indices among the mid nodes) move by ``D`` and whose
+    vertices stay; and the free mid-node indices.  Conjugate gradients preconditioned by the
+    inverse 3×3 node blocks (a sparse LU of the 3D system fills badly: 250 s at 27k tets)."""
+    K = _mid_stiffness(points, tets, n_vertices)
+    m = K.shape[0] // 3
+    is_fixed = np.zeros(m, dtype=bool)
+    is_fixed[fixed] = True
+    free = np.flatnonzero(~is_fixed)
+    if len(free) == 0:
+        return (lambda D: np.zeros((0, 3))), free
+    fd = (3 * free[:, None] + np.arange(3)).ravel()
+    bd = (3 * np.asarray(fixed)[:, None] + np.arange(3)).ravel()
+    Kff = K[fd][:, fd].tocsr()
+    Kfb = K[fd][:, bd].tocsr()
+    blocks = np.stack([np.stack([Kff[fd_i::3][:, fd_j::3].diagonal() for fd_j in range(3)], axis=-1)
+                       for fd_i in range(3)], axis=1)  # (M − F, 3, 3) diagonal node blocks
+    inv = np.linalg.inv(blocks)
+
+    def precond(r):
+        return np.einsum("nij,nj->ni", inv, r.reshape(-1, 3)).ravel()
+
+    return (lambda D: _pcg(Kff, -(Kfb @ np.asarray(D).ravel()), precond).reshape(-1, 3)), free
+
+
 def _check_quadratic(points: np.ndarray, tets: np.ndarray) -> dict:
     """Check a (E, 10) mesh's mid-edge nodes; return the edge → mid-node map and curved volumes.
 
@@ -523,17 +606,28 @@ class TetMesh:
 
     # ---------------------------------------------------------------- order conversion
 
-    def to_quadratic(self, project=None) -> TetMesh:
+    def to_quadratic(self, project=None, *, interior: str | None = "elastic") -> TetMesh:
         """The same mesh with 10-node tets: a mid node on every edge, shared by its tets.
 
         New nodes are numbered after the existing ones, in the order of :meth:`edges`; mid nodes
         sit at the chord midpoints unless ``project`` moves those of boundary edges:
         ``project(mid (M, 3), a (M, 3), b (M, 3)) → (M, 3)`` gets, for every edge of a boundary
         face, the chord midpoint and the two end positions and returns the new positions (e.g. on
-        the true curved surface the ends lie on; unchanged rows stay on the chord).  Where a
-        curved tet would fold (det J ≤ 0 somewhere: a mesh too coarse for its surface's
-        curvature), the projected mid nodes of the folding tets are moved back toward their
-        chords in steps of 1/8 until none folds, with a warning naming how many moved.
+        the true curved surface the ends lie on; unchanged rows stay on the chord).
+
+        ``interior="elastic"`` (default) carries the boundary's curving into the body, as curved-mesh
+        generators do (Persson & Peraire 2009; Xie et al. 2013): the interior mid nodes move as a
+        linear-elastic solid (ν = 0.45, on the straight-sided P2 mesh, every vertex held) whose
+        boundary mid nodes are displaced from their chords to the projected positions — one sparse
+        LU solve.  A projected surface edge then no longer folds the thin tets under it (on an
+        8×4×1 LV and a 72-tet sphere shell no boundary mid node has to give up its surface; the
+        smallest det J / mean det J per tet rises, docs/p2_meshing.md).  ``interior=None`` keeps
+        the interior mid nodes on their chords.  Only where a curved tet would still fold (det J ≤ 0
+        at a vertex, the centroid or a degree-2/3 rule point: a mesh too coarse for its surface's
+        curvature), as a last resort, the projected mid nodes of the folding tets are moved back
+        toward their chords in steps of 1/8 (the interior re-solved) until none folds, with a
+        warning naming how many moved.  Without ``project`` (or when it moves nothing) every mid
+        node is a chord midpoint.
 
         Sets: face sets keep their triangles (their implied node sets gain the faces' mid nodes);
         any other node set gains the mid nodes of the edges with both ends in the set, except
@@ -541,10 +635,12 @@ class TetMesh:
 
         Raises:
             MeshError: for a mesh that is already quadratic, a ``project`` result of the wrong
-                shape or non-finite, or curved tets that fold (det J ≤ 0).
+                shape or non-finite, an unknown ``interior``, or curved tets that fold (det J ≤ 0).
         """
         if self.order == 2:
             raise MeshError("to_quadratic: the mesh is already quadratic")
+        if interior not in ("elastic", None):
+            raise MeshError(f"to_quadratic: interior must be 'elastic' or None, got {interior!r}")
         edges = self.edges()
         p = self.points
         mid = 0.5 * (p[edges[:, 0]] + p[edges[:, 1]])
@@ -562,13 +658,20 @@ class TetMesh:
         local = np.sort(self.tets[:, P2_EDGES], axis=2).reshape(-1, 2)
         eid = lookup_rows(edges, local).reshape(-1, 6)
         tets = np.concatenate([self.tets, n + eid], axis=1)
-        if project is not None and len(bidx):
-            chord = mid[bidx].copy()
+        if project is not None and len(bidx) and np.any(new != mid[bidx]):
+            chord = mid.copy()
+            disp = new - chord[bidx]
+            solve = None
+            if interior == "elastic":
+                solve, free = _interior_response(np.concatenate([p, chord]), tets, n, bidx)
             beta = np.ones(len(bidx))
             where = np.full(len(edges), -1, dtype=np.int64)
             where[bidx] = np.arange(len(bidx))
             for _ in range(9):
-                mid[bidx] = chord + beta[:, None] * (new - chord)
+                mid = chord.copy()
+                mid[bidx] += beta[:, None] * disp
+                if solve is not None:
+                    mid[free] += solve(beta[:, None] * disp)
                 bad = np.flatnonzero(~(_p2_min_det(np.concatenate([p, mid]), tets) > 0))
                 if len(bad) == 0:
                     break

@@ -446,8 +446,9 @@ def from_surfaces(
         if order == 1:
             return out
         mesh, info = out if return_info else (out, None)
-        proj = smooth_projector(mesh) if isinstance(project, str) and project == "smooth" else project
-        mesh = mesh.to_quadratic(proj)
+        if isinstance(project, str) and project == "smooth":
+            project = smooth_projector(mesh, surfaces={"ENDO": endo, "EPI": epi})
+        mesh = mesh.to_quadratic(project)
         return (mesh, info) if return_info else mesh
     except MeshError as exc:
         if log is not None and not verbose:
@@ -519,17 +520,120 @@ def _from_surfaces(endo, epi, t0, n_elements, tolerance, max_tries, angle, optim
     return (mesh, info) if return_info else mesh
 
 
-def smooth_projector(mesh: TetMesh, sets=("ENDO", "EPI")):
-    """A ``project`` callable for :meth:`TetMesh.to_quadratic` that curves the edges of the face
-    sets ``sets`` onto a smooth surface through their vertices.
+def _closest_on_triangles(q: np.ndarray, V: np.ndarray, T: np.ndarray, k: int = 16):
+    """Closest points of ``q`` (M, 3) on the triangulation (V, T): the triangle index (M,) and the
+    barycentric coordinates (M, 3) of the closest point (Ericson's region test on the ``k``
+    triangles with the nearest centroids)."""
+    from scipy.spatial import cKDTree
 
-    Each vertex of a set gets the area-weighted normal ``n`` of the set's faces around it; an edge
-    (a, b) of a face of the set gets its mid node at the midpoint of the cubic Hermite curve whose
-    tangents at a and b are orthogonal to ``n_a`` and ``n_b`` (the edge curve of Vlachos et al.'s
-    curved PN triangles): ``(a + b)/2 − (w_ab n_a + w_ba n_b)/8`` with ``w_ab = (b − a)·n_a``.  On a
-    sphere of radius R this is the chord midpoint moved out by ``L²/(8R)``, the arc's sagitta to
-    leading order.  Edges on a set's open rim (the LV's base ring, where the wall meets the flat
-    base) and edges of other sets stay straight.
+    k = min(k, len(T))
+    _, cand = cKDTree(V[T].mean(axis=1)).query(q, k=k)
+    cand = np.asarray(cand).reshape(len(q), k)
+    best_d = np.full(len(q), np.inf)
+    best_t = np.zeros(len(q), dtype=np.int64)
+    best_u = np.zeros((len(q), 3))
+    for j in range(k):
+        t = T[cand[:, j]]
+        a, b, c = V[t[:, 0]], V[t[:, 1]], V[t[:, 2]]
+        u = _closest_bary(q, a, b, c)
+        d = np.linalg.norm(q - (u[:, :1] * a + u[:, 1:2] * b + u[:, 2:] * c), axis=1)
+        better = d < best_d
+        best_d[better], best_t[better], best_u[better] = d[better], cand[better, j], u[better]
+    return best_t, best_u
+
+
+def _closest_bary(p, a, b, c):
+    """(M, 3) barycentric coordinates of the points of triangles (a, b, c) closest to ``p``."""
+    ab, ac = b - a, c - a
+    d1, d2 = np.einsum("ij,ij->i", ab, p - a), np.einsum("ij,ij->i", ac, p - a)
+    d3, d4 = np.einsum("ij,ij->i", ab, p - b), np.einsum("ij,ij->i", ac, p - b)
+    d5, d6 = np.einsum("ij,ij->i", ab, p - c), np.einsum("ij,ij->i", ac, p - c)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        den = va + vb + vc
+        v, w = vb / den, vc / den  # inside the face
+        u = np.stack([1.0 - v - w, v, w], axis=1)
+        t_ab = d1 / (d1 - d3)
+        t_ac = d2 / (d2 - d6)
+        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+    regions = [  # later regions override earlier ones; the vertex regions last
+        ((vc <= 0) & (d1 >= 0) & (d3 <= 0), lambda: np.stack([1 - t_ab, t_ab, 0 * t_ab], 1)),
+        ((vb <= 0) & (d2 >= 0) & (d6 <= 0), lambda: np.stack([1 - t_ac, 0 * t_ac, t_ac], 1)),
+        ((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), lambda: np.stack([0 * t_bc, 1 - t_bc, t_bc], 1)),
+        ((d1 <= 0) & (d2 <= 0), lambda: np.tile([1.0, 0.0, 0.0], (len(p), 1))),
+        ((d3 >= 0) & (d4 <= d3), lambda: np.tile([0.0, 1.0, 0.0], (len(p), 1))),
+        ((d6 >= 0) & (d5 <= d6), lambda: np.tile([0.0, 0.0, 1.0], (len(p), 1))),
+    ]
+    for mask, value in regions:
+        if mask.any():
+            u[mask] = value()[mask]
+    return u
+
+
+def _vertex_normals(V: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """(V, 3) unit vertex normals of an oriented triangulation by Max's (1999) weights
+    ``Σ (e1 × e2) / (|e1|² |e2|²)`` over each vertex's corners (exact for vertices on a sphere)."""
+    n = np.zeros_like(V)
+    for k in range(3):
+        i, j, l = T[:, k], T[:, (k + 1) % 3], T[:, (k + 2) % 3]
+        e1, e2 = V[j] - V[i], V[l] - V[i]
+        np.add.at(n, i, np.cross(e1, e2) / (np.sum(e1**2, 1) * np.sum(e2**2, 1))[:, None])
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def _phong(q: np.ndarray, V: np.ndarray, T: np.ndarray, N: np.ndarray) -> np.ndarray:
+    """The points of the Phong surface (Boubekeur & Alexa 2008, shape factor ½) of (V, T) with
+    vertex normals N at the closest points of ``q`` (M, 3): with ``p = Σ uᵢ Vᵢ`` the closest point
+    on the flat triangles, ``p − ½ Σ uᵢ ((p − Vᵢ)·Nᵢ) Nᵢ``.  The shape factor ½ makes it agree with
+    a smooth surface to second order (the flat triangles' sagitta removed) when the normals are
+    the surface's; it passes through the vertices."""
+    t, u = _closest_on_triangles(q, V, T)
+    tri = T[t]
+    p = np.einsum("mk,mkd->md", u, V[tri])
+    h = np.einsum("mkd,mkd->mk", p[:, None, :] - V[tri], N[tri])
+    return p - 0.5 * np.einsum("mk,mk,mkd->md", u, h, N[tri])
+
+
+def _phong_curve(q: np.ndarray, loop_pts: np.ndarray) -> np.ndarray:
+    """The points of the Phong curve (shape factor ½) of the closed polyline ``loop_pts`` (L, 3),
+    with central-difference tangents, at the closest points of ``q`` (M, 3)."""
+    A, B = loop_pts, np.roll(loop_pts, -1, axis=0)
+    tang = np.roll(loop_pts, -1, axis=0) - np.roll(loop_pts, 1, axis=0)
+    tang /= np.linalg.norm(tang, axis=1, keepdims=True)
+    TA, TB = tang, np.roll(tang, -1, axis=0)
+    ab = B - A
+    s = np.clip(np.einsum("mld,ld->ml", q[:, None, :] - A[None], ab) / np.sum(ab**2, 1), 0.0, 1.0)  # (M, L)
+    p = A[None] + s[..., None] * ab[None]
+    j = np.argmin(np.linalg.norm(q[:, None, :] - p, axis=2), axis=1)
+    r = np.arange(len(q))
+    s, p = s[r, j], p[r, j]
+    a, b, ta, tb = A[j], B[j], TA[j], TB[j]
+    pa = a + np.einsum("md,md->m", p - a, ta)[:, None] * ta  # p projected on the tangent line at a
+    pb = b + np.einsum("md,md->m", p - b, tb)[:, None] * tb
+    return p + 0.5 * ((1.0 - s)[:, None] * (pa - p) + s[:, None] * (pb - p))
+
+
+def smooth_projector(mesh: TetMesh, sets=("ENDO", "EPI"), surfaces=None):
+    """A ``project`` callable for :meth:`TetMesh.to_quadratic` that curves the edges of the face
+    sets ``sets`` onto a smooth surface.
+
+    ``surfaces`` (a mapping set name → triangulated surface, as :func:`from_surfaces` takes them:
+    the surfaces the mesh was built from) puts each mid node on the smooth surface *through the
+    input*: the Phong surface (shape factor ½) of the input triangulation with its vertex normals
+    (Max's weights), at the point closest to the edge's Hermite midpoint (below); the edges of a
+    set's open rim go onto the Phong curve of the input's rim loop (for a planar rim, in its plane:
+    the flat base stays flat).  On a finely triangulated true LV this puts the mid nodes within
+    ~0.01 mm of the true surfaces, where the vertex-normal estimate below misses by 0.5 mm RMS at
+    400 tets (docs/p2_meshing.md).  A set without a surface falls back to the estimate below.
+
+    Without ``surfaces``: each vertex of a set gets the area-weighted normal ``n`` of the set's
+    faces around it (the mesh's own, coarse faces); an edge (a, b) of a face of the set gets its mid
+    node at the midpoint of the cubic Hermite curve whose tangents at a and b are orthogonal to
+    ``n_a`` and ``n_b`` (the edge curve of Vlachos et al.'s curved PN triangles):
+    ``(a + b)/2 − (w_ab n_a + w_ba n_b)/8`` with ``w_ab = (b − a)·n_a``.  On a sphere of radius R this
+    is the chord midpoint moved out by ``L²/(8R)``, the arc's sagitta to leading order.  Edges on a
+    set's open rim (the LV's base ring, where the wall meets the flat base) and edges of other sets
+    stay straight.
     """
     pts = np.asarray(mesh.points, np.float64)
     where = {}
@@ -545,11 +649,26 @@ def smooth_projector(mesh: TetMesh, sets=("ENDO", "EPI")):
         uniq, counts = np.unique(edges, axis=0, return_counts=True)
         rim = np.zeros(len(pts), bool)
         rim[uniq[counts == 1].ravel()] = True
-        for (i, j) in uniq[~(rim[uniq[:, 0]] & rim[uniq[:, 1]])]:
-            na = normal[i] / np.linalg.norm(normal[i])
-            nb = normal[j] / np.linalg.norm(normal[j])
-            a, b = pts[i], pts[j]
-            where[(tuple(a), tuple(b))] = 0.5 * (a + b) - (np.dot(b - a, na) * na + np.dot(a - b, nb) * nb) / 8.0
+        on_rim = rim[uniq[:, 0]] & rim[uniq[:, 1]]
+        i, j = uniq[:, 0], uniq[:, 1]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            nrm = normal / np.linalg.norm(normal, axis=1, keepdims=True)
+        a, b, na, nb = pts[i], pts[j], nrm[i], nrm[j]
+        hermite = 0.5 * (a + b) - (np.einsum("md,md->m", b - a, na)[:, None] * na
+                                   + np.einsum("md,md->m", a - b, nb)[:, None] * nb) / 8.0
+        target = np.where(on_rim[:, None], 0.5 * (a + b), hermite)
+        surf = None if surfaces is None else surfaces.get(name)
+        if surf is not None:
+            V, T = _as_surface(surf, name)
+            inner = ~on_rim
+            if inner.any():
+                target[inner] = _phong(hermite[inner], V, T, _vertex_normals(V, T))
+            if on_rim.any():
+                target[on_rim] = _phong_curve(0.5 * (a + b)[on_rim], V[_open_loop(T, name)])
+        for r in range(len(uniq)):
+            if surf is None and on_rim[r]:
+                continue
+            where[(tuple(a[r]), tuple(b[r]))] = target[r]
 
     def project(mid, a, b):
         out = np.array(mid, dtype=np.float64)

@@ -205,3 +205,53 @@ def test_gmsh_output_kept_off_the_terminal_and_progress_per_try(capfd, tmp_path)
 
     with pytest.raises(ResourceError, match="a mesh of 100,000,000 tets needs ≈ .* of memory"):
         from_surfaces(endo, epi, n_elements=100_000_000)
+
+
+def _spheroid_distance(p, r_s, r_l):
+    """Distance of points p (n, 3) to the spheroid (ρ/r_s)² + (z/r_l)² = 1 (Newton on the meridian)."""
+    rho, z = np.hypot(p[:, 0], p[:, 1]), p[:, 2]
+    t = np.arctan2(rho / r_s, z / r_l)
+    for _ in range(30):
+        s, c = np.sin(t), np.cos(t)
+        f = (r_s * s - rho) * r_s * c - (r_l * c - z) * r_l * s
+        df = (r_s * c) ** 2 + (r_l * s) ** 2 - (r_s * s - rho) * r_s * s - (r_l * c - z) * r_l * c
+        t -= f / df
+    return np.hypot(r_s * np.sin(t) - rho, r_l * np.cos(t) - z)
+
+
+def test_quadratic_boundary_on_the_true_surfaces():
+    """P2 from finely triangulated true ellipsoids, as identify's fit builds it (400 tets, order 2):
+    the mid nodes go onto the smooth surface through the INPUT triangulation (its Phong surface),
+    not onto one estimated from the coarse mesh's own normals, and the body carries the curving.
+    Measured (docs/p2_meshing.md; gmsh's mesh varies a little from run to run): the curved ENDO/EPI
+    faces, sampled at 15 points each, are within 0.05/0.02 mm RMS of the true ellipsoids (the old
+    vertex-normal projector: 0.32–0.43/0.21–0.23 mm); the mid nodes within 0.0003 mm (old: 0.5–0.6
+    mm RMS, 1.5–2.5 mm max); what is left is P2's own interpolation error on the apex faces, whose
+    edges (17–23 mm) are twice the endocardium's apical radius of curvature (10.4 mm)."""
+    import warnings
+
+    from identify.geometry import point_to_surface
+
+    from heartfem.elements import tri6_shape
+
+    axes = {"ENDO": (25.0, 60.0), "EPI": (35.0, 70.0)}  # identify.config.HUMAN_LV
+    surf = _surfaces(lv_mesh(axes["ENDO"], axes["EPI"], 15.0, n_circ=96, n_long=48, n_trans=1))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no mid node pulled back toward its chord
+        mesh = from_surfaces(*surf, n_elements=400, order=2)
+    bary = np.array([(i / 4, j / 4, 1 - (i + j) / 4) for i in range(5) for j in range(5 - i)])
+    for (name, (r_s, r_l)), (V, T) in zip(axes.items(), surf):
+        f6 = mesh.face_set_quadratic(name)
+        samples = np.einsum("sk,fkd->fsd", tri6_shape(bary), mesh.points[f6]).reshape(-1, 3)
+        d = _spheroid_distance(samples, r_s, r_l)
+        assert np.sqrt(np.mean(d**2)) < 0.1, name  # old: 0.21–0.43 mm
+        assert d.max() < 1.2, name  # old: 1.3–3.0 mm
+        mids = np.unique(f6[:, 3:])
+        assert _spheroid_distance(mesh.points[mids], r_s, r_l).max() < 0.005, name  # old: 1.2–2.5 mm
+        assert point_to_surface(mesh.points[mids], V, T).max() < 0.03, name  # the input's own sagitta: 0.013 mm
+    rim = np.intersect1d(mesh.face_set_nodes("BASE"), mesh.face_set_nodes("ENDO"))
+    assert np.abs(mesh.points[mesh.face_set_nodes("BASE"), 2] - 15.0).max() < 1e-6  # the base stays flat
+    assert len(rim) == 2 * len(np.intersect1d(mesh.face_set("BASE"), mesh.face_set("ENDO")))  # mid nodes included
+    r_rim = np.hypot(*mesh.points[rim, :2].T)
+    # on the rim's circle (the vertices on the input's 96-gon: its sagitta is 0.013 mm); old: 0.9 mm
+    assert np.abs(r_rim - 25.0 * np.sqrt(1 - (15.0 / 60.0) ** 2)).max() < 0.02

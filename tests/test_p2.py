@@ -265,6 +265,55 @@ def test_lv_mid_edge_nodes_on_the_true_surfaces():
     assert np.abs(np.sum(q**2, axis=1) - 1).max() < 1e-12
 
 
+def _min_det_and_quality(mesh):
+    """(E,) smallest det J at _p2_min_det's check points, and that over the mean det J per tet."""
+    from heartfem.elements import p2_jacobians
+    from heartfem.mesh import _p2_min_det
+
+    bary, w = tet_rule(3)  # det J is cubic: exact mean
+    det = _p2_min_det(mesh.points, mesh.tets)
+    return det, det / (np.linalg.det(p2_jacobians(mesh.points, mesh.tets, bary)) @ w)
+
+
+@pytest.mark.parametrize("case", ["sphere shell", "coarse LV"])
+def test_projected_mid_nodes_stay_on_the_surface_and_no_tet_folds(case):
+    """The curved boundary is carried into the body (to_quadratic's elastic interior): on meshes so
+    coarse that the old fold guard pulled most boundary mid nodes back to their chords (54 of 72 on
+    the 72-tet sphere shell, 112 of 192 on the 8×4×1 LV), every one stays on its surface, no tet
+    folds, and the worst tet's min/mean det J is no longer ~0 (docs/p2_meshing.md)."""
+    import warnings
+
+    from heartfem.shapes import ellipsoid_projector
+
+    if case == "sphere shell":
+        lin, sets, polar = ellipsoid_shell(0, outer=(1.0, 1.0, 1.0)), {"OUTER": (1.0,) * 3, "INNER": (0.6,) * 3}, 0
+        q_min = 0.4  # measured 0.454 (chords inside: 0.000, 54 pulled back)
+    else:
+        lin, polar = lv_ellipsoid(8, 4, 1), 2
+        sets = {"ENDO": (LV_ENDO[0], LV_ENDO[0], LV_ENDO[1]), "EPI": (LV_EPI[0], LV_EPI[0], LV_EPI[1])}
+        q_min = 0.1  # measured 0.114 (chords inside: 0.067, 112 pulled back)
+    project = ellipsoid_projector(list(sets.values()), polar)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no mid node is moved back
+        mesh = lin.to_quadratic(project)
+    for name, axes in sets.items():
+        mids = np.setdiff1d(mesh.face_set_nodes(name), np.unique(mesh.face_set(name)))
+        q = mesh.points[mids] / np.asarray(axes)
+        r = np.linalg.norm(q, axis=1)
+        assert np.abs(r - 1.0).max() * max(axes) < 1e-9, name  # on the ellipsoid (to ~roundoff)
+    det, quality = _min_det_and_quality(mesh)
+    assert det.min() > 0 and quality.min() > q_min
+    assert np.array_equal(mesh.to_linear().points, lin.points)  # the vertices never move
+    # the old guard (interior mid nodes on their chords) had to give up most of the boundary
+    with pytest.warns(UserWarning, match=r"to_quadratic: (54 of 72|112 of 192) projected mid-edge nodes were moved"):
+        old = lin.to_quadratic(project, interior=None)
+    assert _min_det_and_quality(old)[1].min() < quality.min()
+    # nothing projected: chords everywhere, interior included
+    assert np.allclose(lin.to_quadratic().total_volume(), lin.total_volume(), rtol=1e-12)
+    with pytest.raises(MeshError, match="interior must be 'elastic' or None"):
+        lin.to_quadratic(project, interior="laplace")
+
+
 # -------------------------------------------------------------- I/O
 
 
