@@ -14,10 +14,13 @@ All generators are deterministic (no randomness, fixed node and tet order) and r
 :class:`~heartfem.mesh.TetMesh` with the node and face sets documented per function.
 
 ``order=2`` gives quadratic (10-node) tets: the linear mesh's nodes keep their numbers and a mid
-node is added on every edge (:meth:`TetMesh.to_quadratic`).  Mid nodes of edges on a curved
-boundary are put ON the true ellipsoid, at the mean ellipsoidal coordinates (polar angle t,
-azimuth s) of the edge's ends (:func:`ellipsoid_projector`), not on the chord; edges in the
-flat base plane and interior edges stay straight (their chord midpoint is exact or harmless).
+node is added on every edge (:meth:`TetMesh.to_quadratic`).  The LV walls
+(:func:`truncated_ellipsoid_wall`, :func:`lv_ellipsoid`) are isoparametric: every mid node, interior
+ones too, sits at the parameter map's image of its edge's mean (α, u, s), so the boundary mid nodes
+lie on the true ellipsoids and the curved tets bend through the wall with them (none folds, however
+coarse).  :func:`ellipsoid_shell` puts only the mid nodes of curved-boundary edges on the true
+ellipsoid, at the mean ellipsoidal coordinates (polar angle t, azimuth s) of the edge's ends
+(:func:`ellipsoid_projector`), interior edges straight.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from .resources import BYTES_PER_TET, check_memory
 __all__ = [
     "column",
     "lv_ellipsoid",
+    "truncated_ellipsoid_wall",
     "ellipsoid_shell",
     "ellipsoid_shell_volume",
     "truncated_ellipsoid_volume",
@@ -293,73 +297,128 @@ def lv_ellipsoid(
 ) -> TetMesh:
     """Idealised left ventricle of the Land et al. 2015 benchmark (MODEL.md §8), in mm.
 
-    The wall between the truncated prolate ellipsoids ``x = r_s sin t cos s, y = r_s sin t sin s,
-    z = r_l cos t`` with endocardium (r_s, r_l) = (7, 17), epicardium (10, 20), base plane z = 5,
-    apex at negative z. Structured in (α, u, s): α ∈ [0, 1] transmural, r_s(α) = 7 + 3α,
-    r_l(α) = 17 + 3α; u ∈ [0, 1] from apex (t = π) to base (t_base(α) = arccos(5 / r_l(α)));
-    s = 2πk / n_circ. The u levels are equally spaced in arc length along each meridian (not in
-    t), which makes the longitudinal edges uniform from apex to base: uniform t would shrink them
-    near the apex by the ratio of the meridian speeds r_s/r_l there (for ``LV_35K`` the worst
-    aspect ratio is 3.9 with arc-length spacing, 5.7 with uniform t). Endo and epi nodes lie on
-    their ellipsoids to round-off, base nodes have z = 5 exactly, apex nodes lie on the z axis.
-    The apex prisms meet at the axis edge with a dihedral angle of 360°/n_circ, which bounds the
-    smallest dihedral angle (7.5° for ``LV_35K``) and makes the first ring's circumferential
-    edges the shortest of the mesh.
+    :func:`truncated_ellipsoid_wall` with endocardium (r_s, r_l) = (7, 17), epicardium (10, 20)
+    and base plane z = 5 (:data:`LV_ENDO`, :data:`LV_EPI`, :data:`LV_BASE_Z`), apex at negative z.
 
     Tet count: n_trans · n_circ · (6 (n_long − 1) + 3) (the apex hexes are 3-tet prisms); the
     default is 1326 tets, near the paper's 1352. ``LV_35K`` gives 35,136 tets.
 
     Args:
-        n_circ: circumferential cells (≥ 3).
-        n_long: longitudinal cells, apex to base (≥ 1).
-        n_trans: transmural cells (≥ 1).
+        n_circ, n_long, n_trans, order: as :func:`truncated_ellipsoid_wall`.
         level: refinement shortcut: multiplies all three counts by 2**level, so
             ``lv_ellipsoid(level=k)`` has (13, 9, 2) · 2^k cells (1326, 10,920, 88,608 tets for
             k = 0, 1, 2) and ``lv_ellipsoid(n_trans=1, level=k)`` refines a one-layer wall.
-        order: 1, or 2 for 10-node tets whose ENDO and EPI mid-edge nodes lie on the true
-            ellipsoids (module docstring), so the curved wall's volume converges at O(h⁴).
+
+    Returns:
+        :func:`truncated_ellipsoid_wall`'s mesh. ``cavity_volume(mesh, "ENDO")`` converges to
+        2492.13 mm³ and the wall volume to 3234.73.
+    """
+    if level is not None:
+        f = 2 ** _check_count("level", level, 0)
+        n_circ, n_long, n_trans = (_check_count(k, v, m) * f for k, v, m in
+                                   (("n_circ", n_circ, 3), ("n_long", n_long, 1), ("n_trans", n_trans, 1)))
+    return truncated_ellipsoid_wall(LV_ENDO, LV_EPI, LV_BASE_Z, n_circ, n_long, n_trans, order=order,
+                                    name="lv_ellipsoid")
+
+
+def truncated_ellipsoid_wall(
+    endo,
+    epi,
+    base_z: float,
+    n_circ: int,
+    n_long: int,
+    n_trans: int,
+    *,
+    order: int = 1,
+    u_levels=None,
+    name: str = "truncated_ellipsoid_wall",
+) -> TetMesh:
+    """A left-ventricle wall between two truncated prolate ellipsoids [mm], structured.
+
+    The wall ``x = r_s sin t cos s, y = r_s sin t sin s, z = r_l cos t`` with the endocardium
+    (r_s, r_l) = ``endo`` and the epicardium ``epi``, cut by the base plane z = ``base_z``
+    (|base_z| < endo r_l), apex at negative z. Structured in (α, u, s): α ∈ [0, 1] transmural,
+    (r_s, r_l)(α) linear between endo and epi; u ∈ [0, 1] from the apex (t = π) to the base
+    (t_base(α) = arccos(base_z / r_l(α))); s = 2πk / n_circ. The u levels are equally spaced in
+    arc length along each meridian (not in t), which makes the longitudinal edges uniform from
+    apex to base: uniform t would shrink them near the apex by the ratio of the meridian speeds
+    r_s/r_l there (for ``LV_35K`` the worst aspect ratio is 3.9 with arc-length spacing, 5.7 with
+    uniform t). Endo and epi nodes lie on their ellipsoids to round-off, base nodes have z =
+    base_z exactly, apex nodes lie on the z axis. The apex prisms meet at the axis edge with a
+    dihedral angle of 360°/n_circ, which bounds the smallest dihedral angle (7.5° for ``LV_35K``).
+
+    ``order=2`` places every mid-edge node — interior ones too — at the map's image of the mean
+    (α, u, s) of the edge's ends (the azimuth's mean the short way round; an apex end takes the
+    other end's azimuth): the quadratic tets are the isoparametric interpolation of the smooth
+    wall map, so ENDO and EPI mid nodes lie on the true ellipsoids, BASE mid nodes on the plane,
+    and the curved tets follow the wall's curvature through its thickness instead of folding where
+    only their boundary edges bend (the wall volume converges at O(h⁴)).
+
+    Args:
+        endo, epi: (r_s, r_l) of the two ellipsoids, 0 < endo < epi componentwise.
+        base_z: the base plane.
+        n_circ: circumferential cells (≥ 3); n_long: apex to base (≥ 1); n_trans: transmural (≥ 1).
+        order: 1 (4-node tets) or 2 (10-node tets, above).
+        u_levels: (n_long + 1,) increasing fractions of the meridian arc from 0 (apex) to 1 (base)
+            for the rings (default: uniform), e.g. finer toward a clamped base.
 
     Returns:
         A mesh whose nodes are numbered by α level, each level starting with its apex node then
-        rings from apex to base. Sets: face sets and node sets "ENDO" (α = 0), "EPI" (α = 1),
-        "BASE" (z = 5); node set "APEX" (the n_trans + 1 apex nodes, on the z axis).
-        ``cavity_volume(mesh, "ENDO")`` converges to 2492.13 mm³ and the wall volume to 3234.73.
+        rings from apex to base (the mid nodes of ``order=2`` follow, in :meth:`TetMesh.edges`
+        order). Sets: face sets and node sets "ENDO" (α = 0), "EPI" (α = 1), "BASE" (z = base_z);
+        node set "APEX" (the n_trans + 1 apex nodes, on the z axis).
+
+    Raises:
+        ValueError: for counts below their minimum, an order other than 1 or 2, or radii that do
+            not nest.
     """
     n_circ = _check_count("n_circ", n_circ, 3)
     n_long = _check_count("n_long", n_long, 1)
     n_trans = _check_count("n_trans", n_trans, 1)
     order = _check_order(order)
-    if level is not None:
-        f = 2 ** _check_count("level", level, 0)
-        n_circ, n_long, n_trans = n_circ * f, n_long * f, n_trans * f
-    _check_fits("lv_ellipsoid", n_trans * n_circ * (6 * (n_long - 1) + 3),
+    (rs0, rl0), (rs1, rl1) = (tuple(map(float, endo)), tuple(map(float, epi)))
+    if not (0 < rs0 < rs1 and 0 < rl0 < rl1 and abs(base_z) < rl0):
+        raise ValueError(f"{name}: need 0 < endo < epi radii and |base_z| < endo r_l; got endo={endo}, "
+                         f"epi={epi}, base_z={base_z}")
+    _check_fits(name, n_trans * n_circ * (6 * (n_long - 1) + 3),
                 f"n_circ={n_circ}, n_long={n_long}, n_trans={n_trans}")
 
-    alpha = np.linspace(0.0, 1.0, n_trans + 1)
-    r_s = LV_ENDO[0] + (LV_EPI[0] - LV_ENDO[0]) * alpha
-    r_l = LV_ENDO[1] + (LV_EPI[1] - LV_ENDO[1]) * alpha
-    t_base = np.arccos(LV_BASE_Z / r_l)
-    u = np.linspace(0.0, 1.0, n_long + 1)
-    t = _meridian_arc_spacing(r_s, r_l, np.full_like(r_l, np.pi), t_base, u)
-    s = 2.0 * np.pi * np.arange(n_circ) / n_circ
+    def wall(al, uu, ss):  # (M,) parameters → (M, 3) points of the wall map
+        r_s, r_l = rs0 + (rs1 - rs0) * al, rl0 + (rl1 - rl0) * al
+        t = np.empty_like(uu)
+        for a in np.unique(al):  # the meridian's arc-length spacing of its own level
+            on = al == a
+            i = np.flatnonzero(on)
+            ra, la = r_s[i[0]], r_l[i[0]]
+            grid = np.concatenate([[0.0, 1.0], uu[on]])  # the spacing pins its first and last entries
+            t[on] = _meridian_arc_spacing(np.array([ra]), np.array([la]), np.array([np.pi]),
+                                          np.array([np.arccos(base_z / la)]), grid)[0, 2:]
+        p = np.stack([r_s * np.sin(t) * np.cos(ss), r_s * np.sin(t) * np.sin(ss), r_l * np.cos(t)], axis=-1)
+        p[uu == 1.0, 2] = base_z  # the base: exactly on the plane
+        p[uu == 0.0, :2] = 0.0  # the apex: exactly on the axis
+        return p
 
+    alpha = np.linspace(0.0, 1.0, n_trans + 1)
+    if u_levels is None:
+        u = np.linspace(0.0, 1.0, n_long + 1)
+    else:
+        u = np.asarray(u_levels, np.float64)
+        if u.shape != (n_long + 1,) or u[0] != 0.0 or u[-1] != 1.0 or not (np.diff(u) > 0).all():
+            raise ValueError(f"{name}: u_levels must be {n_long + 1} increasing values from 0 to 1, got {u.tolist()}")
+    s = 2.0 * np.pi * np.arange(n_circ) / n_circ
     per_level = 1 + n_long * n_circ
     node_id = np.empty((n_trans + 1, n_long + 1, n_circ), dtype=np.int64)
-    points = np.empty(((n_trans + 1) * per_level, 3))
+    par = np.empty(((n_trans + 1) * per_level, 3))  # (α, u, s) of every node
     for a in range(n_trans + 1):
         base = a * per_level
         node_id[a, 0, :] = base
         node_id[a, 1:, :] = base + 1 + np.arange(n_long * n_circ).reshape(n_long, n_circ)
-        points[base] = (0.0, 0.0, -r_l[a])
-        tt, ss = t[a, 1:, None], s[None, :]
-        ring = np.stack(
-            np.broadcast_arrays(r_s[a] * np.sin(tt) * np.cos(ss), r_s[a] * np.sin(tt) * np.sin(ss),
-                                r_l[a] * np.cos(tt)), axis=-1,
-        ).reshape(-1, 3)
-        ring[-n_circ:, 2] = LV_BASE_Z  # the last ring is the base: exactly on the plane
-        points[base + 1 : base + per_level] = ring
+        par[base] = (alpha[a], 0.0, 0.0)
+        uu, ss = np.meshgrid(u[1:], s, indexing="ij")
+        par[base + 1 : base + per_level] = np.column_stack([np.full(uu.size, alpha[a]), uu.ravel(), ss.ravel()])
+    points = wall(par[:, 0], par[:, 1], par[:, 2])
 
-    tets = _orient(points, _grid_tets(node_id, periodic=True), "lv_ellipsoid")
+    tets = _orient(points, _grid_tets(node_id, periodic=True), name)
     level_of = np.repeat(np.arange(n_trans + 1), per_level)
     ring_of = np.concatenate([[0], np.repeat(np.arange(1, n_long + 1), n_circ)])
     ring_of = np.tile(ring_of, n_trans + 1)
@@ -367,14 +426,19 @@ def lv_ellipsoid(
     face_sets = _classify_faces(
         bare.boundary_faces(),
         {"ENDO": level_of == 0, "EPI": level_of == n_trans, "BASE": ring_of == n_long},
-        "lv_ellipsoid",
+        name,
     )
     node_sets = {"APEX": node_id[:, 0, 0].copy()}
     mesh = TetMesh(points, tets, node_sets, face_sets)
     if order == 1:
         return mesh
-    return mesh.to_quadratic(ellipsoid_projector([(LV_ENDO[0], LV_ENDO[0], LV_ENDO[1]),
-                                                  (LV_EPI[0], LV_EPI[0], LV_EPI[1])], polar_axis=2))
+    edges = mesh.edges()
+    pa, pb = par[edges[:, 0]], par[edges[:, 1]]
+    sa = np.where(pa[:, 1] == 0.0, pb[:, 2], pa[:, 2])  # an apex end has no azimuth: the other end's
+    sb = np.where(pb[:, 1] == 0.0, pa[:, 2], pb[:, 2])
+    mid = wall(0.5 * (pa[:, 0] + pb[:, 0]), 0.5 * (pa[:, 1] + pb[:, 1]), sa + 0.5 * np.angle(np.exp(1j * (sb - sa))))
+    quad = mesh.to_quadratic()  # the topology and sets; mid nodes n … n + len(edges) − 1 in edges() order
+    return TetMesh(np.concatenate([points, mid]), quad.tets, quad.node_sets, quad.face_sets)
 
 
 def ellipsoid_shell_volume(outer=(1.5, 1.0, 1.0), inner_ratio: float = 0.6) -> float:

@@ -34,6 +34,7 @@ import numpy as np
 from heartfem import Params, Trajectory
 from heartfem._compat import moved_names
 from heartfem.app.config import resolve_file
+from heartfem.app.defaults import cache_dir
 from heartfem.app.results import ResultsFolder
 from heartfem.app.schema import jsonable
 from heartfem.resources import BYTES_PER_TET, check_memory
@@ -48,7 +49,7 @@ from .formats import read_study, write_study, write_surfaces
 from .geometry import point_to_surface
 from .observe import (CycleModel, CycleSpec, Observation, check_gates, correlation_inflation, heart_frame,
                       residual_function)
-from .phantom import make_phantom
+from .phantom import cached_phantom
 from .regional import fit_defect, regional_params, true_regions
 from .surfaces import reconstruct
 
@@ -169,7 +170,8 @@ def _run_fit(cfg, dest, out, folder, progress, log, verbose) -> FitReport:
         study = read_study(p)
         truth = study.truth  # a synthetic study file keeps its ground truth; a patient's has none
     else:
-        study = make_phantom(_phantom_config(cfg, folder))
+        study, how = cached_phantom(_phantom_config(cfg, folder))  # the same config and code: the same study
+        say(f"  the synthetic study: {how} (cache {cache_dir('phantoms')})")
         truth = study.truth
     if cfg.fit.regions is not None and cfg.fit.regions.source == "truth" and truth is None:
         raise FitConfigError(f"fit.regions.source = 'truth' needs a synthetic study with ground truth; "

@@ -38,7 +38,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import hashlib
 import json
+import os
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -47,7 +50,7 @@ import heartfem
 from heartfem import Params
 from heartfem._compat import moved_names
 from heartfem.mesh import TetMesh
-from heartfem.shapes import ellipsoid_projector, lv_ellipsoid, truncated_ellipsoid_volume
+from heartfem.shapes import truncated_ellipsoid_volume, truncated_ellipsoid_wall
 
 from .config import HUMAN_LV, CycleConfig, DefectConfig, GeometryConfig, MaterialConfig, PhantomConfig, PhantomConfigError
 from .observe import CycleModel, CycleSpec, volume_waveform
@@ -62,6 +65,7 @@ __all__ = [
     "gated_cycle",
     "rotation_to",
     "make_phantom",
+    "cached_phantom",
     "phantom_motion",
     "defect_mask",
     "defect_uptake",
@@ -72,17 +76,6 @@ __all__ = [
 __getattr__ = moved_names(__name__, {name: "identify.config" for name in (
     "load_phantom_config", "PlacementConfig", "UptakeConfig", "ScannerConfig", "Pair", "Vec3")})
 
-def _arc_spacing(r_s: float, r_l: float, t0: float, t1: float, u: np.ndarray) -> np.ndarray:
-    """Angles t(u) on the meridian (r_s sin t, r_l cos t), equally spaced in arc length."""
-    tau = np.linspace(0.0, 1.0, 4097)
-    t = t0 + (t1 - t0) * tau
-    speed = np.hypot(r_s * np.cos(t), r_l * np.sin(t))
-    arc = np.concatenate([[0.0], np.cumsum(0.5 * (speed[1:] + speed[:-1]) * np.abs(np.diff(t)))])
-    out = np.interp(u * arc[-1], arc, t)
-    out[0], out[-1] = t0, t1
-    return out
-
-
 def lv_mesh(
     endo=HUMAN_LV["endo"],
     epi=HUMAN_LV["epi"],
@@ -92,7 +85,8 @@ def lv_mesh(
     n_trans: int = 2,
     order: int = 1,
 ) -> TetMesh:
-    """Truncated-ellipsoid LV wall [mm] with lv_ellipsoid's topology and sets (module docstring).
+    """Truncated-ellipsoid LV wall [mm] with lv_ellipsoid's topology and sets (module docstring):
+    :func:`heartfem.shapes.truncated_ellipsoid_wall` with the human-sized default.
 
     Args:
         endo, epi: (r_s, r_l) of the endo- and epicardial ellipsoids; the radii of the
@@ -100,42 +94,16 @@ def lv_mesh(
         base_z: base plane; must satisfy |base_z| < endo r_l. The apex points to −z.
         n_circ, n_long, n_trans: cells around, apex to base, and through the wall
             (n_trans · n_circ · (6 n_long − 3) tets).
-        order: 1 (4-node tets), or 2: 10-node tets (:meth:`TetMesh.to_quadratic`) whose ENDO and
-            EPI mid-edge nodes lie on the true ellipsoids (:func:`heartfem.shapes.ellipsoid_projector`),
-            interior and base mid nodes on the chords; the vertices are the order-1 mesh's.
+        order: 1 (4-node tets), or 2: 10-node tets, every mid-edge node at the wall map's image
+            of its edge's mean parameters — isoparametric curved tets whose ENDO and EPI mid nodes
+            lie on the true ellipsoids; the vertices are the order-1 mesh's.
 
     Returns:
         TetMesh with face sets ENDO, EPI, BASE (outward) and node set APEX, like
         :func:`heartfem.shapes.lv_ellipsoid`; its cavity volume converges to
         ``truncated_ellipsoid_volume(*endo, base_z)``.
     """
-    (rs0, rl0), (rs1, rl1) = (tuple(map(float, endo)), tuple(map(float, epi)))
-    if not (0 < rs0 < rs1 and 0 < rl0 < rl1 and abs(base_z) < rl0):
-        raise ValueError(
-            f"lv_mesh: need 0 < endo < epi radii and |base_z| < endo r_l; got endo={endo}, "
-            f"epi={epi}, base_z={base_z}"
-        )
-    topo = lv_ellipsoid(n_circ, n_long, n_trans)
-    alpha = np.linspace(0.0, 1.0, n_trans + 1)
-    per_level = 1 + n_long * n_circ
-    s = 2.0 * np.pi * np.arange(n_circ) / n_circ
-    u = np.linspace(0.0, 1.0, n_long + 1)
-    pts = np.empty_like(topo.points)
-    for a, al in enumerate(alpha):
-        r_s, r_l = rs0 + (rs1 - rs0) * al, rl0 + (rl1 - rl0) * al
-        t = _arc_spacing(r_s, r_l, np.pi, np.arccos(base_z / r_l), u)[1:, None]
-        b = a * per_level
-        pts[b] = (0.0, 0.0, -r_l)
-        ring = np.stack(np.broadcast_arrays(r_s * np.sin(t) * np.cos(s), r_s * np.sin(t) * np.sin(s),
-                                            r_l * np.cos(t)), axis=-1).reshape(-1, 3)
-        ring[-n_circ:, 2] = base_z
-        pts[b + 1 : b + per_level] = ring
-    mesh = TetMesh(pts, topo.tets, dict(topo.node_sets), dict(topo.face_sets))
-    if order == 1:
-        return mesh
-    if order != 2:
-        raise ValueError(f"lv_mesh: order must be 1 or 2, got {order!r}")
-    return mesh.to_quadratic(project=ellipsoid_projector([(rs0, rs0, rl0), (rs1, rs1, rl1)]))
+    return truncated_ellipsoid_wall(endo, epi, base_z, n_circ, n_long, n_trans, order=order, name="lv_mesh")
 
 
 #: the eight linear tets of a 10-node tet (meshio order: vertices 0–3, mid nodes 01, 12, 02, 03, 13, 23 =
@@ -374,3 +342,64 @@ def make_phantom(config: PhantomConfig | None = None, *, progress=None, keep_exp
     meta = {"name": cfg.name, "description": cfg.description, "fwhm_mm": sc.fwhm, "counts_per_ml": sc.counts_per_ml,
             "noise": sc.noise, "seed": cfg.seed, "rr_s": cfg.cycle.rr, "synthetic": True, "units": "counts"}
     return Study(images, grid, cycle.times, truth, meta, source=f"phantom:{cfg.name}")
+
+
+@functools.cache
+def _source_digest() -> str:
+    """sha256 of everything a phantom's numbers depend on besides its config: the source of the
+    heartfem and identify packages and the versions of jax, jaxlib, numpy and scipy."""
+    import jaxlib
+    import scipy
+
+    h = hashlib.sha256()
+    for pkg in (heartfem, __import__("identify")):
+        root = Path(pkg.__file__).parent
+        for p in sorted(root.rglob("*")):
+            if p.suffix in (".py", ".c", ".cc", ".h") and p.is_file():
+                h.update(p.relative_to(root.parent).as_posix().encode() + b"\0" + p.read_bytes())
+    h.update(f"jax {jax.__version__} jaxlib {jaxlib.__version__} numpy {np.__version__} scipy {scipy.__version__} "
+             f"x64 {bool(jax.config.jax_enable_x64)}".encode())
+    return h.hexdigest()
+
+
+def phantom_key(config: PhantomConfig | None = None) -> str:
+    """The cache key of ``config``'s study: sha256 of its resolved JSON and :func:`_source_digest`
+    (a changed key, a changed line of code or another library version gives another study)."""
+    cfg = PhantomConfig() if config is None else config
+    text = json.dumps(cfg.model_dump(mode="json"), sort_keys=True)
+    return hashlib.sha256((text + _source_digest()).encode()).hexdigest()
+
+
+def cached_phantom(config: PhantomConfig | None = None, *, folder=None, progress=None) -> tuple[Study, str]:
+    """:func:`make_phantom`'s study of ``config``, from the cache when this exact config and code made
+    it before: ``(study, how)`` with ``how`` "cached" or "made".
+
+    The cache is ``folder`` (default :func:`heartfem.app.defaults.cache_dir` ``("phantoms")``), one
+    HDF5 study per :func:`phantom_key`, written whole to a temporary name and renamed into place (a
+    run interrupted while writing leaves no half file; two runs racing write the same bytes).  The
+    study read back is the one written: images, frame times, grid and ground truth as
+    :func:`identify.formats.write_hdf5` stores them (counts float32, as a study file always holds
+    them); its ``source`` is the phantom's, as if it had been made.  A cache file that cannot be read
+    is made again and replaced.
+    """
+    from heartfem.app.defaults import cache_dir
+
+    from .formats import StudyError, read_study, write_study
+
+    cfg = PhantomConfig() if config is None else config
+    where = Path(folder) if folder is not None else cache_dir("phantoms")
+    where.mkdir(parents=True, exist_ok=True)
+    path = where / f"{phantom_key(cfg)}.h5"
+    if path.is_file():
+        try:
+            return dataclasses.replace(read_study(path), source=f"phantom:{cfg.name}"), "cached"
+        except (StudyError, OSError, KeyError, ValueError):
+            pass  # unreadable: made again below
+    study = make_phantom(cfg, progress=progress)
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.h5")
+    try:
+        write_study(tmp, study)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return dataclasses.replace(read_study(path), source=study.source), "made"

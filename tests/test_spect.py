@@ -368,3 +368,32 @@ def test_moved_names_still_import_with_a_warning(old, name, new):
     assert got is getattr(importlib.import_module(new), name)
     with pytest.raises(AttributeError, match="has no attribute 'no_such_name'"):
         getattr(importlib.import_module(old), "no_such_name")
+
+
+def test_cached_phantom_is_made_once_and_read_back_unchanged(study, tmp_path, monkeypatch):
+    """The cache makes a config's study once: the second call reads the file (make_phantom is not
+    called), both give the study make_phantom gives (counts bit-equal, truth as stored), another
+    seed is another entry, and an unreadable entry is made again."""
+    import identify.phantom as ph
+
+    made = []
+    real = ph.make_phantom
+
+    def counting(cfg, **kw):
+        made.append(cfg.seed)
+        return study if cfg == SMALL else real(cfg, **kw)
+
+    monkeypatch.setattr(ph, "make_phantom", counting)
+    first, how1 = ph.cached_phantom(SMALL, folder=tmp_path)
+    again, how2 = ph.cached_phantom(SMALL, folder=tmp_path)
+    assert (how1, how2) == ("made", "cached") and made == [SMALL.seed]
+    for s in (first, again):
+        assert np.array_equal(s.images, study.images) and np.array_equal(s.frame_times, study.frame_times)
+        assert np.allclose(s.truth.x, study.truth.x) and np.array_equal(s.truth.params, study.truth.params)
+        assert s.source == study.source
+    assert np.array_equal(first.truth.x, again.truth.x)  # warm and cold runs see the same numbers
+    (entry,) = tmp_path.glob("*.h5")
+    assert entry.stem == ph.phantom_key(SMALL) != ph.phantom_key(SMALL.replace(seed=SMALL.seed + 1))
+    entry.write_bytes(b"not hdf5")
+    _, how3 = ph.cached_phantom(SMALL, folder=tmp_path)
+    assert how3 == "made" and made == [SMALL.seed] * 2 and not list(tmp_path.glob(".*"))
