@@ -17,7 +17,10 @@ On the Table 1 heart (configs/table1_heart.toml; float32, semi-implicit, Δt = 7
 * ``latency``: from ``set_tool`` (a tool move) to the publication of the first surface computed
   with the moved tool (the chunk in flight, then the next chunk, then the publisher's next tick),
   tool speed unlimited so the number is the pipeline's and not the tool's travel; median and max
-  over ``--moves`` moves.
+  over ``--moves`` moves;
+* ``placement``: EFG patch placements per second (``Model.place_patch`` at ``--placements`` tool
+  nodes of the mid-ventricle band, after one warm placement) and the XLA compilations they cause
+  (``--placements-only``: this alone, no physics or browser).
 
 Goals (issue 20): ≥ 1000 steps/s with tool + patch, real-time factor ≥ 1, ≥ 30 mesh updates/s.
 """
@@ -167,6 +170,28 @@ def bench_app(s, seconds, moves, browser):
     return out
 
 
+def bench_placement(s, n: int) -> dict:
+    """Patch placements per second at ``n`` tool nodes of the band −5 < z < 0 (the capacities fixed
+    by the session), and the compilations they caused (all threads)."""
+    from heartfem import efg
+    from heartfem.app.view import compile_count
+
+    X = s.X0[s.tool_nodes]
+    band = X[np.abs(X[:, 2] + 2.5) < 2.5][: n + 1]
+    s.model.place_patch(band[0])  # the MLS kernels of these capacities compiled once (as the session did)
+    c0, t0, done, skipped = compile_count(), time.perf_counter(), 0, 0
+    for c in band[1:]:
+        try:
+            s.model.place_patch(c)
+            done += 1
+        except efg.EFGError:  # beyond the capacities sized at start-up: the app keeps the patch where it is
+            skipped += 1
+    dt = time.perf_counter() - t0
+    return {"placements": done, "skipped_capacity": skipped, "placements_per_s": done / dt if dt > 0 else None,
+            "ms_per_placement": 1e3 * dt / max(done, 1),
+            "compilations_per_placement": (compile_count() - c0) / max(done + skipped, 1)}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.bench_view", description=__doc__.split("\n")[0])
     p.add_argument("config", nargs="?", default=str(ROOT / "configs/table1_heart.toml"))
@@ -174,6 +199,8 @@ def main(argv=None) -> int:
     p.add_argument("--moves", type=int, default=10)
     p.add_argument("--out", help="also write the JSON here")
     p.add_argument("--no-browser", action="store_true")
+    p.add_argument("--placements", type=int, default=12, help="patch placements to time (default 12)")
+    p.add_argument("--placements-only", action="store_true", help="time the patch placements only")
     a = p.parse_args(argv)
     import os
 
@@ -182,6 +209,13 @@ def main(argv=None) -> int:
     from heartfem.app.view import compile_count
 
     s, setup = _session(a.config, a.seconds)
+    if a.placements_only:
+        text = json.dumps({"config": a.config, "setup_s": setup, "placement": bench_placement(s, a.placements),
+                           "load_average_1min": os.getloadavg()[0]}, indent=2)
+        print(text)
+        if a.out:
+            Path(a.out).write_text(text + "\n")
+        return 0
     pressed = _press(s)
     c0 = compile_count()
     app_chunk = max(1, int(round((1 / 120) / s.dt)))  # steps per 120 Hz tick at speed 1
@@ -198,6 +232,7 @@ def main(argv=None) -> int:
     res["realtime_dt_1e-3"] = bench_realtime(s, a.seconds, dt=1e-3)
     res.update(bench_app(s, a.seconds, a.moves, not a.no_browser))
     res["compilations_while_benchmarking"] = compile_count() - c0
+    res["placement"] = bench_placement(s, a.placements)
     res["goals"] = {"steps_per_s>=1000": res["physics"]["steps_per_s_median"] >= 1000,
                     "real_time_at_1000_steps_per_s": res["realtime_dt_1e-3"]["real_time_factor"] >= 0.99,
                     "real_time_factor>=1": res["realtime"]["real_time_factor"] >= 0.99,

@@ -4,6 +4,7 @@
     identify surfaces STUDY [--out SURFACES.h5] [--figure FIG.png] [--fwhm MM] [--frames 0,6] [--json M.json]
     identify mesh STUDY --elements N --out HEART.msh [--surfaces SURFACES.h5] [--frame 0] [--fwhm MM] [--verbose]
     identify fit [CONFIG.toml | STUDY] [--out DIR] [--overwrite] [--starts N] [--method lm|lbfgs|adam] [--quiet]
+    identify view RESULTS_DIR [--host 127.0.0.1] [--port 8080] [--duration S]
 
 ``phantom`` builds the study of a phantom config (identify.phantom; every key has a default, see
 configs/phantom_default.toml) and writes it by extension: ``.h5`` (with ground truth), ``.nii.gz``
@@ -28,6 +29,9 @@ and no traceback; 130 interrupted (no output that looks complete is left).
 and prints true value, estimate and 95 % interval per parameter with the total time; ``--out``
 (default ``results/identify``) receives summary.json, fitted.h5/.xdmf, loss.png, surfaces.png.
 The argument is a fit config (.toml, configs/identify_heart.toml documents it) or a study file.
+
+``view`` serves a fit's folder in the browser (identify.view, extra ``.[view]``): observed and
+fitted surfaces per gate, the counts as slices with both contours, θ with its intervals.
 """
 
 from __future__ import annotations
@@ -57,6 +61,7 @@ from .job import run_fit
 from .phantom import make_phantom
 from .spect import StudyError
 from .surfaces import compare_to_truth, reconstruct
+from .view import add_view_parser
 
 __all__ = ["main", "console_main"]
 
@@ -304,7 +309,7 @@ def _cmd_fit(args) -> int:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="Gated SPECT → LV surfaces → tet mesh (heartfem).",
                                 epilog=EPILOG)
-    sub = p.add_subparsers(dest="command", required=True, metavar="{phantom,surfaces,mesh,fit}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="{phantom,surfaces,mesh,fit,view}")
     a = sub.add_parser("phantom", help="synthesise a gated SPECT study from a phantom config")
     a.add_argument("config", nargs="?", help="phantom TOML (default: every default of identify.phantom)")
     a.add_argument("--out", required=True, help="study file: .h5, .nii/.nii.gz or .dcm")
@@ -342,6 +347,7 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--method", choices=("lm", "lbfgs", "adam"), help="override fit.method")
     d.add_argument("--quiet", action="store_true", help="no progress lines")
     d.set_defaults(run=_cmd_fit, x64=True)  # identification defaults to float64 (DESIGN.md 5)
+    add_view_parser(sub)
     return p
 
 

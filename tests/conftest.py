@@ -1,5 +1,8 @@
 """Strict test settings (STYLE.md habit 7): rank promotion raises; float64 per module on demand."""
 
+import shutil
+import types
+
 import jax
 import numpy as np
 import pytest
@@ -38,3 +41,75 @@ def pytest_collection_modifyitems(config, items):
 
 #: module-scoped fixtures whose compiled functions the tests using them share
 _SHARED_COMPILES = {"test_identify.py": ("small", "scar"), "test_land2015.py": ("beam",)}
+
+
+# ------------------------------------------------------------------------------ browser tests
+def _decode_frame(payload: bytes) -> list:
+    """viser's websocket wire format: [8 B msgpack size][8 B zstd size][zstd msgpack][pad to 8]
+    [8-byte-aligned raw buffers]; returns the messages with binary placeholders replaced by bytes."""
+    import msgspec
+    import zstandard
+
+    if isinstance(payload, str):
+        payload = payload.encode("latin-1")
+    n, m = int.from_bytes(payload[:8], "little"), int.from_bytes(payload[8:16], "little")
+    body = msgspec.msgpack.decode(zstandard.ZstdDecompressor().decompress(payload[16:16 + m], max_output_size=n))
+    off, bufs = 16 + m, []
+    for length in body.get("binaryBufferLengths", ()):
+        off += (-off) % 8
+        bufs.append(payload[off:off + length])
+        off += length
+
+    def fill(v):
+        if isinstance(v, dict):
+            if "__binary_index" in v:
+                return (v.get("dtype"), bufs[v["__binary_index"]])
+            return {k: fill(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [fill(x) for x in v]
+        return v
+
+    return [fill(msg) for msg in body.get("messages", ())]
+
+
+def _mesh_vertices(messages, name: str = "/heart") -> list:
+    """The float32 (V,3) vertex arrays sent for the scene node ``name`` in these messages."""
+    out = []
+
+    def walk(v, under=False):
+        if isinstance(v, dict):
+            here = under or v.get("name") == name
+            for k, x in v.items():
+                if k == "vertices" and here and isinstance(x, tuple):
+                    out.append(np.frombuffer(x[1], np.float32).reshape(-1, 3))
+                else:
+                    walk(x, here)
+        elif isinstance(v, list):
+            for x in v:
+                walk(x, under)
+
+    for msg in messages:
+        walk(msg)
+    return out
+
+
+def _port_open(port: int) -> bool:
+    """Whether an app answers HTTP on the local port (its page)."""
+    import urllib.request
+
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=2) as r:
+            return r.status == 200
+    except OSError:
+        return False
+
+
+@pytest.fixture(scope="session")
+def viser_wire():
+    """What the browser tests (test_view.py, test_identify_view.py) share: ``decode(frame)`` of a
+    viser websocket frame, ``vertices(messages, name)`` of a mesh node, ``port_open(port)``, and
+    Debian's ``chromium`` with the launch flags of a headless software-GL run (no browser download)."""
+    return types.SimpleNamespace(
+        decode=_decode_frame, vertices=_mesh_vertices, port_open=_port_open,
+        chromium=shutil.which("chromium") or "/usr/bin/chromium",
+        launch_args=["--no-sandbox", "--use-gl=swiftshader", "--enable-unsafe-swiftshader"])

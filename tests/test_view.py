@@ -122,68 +122,10 @@ def test_health_monitor_stops_an_unstable_run(session):
 
 
 # ------------------------------------------------------------------------------ the browser
-def _decode_frame(payload: bytes) -> list:
-    """viser's websocket wire format: [8 B msgpack size][8 B zstd size][zstd msgpack][pad to 8]
-    [8-byte-aligned raw buffers]; returns the messages with binary placeholders replaced by bytes."""
-    import msgspec
-    import zstandard
-
-    n, m = int.from_bytes(payload[:8], "little"), int.from_bytes(payload[8:16], "little")
-    body = msgspec.msgpack.decode(zstandard.ZstdDecompressor().decompress(payload[16:16 + m], max_output_size=n))
-    off, bufs = 16 + m, []
-    for length in body.get("binaryBufferLengths", ()):
-        off += (-off) % 8
-        bufs.append(payload[off:off + length])
-        off += length
-
-    def fill(v):
-        if isinstance(v, dict):
-            if "__binary_index" in v:
-                return (v.get("dtype"), bufs[v["__binary_index"]])
-            return {k: fill(x) for k, x in v.items()}
-        if isinstance(v, list):
-            return [fill(x) for x in v]
-        return v
-
-    return [fill(msg) for msg in body.get("messages", ())]
-
-
-def _heart_vertices(messages) -> list:
-    """The float32 (V,3) vertex arrays sent for the "/heart" mesh in these messages."""
-    out = []
-
-    def walk(v, under_heart=False):
-        if isinstance(v, dict):
-            heart = under_heart or v.get("name") == "/heart"
-            for k, x in v.items():
-                if k == "vertices" and heart and isinstance(x, tuple):
-                    out.append(np.frombuffer(x[1], np.float32).reshape(-1, 3))
-                else:
-                    walk(x, heart)
-        elif isinstance(v, list):
-            for x in v:
-                walk(x, under_heart)
-
-    for msg in messages:
-        walk(msg)
-    return out
-
-
-def _port_open(port: int) -> bool:
-    """Whether the app answers HTTP on the port (its page)."""
-    import urllib.request
-
-    try:
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=2) as r:
-            return r.status == 200
-    except OSError:
-        return False
-
-
 @pytest.mark.slow
 @pytest.mark.xdist_group("view")  # one worker builds the session once
 @pytest.mark.skipif(not Path(CHROMIUM).exists(), reason="needs Debian's chromium (.ci/run installs it)")
-def test_browser_drags_the_tool_into_the_heart(session, tmp_path):
+def test_browser_drags_the_tool_into_the_heart(session, tmp_path, viser_wire):
     sync_api = pytest.importorskip("playwright.sync_api")
     from heartfem.app.view import ViewApp
 
@@ -195,7 +137,7 @@ def test_browser_drags_the_tool_into_the_heart(session, tmp_path):
     frames, external = [], []
     try:
         app.start()
-        assert _port_open(port)
+        assert viser_wire.port_open(port)
         with sync_api.sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True,
                                          args=["--no-sandbox", "--use-gl=swiftshader", "--enable-unsafe-swiftshader"])
@@ -256,9 +198,8 @@ def test_browser_drags_the_tool_into_the_heart(session, tmp_path):
         assert "contact force" in text and "real-time factor" in text
         assert float(re.search(r"([\d,]+) steps/s", text).group(1).replace(",", "")) > 0
         # the surface streamed to the browser moved under the tool
-        payloads = [f if isinstance(f, bytes) else f.encode("latin-1") for f in frames]
-        before = [v for p in payloads[:n_before] for v in _heart_vertices(_decode_frame(p))]
-        after = [v for p in payloads[n_before:] for v in _heart_vertices(_decode_frame(p))]
+        before = [v for p in frames[:n_before] for v in viser_wire.vertices(viser_wire.decode(p), "/heart")]
+        after = [v for p in frames[n_before:] for v in viser_wire.vertices(viser_wire.decode(p), "/heart")]
         assert before and len(after) >= 10, (len(before), len(after))
         moved = np.abs(after[-1] - before[-1]).max()
         assert moved > 0.05, moved  # [mm]; the tool went 1.2 mm into the lateral wall
@@ -275,7 +216,7 @@ def test_browser_drags_the_tool_into_the_heart(session, tmp_path):
         s.tool_speed = s.options.tool_speed
     assert not app.loop._thread.is_alive() and not app._publisher.is_alive()
     deadline = time.monotonic() + 10
-    while _port_open(port) and time.monotonic() < deadline:
+    while viser_wire.port_open(port) and time.monotonic() < deadline:
         time.sleep(0.2)
-    assert not _port_open(port)
+    assert not viser_wire.port_open(port)
     assert not [t for t in threading.enumerate() if t.name in ("heartfem-physics", "heartfem-publish")]
