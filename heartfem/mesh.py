@@ -146,8 +146,8 @@ def _p2_min_det(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
 
 
 # Poisson ratio of the pseudo-elastic solid that carries the curved boundary into the interior:
-# near-incompressible keeps the boundary layer's volumes (the quality min/mean det J was best at
-# 0.45 of 0.3/0.45 on the coarse shells and LVs of docs/p2_meshing.md)
+# the smallest min/mean det J per tet was highest with 0.45 (of 0.3, 0.45 and a scalar Laplacian)
+# on the coarse shells and LVs of docs/p2_meshing.md
 _CURVE_NU = 0.45
 
 
@@ -171,11 +171,12 @@ def _mid_stiffness(points: np.ndarray, tets: np.ndarray, n_vertices: int):
     Gw = (G * wq[:, :, None, None]).reshape(E, len(w), 18)
     M = np.einsum("eqa,eqb->eab", Gw, G.reshape(E, len(w), 18)).reshape(E, 6, 3, 6, 3)  # Σ w G_ai G_bj
     lap = np.einsum("eakbk->eab", M)
+    # K_(ai)(bj) = λ ∂_i N_a ∂_j N_b + μ ∂_j N_a ∂_i N_b + μ δ_ij ∇N_a·∇N_b
     Ke = lam * M + mu * M.transpose(0, 1, 4, 3, 2) + mu * lap[:, :, None, :, None] * np.eye(3)[None, None, :, None, :]
     dof = (3 * (tets[:, 4:, None] - n_vertices) + np.arange(3)).reshape(E, 18)
     n = 3 * (len(points) - n_vertices)
-    return sp.csr_matrix((Ke.reshape(E, 324).ravel(), (np.repeat(dof, 18, axis=1).ravel(), np.tile(dof, (1, 18)).ravel())),
-                         shape=(n, n))
+    rows, cols = np.repeat(dof, 18, axis=1).ravel(), np.tile(dof, (1, 18)).ravel()
+    return sp.csr_matrix((Ke.reshape(E, 324).ravel(), (rows, cols)), shape=(n, n))
 
 
 def _pcg(A, b: np.ndarray, precond, rtol: float = 1e-10, maxiter: int | None = None) -> np.ndarray:
@@ -206,7 +207,8 @@ def _interior_response(points: np.ndarray, tets: np.ndarray, n_vertices: int, fi
     not in ``fixed``, in increasing order) of the pseudo-elastic solid of :func:`_mid_stiffness`
     whose fixed mid nodes ``fixed`` (F,) (indices among the mid nodes) move by ``D`` and whose
     vertices stay; and the free mid-node indices.  Conjugate gradients preconditioned by the
-    inverse 3×3 node blocks (a sparse LU of the 3D system fills badly: 250 s at 27k tets)."""
+    inverse 3×3 node blocks (a sparse LU of the 3D system fills badly: 254 s against 19 s for
+    27k tets on the loaded 2-core VM)."""
     K = _mid_stiffness(points, tets, n_vertices)
     m = K.shape[0] // 3
     is_fixed = np.zeros(m, dtype=bool)
@@ -666,7 +668,7 @@ class TetMesh:
                 solve, free = _interior_response(np.concatenate([p, chord]), tets, n, bidx)
             beta = np.ones(len(bidx))
             where = np.full(len(edges), -1, dtype=np.int64)
-            where[bidx] = np.arange(len(bidx))
+            where[bidx[np.any(disp != 0.0, axis=1)]] = np.flatnonzero(np.any(disp != 0.0, axis=1))  # moved ones
             for _ in range(9):
                 mid = chord.copy()
                 mid[bidx] += beta[:, None] * disp

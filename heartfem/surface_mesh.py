@@ -412,10 +412,14 @@ def from_surfaces(
             conversion is the same code as the structured shapes', deterministic, and lets the
             caller give the true surface).
         project: with ``order=2``, where the boundary mid nodes go: ``"smooth"`` (default) on the
-            smooth surface through the ENDO and EPI vertices with their normals
-            (:func:`smooth_projector`), None for the chords, or a ``project`` callable of
-            :meth:`TetMesh.to_quadratic` (e.g. :func:`heartfem.shapes.ellipsoid_projector` when the
-            surfaces are known).
+            smooth surface through the *input* ``endo`` and ``epi`` triangulations (their Phong
+            surfaces; the rims' mid nodes on the input rims' Phong curves, in the base plane:
+            :func:`smooth_projector` with ``surfaces``), None for the chords, or a ``project``
+            callable of :meth:`TetMesh.to_quadratic` (e.g. :func:`heartfem.shapes.ellipsoid_projector`
+            when the surfaces are known).  The interior mid nodes follow the curved boundary
+            (``to_quadratic``'s elastic interior), so a mid node seldom has to leave its surface for
+            a tet not to fold (none on a fine input at 400 tets; one rim node of ~350, by 1/8 of its
+            move, on coarse 24×12 and 36×18 inputs: docs/p2_meshing.md).
 
     Returns:
         :class:`TetMesh` with face sets (and node sets) ENDO, EPI, BASE; with ``return_info``, the

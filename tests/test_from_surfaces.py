@@ -253,5 +253,5 @@ def test_quadratic_boundary_on_the_true_surfaces():
     assert np.abs(mesh.points[mesh.face_set_nodes("BASE"), 2] - 15.0).max() < 1e-6  # the base stays flat
     assert len(rim) == 2 * len(np.intersect1d(mesh.face_set("BASE"), mesh.face_set("ENDO")))  # mid nodes included
     r_rim = np.hypot(*mesh.points[rim, :2].T)
-    # on the rim's circle (the vertices on the input's 96-gon: its sagitta is 0.013 mm); old: 0.9 mm
+    # on the rim's circle (the vertices on the input's 96-gon: its sagitta is 0.013 mm); old: 1.5 mm
     assert np.abs(r_rim - 25.0 * np.sqrt(1 - (15.0 / 60.0) ** 2)).max() < 0.02

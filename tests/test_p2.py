@@ -279,7 +279,7 @@ def _min_det_and_quality(mesh):
 def test_projected_mid_nodes_stay_on_the_surface_and_no_tet_folds(case):
     """The curved boundary is carried into the body (to_quadratic's elastic interior): on meshes so
     coarse that the old fold guard pulled most boundary mid nodes back to their chords (54 of 72 on
-    the 72-tet sphere shell, 112 of 192 on the 8×4×1 LV), every one stays on its surface, no tet
+    the 72-tet sphere shell, 96 of 192 on the 8×4×1 LV), every one stays on its surface, no tet
     folds, and the worst tet's min/mean det J is no longer ~0 (docs/p2_meshing.md)."""
     import warnings
 
@@ -291,7 +291,7 @@ def test_projected_mid_nodes_stay_on_the_surface_and_no_tet_folds(case):
     else:
         lin, polar = lv_ellipsoid(8, 4, 1), 2
         sets = {"ENDO": (LV_ENDO[0], LV_ENDO[0], LV_ENDO[1]), "EPI": (LV_EPI[0], LV_EPI[0], LV_EPI[1])}
-        q_min = 0.1  # measured 0.114 (chords inside: 0.067, 112 pulled back)
+        q_min = 0.1  # measured 0.114 (chords inside: 0.067, 96 pulled back)
     project = ellipsoid_projector(list(sets.values()), polar)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # no mid node is moved back
@@ -305,7 +305,7 @@ def test_projected_mid_nodes_stay_on_the_surface_and_no_tet_folds(case):
     assert det.min() > 0 and quality.min() > q_min
     assert np.array_equal(mesh.to_linear().points, lin.points)  # the vertices never move
     # the old guard (interior mid nodes on their chords) had to give up most of the boundary
-    with pytest.warns(UserWarning, match=r"to_quadratic: (54 of 72|112 of 192) projected mid-edge nodes were moved"):
+    with pytest.warns(UserWarning, match=r"to_quadratic: (54 of 72|96 of 192) projected mid-edge nodes were moved"):
         old = lin.to_quadratic(project, interior=None)
     assert _min_det_and_quality(old)[1].min() < quality.min()
     # nothing projected: chords everywhere, interior included
