@@ -378,8 +378,9 @@ def test_p2_scene_runs_explicit_and_bdf2():
 
 def test_from_surfaces_quadratic_on_a_smooth_surface():
     """The advancing-front mesh made quadratic: with ``project="smooth"`` the ENDO/EPI mid nodes
-    leave the chords for the smooth surface through the vertices, which brings the wall volume
-    toward that of a finer model of the same heart (the input triangulation is piecewise flat)."""
+    leave the chords for the smooth (Phong) surface through the input triangulation, which brings
+    the wall volume to that of a finer model of the same heart — closer than the piecewise-flat
+    input triangulation itself."""
     from identify.phantom import lv_mesh
 
     from heartfem.shapes import from_surfaces
@@ -394,8 +395,9 @@ def test_from_surfaces_quadratic_on_a_smooth_surface():
     smooth = from_surfaces(*surf, n_elements=1352, order=2)
     chord = from_surfaces(*surf, n_elements=1352, order=2, project=None)
     assert smooth.order == 2 and np.array_equal(smooth.tets, chord.tets)
-    # most of the gap is the input triangulation's own (127,019 of 128,931 mm³); the smooth
-    # surface recovers about a third of what the chords miss
-    assert abs(smooth.total_volume() - fine) < 0.8 * abs(chord.total_volume() - fine)
+    # the input triangulation encloses 127,019 of 128,931 mm³, the chords 126,567; the smooth
+    # surface 129,015 (with the coarse mesh's own normals it recovered only about a third)
+    assert abs(smooth.total_volume() - fine) < 0.1 * abs(chord.total_volume() - fine)
+    assert abs(smooth.total_volume() - fine) < 0.2 * abs(src.total_volume() - fine)
     base_z = lambda m: np.ptp(m.points[m.face_set_nodes("BASE"), 2])  # noqa: E731
     assert base_z(smooth) <= base_z(chord) + 1e-9  # the flat base and its rim stay flat
