@@ -248,15 +248,19 @@ class ResultsApp:
         self._slices3d = []
         for i, p in enumerate(self._planes):
             wxyz = transforms.SO3.from_matrix(np.column_stack([p.u, p.v, p.normal])).wxyz
-            self._slices3d.append(sc.add_image(f"/slices/{i}", _colormap(_sample(res, 0, p, self._n), self._vmax),
+            self._slices3d.append(sc.add_image(f"/slices/{i}", self._texture(0, p),
                                                2 * p.half, 2 * p.half, wxyz=wxyz, position=tuple(p.origin),
                                                visible=False, cast_shadow=False, receive_shadow=False))
 
         @self.server.on_client_connect
         def _(client) -> None:
             e1, e3 = (np.asarray(getattr(res.observed.axis, k)) for k in ("e1", "e3"))
-            client.camera.position = tuple(centre + (1.2 * e1 + 0.4 * e3) * size)
+            client.camera.position = tuple(centre + (0.8 * e1 + 0.3 * e3) * size)
             client.camera.look_at = tuple(centre)
+
+    def _texture(self, gate: int, plane: _Plane) -> np.ndarray:
+        """The counts on ``plane`` as the texture of its 3D image (viser draws row 0 at −v)."""
+        return _colormap(_sample(self.results, gate, plane, self._n)[::-1], self._vmax)
 
     def _observed_surface(self, gate: int, name: str):
         fr = self.results.observed.frames[gate]
@@ -353,7 +357,7 @@ class ResultsApp:
                 self._gate_text.content = self._gate_caption(g)
                 if self._show3d.value:
                     for h, p in zip(self._slices3d, self._planes):
-                        h.image = _colormap(_sample(res, g, p, self._n), self._vmax)
+                        h.image = self._texture(g, p)
             if int(self._gate_slider.value) != g:
                 self._gate_slider.value = g
 
