@@ -180,24 +180,31 @@ def _mid_stiffness(points: np.ndarray, tets: np.ndarray, n_vertices: int):
 
 
 def _pcg(A, b: np.ndarray, precond, rtol: float = 1e-10, maxiter: int | None = None) -> np.ndarray:
-    """Preconditioned conjugate gradients for SPD ``A`` from x = 0, to ``|r| ≤ rtol |b|``."""
+    """Preconditioned conjugate gradients for SPD ``A`` from x = 0, to ``|r| ≤ rtol |b|``.
+
+    Inner products by einsum, not BLAS: on the shared, oversubscribed VM, BLAS ``dot``'s worker
+    threads spun against the loop's own arithmetic (13 ms per 24k-long dot product)."""
+
+    def dot(u, v):
+        return float(np.einsum("i,i->", u, v))
+
     x = np.zeros_like(b)
     r = b.copy()
-    nb = np.linalg.norm(b)
-    if nb == 0.0:
+    tol2 = rtol**2 * dot(b, b)
+    if tol2 == 0.0:
         return x
     z = precond(r)
     d = z.copy()
-    rz = r @ z
+    rz = dot(r, z)
     for _ in range(maxiter or 10 * len(b)):
         Ad = A @ d
-        alpha = rz / (d @ Ad)
+        alpha = rz / dot(d, Ad)
         x += alpha * d
         r -= alpha * Ad
-        if np.linalg.norm(r) <= rtol * nb:
+        if dot(r, r) <= tol2:
             break
         z = precond(r)
-        rz, rz_old = r @ z, rz
+        rz, rz_old = dot(r, z), rz
         d = z + (rz / rz_old) * d
     return x
 
@@ -207,8 +214,8 @@ def _interior_response(points: np.ndarray, tets: np.ndarray, n_vertices: int, fi
     not in ``fixed``, in increasing order) of the pseudo-elastic solid of :func:`_mid_stiffness`
     whose fixed mid nodes ``fixed`` (F,) (indices among the mid nodes) move by ``D`` and whose
     vertices stay; and the free mid-node indices.  Conjugate gradients preconditioned by the
-    inverse 3×3 node blocks (a sparse LU of the 3D system fills badly: 254 s against 19 s for
-    27k tets on the loaded 2-core VM)."""
+    inverse 3×3 node blocks (a sparse LU of the 3D system fills badly: 254 s for 27k tets on the
+    loaded 2-core VM, where this takes 7 s with the assembly)."""
     K = _mid_stiffness(points, tets, n_vertices)
     m = K.shape[0] // 3
     is_fixed = np.zeros(m, dtype=bool)
