@@ -37,6 +37,7 @@ __all__ = [
     "column",
     "lv_ellipsoid",
     "truncated_ellipsoid_wall",
+    "base_graded_levels",
     "ellipsoid_shell",
     "ellipsoid_shell_volume",
     "truncated_ellipsoid_volume",
@@ -319,6 +320,22 @@ def lv_ellipsoid(
                                    (("n_circ", n_circ, 3), ("n_long", n_long, 1), ("n_trans", n_trans, 1)))
     return truncated_ellipsoid_wall(LV_ENDO, LV_EPI, LV_BASE_Z, n_circ, n_long, n_trans, order=order,
                                     name="lv_ellipsoid")
+
+
+def base_graded_levels(n_long: int, grading: float) -> np.ndarray:
+    """(n_long + 1,) ring fractions u_k = 1 − expm1(g (1 − k/n)) / expm1(g) from the apex (0) to the
+    base (1), geometrically finer toward the base: successive cells shrink by e^(−g/n), the last is
+    e^(−g) times the first (g = 0: uniform).  A clamped base is where a pressurised wall's strain
+    concentrates (a corner of the boundary conditions); refining there is what makes the wall's
+    motion converge (docs/beat_convergence.md)."""
+    n_long = _check_count("n_long", n_long, 1)
+    g = float(grading)
+    if not np.isfinite(g) or g < 0:
+        raise ValueError(f"grading must be finite and >= 0, got {grading!r}")
+    v = np.arange(n_long + 1) / n_long
+    u = v if g == 0 else 1.0 - np.expm1(g * (1.0 - v)) / np.expm1(g)
+    u[0], u[-1] = 0.0, 1.0
+    return u
 
 
 def truncated_ellipsoid_wall(

@@ -82,6 +82,7 @@ class GeometryConfig(Strict):
     n_long: int = Field(12, ge=2)
     n_trans: int = Field(2, ge=1)
     order: Literal[1, 2] = 1
+    base_grading: float = Field(0.0, ge=0, le=10)  # rings finer toward the clamped base (shapes.base_graded_levels)
 
     @model_validator(mode="after")
     def _nested(self):

@@ -50,7 +50,7 @@ import heartfem
 from heartfem import Params
 from heartfem._compat import moved_names
 from heartfem.mesh import TetMesh
-from heartfem.shapes import truncated_ellipsoid_volume, truncated_ellipsoid_wall
+from heartfem.shapes import base_graded_levels, truncated_ellipsoid_volume, truncated_ellipsoid_wall
 
 from .config import HUMAN_LV, CycleConfig, DefectConfig, GeometryConfig, MaterialConfig, PhantomConfig, PhantomConfigError
 from .observe import CycleModel, CycleSpec, volume_waveform
@@ -84,6 +84,7 @@ def lv_mesh(
     n_long: int = 12,
     n_trans: int = 2,
     order: int = 1,
+    base_grading: float = 0.0,
 ) -> TetMesh:
     """Truncated-ellipsoid LV wall [mm] with lv_ellipsoid's topology and sets (module docstring):
     :func:`heartfem.shapes.truncated_ellipsoid_wall` with the human-sized default.
@@ -97,13 +98,17 @@ def lv_mesh(
         order: 1 (4-node tets), or 2: 10-node tets, every mid-edge node at the wall map's image
             of its edge's mean parameters — isoparametric curved tets whose ENDO and EPI mid nodes
             lie on the true ellipsoids; the vertices are the order-1 mesh's.
+        base_grading: g of :func:`heartfem.shapes.base_graded_levels`: rings finer toward the
+            base, the last cell e^(−g) times the first (0: uniform in arc length).
 
     Returns:
         TetMesh with face sets ENDO, EPI, BASE (outward) and node set APEX, like
         :func:`heartfem.shapes.lv_ellipsoid`; its cavity volume converges to
         ``truncated_ellipsoid_volume(*endo, base_z)``.
     """
-    return truncated_ellipsoid_wall(endo, epi, base_z, n_circ, n_long, n_trans, order=order, name="lv_mesh")
+    u = None if base_grading == 0 else base_graded_levels(n_long, base_grading)
+    return truncated_ellipsoid_wall(endo, epi, base_z, n_circ, n_long, n_trans, order=order, u_levels=u,
+                                    name="lv_mesh")
 
 
 #: the eight linear tets of a 10-node tet (meshio order: vertices 0–3, mid nodes 01, 12, 02, 03, 13, 23 =
@@ -267,7 +272,7 @@ def _motion(key: str):
     g = GeometryConfig(**geometry)
     m = MaterialConfig(**material)
     c = CycleConfig(**cycle)
-    mesh = lv_mesh(g.endo, g.epi, g.base_z, g.n_circ, g.n_long, g.n_trans, order=g.order)
+    mesh = lv_mesh(g.endo, g.epi, g.base_z, g.n_circ, g.n_long, g.n_trans, order=g.order, base_grading=g.base_grading)
     ep = element_params(mesh, m, None if mech is None else DefectConfig(**mech))
     theta = Params(m.lam, m.mu, m.phi, m.psi) if ep is None else Params(*(np.asarray(c_) for c_ in ep.T))
     cyc = gated_cycle(mesh, theta, n_frames=c.frames, rr=c.rr, p_sys=c.p_sys,

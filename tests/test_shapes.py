@@ -251,3 +251,39 @@ def test_shell_other_shapes():
     assert mesh.total_volume() < ellipsoid_shell_volume((2.0, 1.0, 0.5), 0.5)
     with pytest.raises(ValueError, match="inner_ratio"):
         ellipsoid_shell(inner_ratio=1.0)
+
+
+def test_quadratic_lv_walls_are_isoparametric_and_never_fold():
+    """Every mid node at the wall map's mean parameters: even 3 × 1 × 1 cells build with no fold
+    and no mid node pulled back (no warning), ENDO/EPI nodes (mid nodes too) lie on their
+    ellipsoids, BASE nodes on the plane, and the wall's volume converges at fourth order."""
+    import warnings
+
+    from heartfem.shapes import truncated_ellipsoid_volume, truncated_ellipsoid_wall
+
+    endo, epi, zb = (25.0, 60.0), (35.0, 70.0), 15.0
+    exact = truncated_ellipsoid_volume(*epi, zb) - truncated_ellipsoid_volume(*endo, zb)
+    err = []
+    for cells in ((3, 1, 1), (6, 3, 1), (12, 6, 1), (24, 12, 1)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            m = truncated_ellipsoid_wall(endo, epi, zb, *cells, order=2)
+        for name, (a, b) in (("ENDO", endo), ("EPI", epi)):
+            p = m.points[m.node_set(name)]
+            assert np.abs((p[:, 0] ** 2 + p[:, 1] ** 2) / a**2 + p[:, 2] ** 2 / b**2 - 1).max() < 1e-12
+        assert np.abs(m.points[m.node_set("BASE"), 2] - zb).max() == 0.0
+        err.append(abs(m.total_volume() / exact - 1))
+    rates = np.log2(np.array(err[1:-1]) / np.array(err[2:]))
+    assert (rates > 3.5).all(), (err, rates)
+
+
+def test_base_graded_levels():
+    from heartfem.shapes import base_graded_levels
+
+    u = base_graded_levels(12, 3.0)
+    du = np.diff(u)
+    assert u[0] == 0.0 and u[-1] == 1.0 and (du > 0).all()
+    assert np.allclose(du[1:] / du[:-1], np.exp(-3.0 / 12)) and du[-1] / du[0] == pytest.approx(np.exp(-3.0 * 11 / 12))
+    assert np.allclose(base_graded_levels(5, 0.0), np.linspace(0, 1, 6))
+    with pytest.raises(ValueError, match="grading"):
+        base_graded_levels(5, -1.0)
