@@ -578,11 +578,17 @@ def _vertex_normals(V: np.ndarray, T: np.ndarray) -> np.ndarray:
     """(V, 3) unit vertex normals of an oriented triangulation by Max's (1999) weights
     ``Σ (e1 × e2) / (|e1|² |e2|²)`` over each vertex's corners (exact for vertices on a sphere)."""
     n = np.zeros_like(V)
+    area = np.zeros_like(V)
     for k in range(3):
         i, j, l = T[:, k], T[:, (k + 1) % 3], T[:, (k + 2) % 3]
         e1, e2 = V[j] - V[i], V[l] - V[i]
-        np.add.at(n, i, np.cross(e1, e2) / (np.sum(e1**2, 1) * np.sum(e2**2, 1))[:, None])
-    return n / np.linalg.norm(n, axis=1, keepdims=True)
+        c = np.cross(e1, e2)
+        w = np.sum(e1**2, 1) * np.sum(e2**2, 1)
+        np.add.at(n, i, c / np.where(w > 0, w, np.inf)[:, None])  # a degenerate corner adds nothing
+        np.add.at(area, i, c)
+    bad = ~(np.linalg.norm(n, axis=1) > 0)
+    n[bad] = area[bad]  # area-weighted where Max's weights give nothing
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), np.finfo(float).tiny)
 
 
 def _phong(q: np.ndarray, V: np.ndarray, T: np.ndarray, N: np.ndarray) -> np.ndarray:

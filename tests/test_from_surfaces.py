@@ -255,3 +255,33 @@ def test_quadratic_boundary_on_the_true_surfaces():
     r_rim = np.hypot(*mesh.points[rim, :2].T)
     # on the rim's circle (the vertices on the input's 96-gon: its sagitta is 0.013 mm); old: 1.5 mm
     assert np.abs(r_rim - 25.0 * np.sqrt(1 - (15.0 / 60.0) ** 2)).max() < 0.02
+
+
+def test_smooth_surface_through_an_input_triangulation():
+    """The surface from_surfaces' mid nodes go onto: Max's vertex normals are exact on a sphere, and
+    the Phong surface (shape factor ½) of an irregular triangulation of the unit sphere is 19× closer
+    to it than the flat triangles (measured 0.0018 against 0.034); the Phong curve of a 24-gon in a
+    plane stays in the plane and is 80× closer to the circle than the polygon."""
+    from scipy.spatial import ConvexHull
+
+    from heartfem.surface_mesh import _phong, _phong_curve, _vertex_normals
+
+    rng = np.random.default_rng(0)
+    P = rng.standard_normal((400, 3))
+    P /= np.linalg.norm(P, axis=1, keepdims=True)
+    T = ConvexHull(P).simplices
+    inward = np.einsum("ij,ij->i", np.cross(P[T[:, 1]] - P[T[:, 0]], P[T[:, 2]] - P[T[:, 0]]), P[T].mean(1)) < 0
+    T[inward] = T[inward][:, ::-1]
+    N = _vertex_normals(P, T)
+    assert np.abs(np.einsum("ij,ij->i", N, P) - 1.0).max() < 1e-12
+    Q = rng.standard_normal((2000, 3))
+    Q /= np.linalg.norm(Q, axis=1, keepdims=True)
+    on = _phong(0.97 * Q, P, T, N)
+    flat = 1.0 - np.linalg.norm(P[T].mean(1), axis=1).min()  # the flat triangles' largest sagitta
+    assert np.abs(np.linalg.norm(on, axis=1) - 1.0).max() < flat / 10
+    assert np.einsum("ij,ij->i", on, Q).min() > 0.99  # the closest point, not somewhere else
+    t = np.linspace(0.0, 2.0 * np.pi, 25)[:-1]
+    ring = np.stack([np.cos(t), np.sin(t), np.zeros_like(t)], axis=1)
+    c = _phong_curve(0.99 * np.stack([np.cos(t + 0.1), np.sin(t + 0.1), np.zeros_like(t)], axis=1), ring)
+    assert np.abs(c[:, 2]).max() == 0.0
+    assert np.abs(np.linalg.norm(c, axis=1) - 1.0).max() < (1.0 - np.cos(np.pi / 24)) / 50
