@@ -16,7 +16,6 @@ a 22³ study, a 200-tet wall, the quasi-static cycle, one LM iteration) — made
 from __future__ import annotations
 
 import json
-import shutil
 import threading
 import time
 from pathlib import Path

@@ -72,8 +72,9 @@ def _on_event(event: str, duration: float, **_kw) -> None:
 
 def compile_count(exclude: tuple = ()) -> int:
     """XLA backend compilations in this process since the view first counted (jax.monitoring),
-    less those made by the threads named in ``exclude`` (e.g. :data:`PLACER_THREAD`, where
-    :func:`heartfem.efg.build_patch` evaluates MLS weights on unpadded arrays)."""
+    less those made by the threads named in ``exclude`` (e.g. :data:`PLACER_THREAD`, whose first
+    placement at the session's capacities compiles :func:`heartfem.efg.build_patch`'s padded MLS
+    kernels, once)."""
     if not _COUNTING[0]:
         jax.monitoring.register_event_duration_secs_listener(_on_event)
         _COUNTING[0] = True
