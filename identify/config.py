@@ -225,11 +225,12 @@ class ThetaConfig(Strict):
 
 
 #: The fit job's built-in patient's truth mesh (issue 17 item 7): the default phantom's geometry as
-#: structured quadratic tets, 12 × 6 × 2 cells (792 ten-node tets, 1385 nodes) — finer than, and
-#: different from, the fit's ~400-tet advancing-front P2 mesh (docs/beat_convergence.md). A
-#: phantom config's own default stays linear (24 × 12 × 2) so studies made by ``identify phantom``
-#: and the configs that name it are unchanged.
-FIT_PHANTOM_GEOMETRY = {"n_circ": 12, "n_long": 6, "n_trans": 2, "order": 2}
+#: structured isoparametric quadratic tets, 12 × 12 × 2 cells (1656 ten-node tets, 2825 nodes) —
+#: finer than, and different from, the fit's ~400-tet advancing-front P2 mesh
+#: (docs/beat_convergence.md: the beat's EF converges in the long-axis direction, toward the clamped
+#: base; 12 × 6 × 2 was 3 % lower). A phantom config's own default stays linear (24 × 12 × 2) so
+#: studies made by ``identify phantom`` and the configs that name it are unchanged.
+FIT_PHANTOM_GEOMETRY = {"n_circ": 12, "n_long": 12, "n_trans": 2, "order": 2}
 
 
 class StudyConfig(Strict):
