@@ -264,9 +264,8 @@ class Session:
         traces = self.traces
 
         def prepare(disc, params, dt, x, v, t):
-            traces["prepare"] += 1
-            with tool.driven(jnp.zeros(3, model.dtype)):
-                return integ.init(model.with_disc(disc), State(x, v), params, dt, t)
+            traces["prepare"] += 1  # (outside a driven block the tool is at its start, off the wall)
+            return integ.init(model.with_disc(disc), State(x, v), params, dt, t)
 
         def chunk(x, v, solver, params, dt, t, n, c0, c1, disc):
             """``n`` (traced) steps with the tool going from c0 to c1; then the health check and the
