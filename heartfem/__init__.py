@@ -22,6 +22,8 @@ from .stability import DtLimit, Modes, courant_dt
 from .stepping import (BDF2, ConvergenceError, ForwardEuler, Integrator, SemiImplicit, StabilityError, State,
                        SymplecticEuler, Trajectory, get_integrator, simulate)
 from . import anp, stability, stepping
+from . import circulation
+from .circulation import Windkessel
 from .fibres import read_fibres
 from .unloading import UnloadingError, unload
 from . import shapes
@@ -40,5 +42,5 @@ __all__ = [
     "Gravity", "FixedNodes", "NodalLoad", "Pressure", "SphereTool", "InteractiveTool", "ActiveStress", "RobinSupport",
     "Scene", "Model", "Modes", "Trajectory", "simulate", "StabilityError",
     "ConfigError", "RunConfig", "load_config", "write_xdmf", "write_hdf5", "read_hdf5",
-    "anp", "unload", "UnloadingError", "read_fibres",
+    "anp", "unload", "UnloadingError", "read_fibres", "circulation", "Windkessel",
 ]

@@ -111,7 +111,8 @@ def _phase_index(phase) -> int:
 @dataclasses.dataclass(frozen=True)
 class Windkessel:
     """A cavity closed by valves and a (two- or three-element) Windkessel aorta, for
-    ``BDF2(circulation=...)`` (module docstring for the equations).
+    ``BDF2(circulation=..., max_iter=25)`` (module docstring for the equations; the chord-Newton on
+    (x, p) takes 5–13 iterations a step on an LV beat, more than BDF2's default 12; docs/circulation.md).
 
     Args:
         R_p: peripheral resistance [stress·time/length³], > 0.

@@ -102,8 +102,8 @@ def test_unit_pressure_force_is_the_volume_gradient_where_the_cap_does_not_move(
         rng = np.random.default_rng(order)
         x = jnp.asarray(mesh.points * (1.0 + 0.05 * rng.standard_normal((1, 3))))
         unit = hf.Pressure("ENDO").bind(mesh, np.ones(mesh.n_nodes), jnp.float64)
-        g = np.asarray(unit.force(x, None, 0.0))
-        dV = np.asarray(jax.grad(hf.cavity_volume_function(mesh))(x))
+        g = np.asarray(jax.jit(lambda y: unit.force(y, None, 0.0))(x))
+        dV = np.asarray(jax.jit(jax.grad(hf.cavity_volume_function(mesh)))(x))
         rim = np.zeros(mesh.n_nodes, bool)
         rim[np.asarray(mesh.node_set("BASE"))] = True
         on = np.zeros(mesh.n_nodes, bool)

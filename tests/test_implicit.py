@@ -234,3 +234,23 @@ def test_consistent_mass_free_fall_of_quadratic_tets_is_rigid():
     assert np.abs(u - u.mean(axis=0)).max() < 1e-12
     with pytest.raises(ValueError, match="mass_matrix must be"):
         BDF2(mass_matrix="diagonal")
+
+
+def test_line_search_changes_no_converged_result():
+    """BDF2(line_search=True) — Newton steps halved until the residual's norm falls — converges to
+    the same quasi-static equilibria as the plain chord loop and as solve_static (issue 21's SVK
+    column, smaller: column(2), bottom fixed, (0.5, 0, −2) spread over the top, λ = 250, μ = 100,
+    4 load steps)."""
+    mesh = hf.shapes.column(2)
+    load = hf.NodalLoad("top", (0.5, 0.0, -2.0), times=(0.0, 4.0), values=(0.0, 1.0))
+    xs = {}
+    for ls in (False, True):
+        model = hf.Scene(mesh, (hf.FixedNodes("bottom"), load), damping=False, dtype="float64").compile(
+            BDF2(inertia=False, line_search=ls))
+        tr = hf.simulate(model, model.initial_state(), hf.Params(250.0, 100.0), 1.0, 4)
+        assert tr.message == "ok"
+        xs[ls] = np.asarray(tr.x[-1])
+    ref = solve_static(model, hf.Params(250.0, 100.0), t=4.0, load_steps=4)
+    assert np.abs(ref.x - mesh.points).max() > 0.3  # large deformation
+    for ls in (False, True):  # to the Newton tolerance (the last increment ≤ 1e-9 × the mesh size)
+        assert np.abs(xs[ls] - ref.x).max() < model.integrator.xtol

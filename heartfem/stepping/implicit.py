@@ -188,6 +188,9 @@ class BDF2(Integrator):
             the valves' phase (the bordered Newton system of :meth:`_BoundBDF2.step`); the run's
             ``Trajectory.extra`` is then a :class:`heartfem.circulation.CirculationRecord` (p, V,
             p_art, phase, valve flows per frame).  None (the default): no 0D closure.
+        line_search: backtrack each Newton step (halve it, up to ``max_halvings`` times) until the
+            residual's norm falls (:meth:`_BoundBDF2._general_newton`); None (the default): on
+            with a circulation, off without (the plain loop, unchanged).
 
     The compiled model's held components (``FixedNodes``) stay at their rest positions; its
     damping flag decides whether φ, ψ act.  FE scenes only (no refinement patch).  Stable at any
@@ -202,6 +205,8 @@ class BDF2(Integrator):
     reverse: bool = True
     mass_matrix: str = "lumped"
     circulation: circ.Windkessel | None = None
+    line_search: bool | None = None
+    max_halvings: int = 8
     name: ClassVar[str] = "bdf2"
     damped_formula: ClassVar[str] = "none (A-stable)"
 
@@ -245,6 +250,8 @@ class _BoundBDF2(Integrator):
         self.courant_factor, self.damped_formula = spec.courant_factor, spec.damped_formula
         self.inertia, self.order, self.max_iter = spec.inertia, spec.order, int(spec.max_iter)
         self.exact_tangent, self.reverse = spec.exact_tangent, spec.reverse
+        self.line_search = bool(spec.circulation is not None if spec.line_search is None else spec.line_search)
+        self.max_halvings = int(spec.max_halvings)
         dtype = model.dtype
         tol = spec.tol
         if tol is None:
@@ -419,7 +426,11 @@ class _BoundBDF2(Integrator):
         """:meth:`_newton`; with ``tangent_at_end`` one more pass of the loop assembles (and
         factorises) ∂R/∂x at x* and returns it as the matrix, x and the iteration count unchanged —
         the derivative's exact tangent from the loop's own assembly, so the graph holds one copy
-        of the jacfwd blocks, not two."""
+        of the jacfwd blocks, not two.  With ``line_search``, :meth:`_general_newton`'s loop."""
+        if self.line_search:
+            x, _, it, m = self._general_newton(guess, jnp.zeros((), guess.dtype), mat, hx, hv, p, t, dt, alpha, None,
+                                               tangent_at_end=tangent_at_end)
+            return x, it, m
 
         def going(it, step):
             return (it < self.max_iter) & (step > self.xtol)
@@ -515,45 +526,109 @@ class _BoundBDF2(Integrator):
         by block elimination with the one (chord) factorisation of K — a = −K⁻¹r and b = K⁻¹g
         in one solve of two right-hand sides, then ``Δp = −(s + cᵀa)/(d + cᵀb)``, ``Δx = a + Δp b``.
         It stops when the largest Δx is below ``xtol`` and |Δp| below ``ptol``.  Returns
-        (x*, p*, iterations as a float — ``max_iter + 1`` if not converged —, chord matrix)."""
-        scale = self.xtol / self.ptol  # |Δp| measured in xtol's units
+        (x*, p*, iterations as a float — ``max_iter + 1`` if not converged —, chord matrix).
+        (:meth:`_general_newton` with ``cin``.)"""
+        return self._general_newton(guess, pguess, mat, hx, hv, p, t, dt, alpha, cin, tangent_at_end=tangent_at_end)
+
+    def _general_newton(self, guess, pguess, mat, hx, hv, p, t, dt, alpha, cin, *, tangent_at_end: bool):
+        """The chord–Newton loop of :meth:`_chord_newton`, with the cavity pressure (``cin`` not
+        None: :meth:`_chord_newton_c`) and with a backtracking line search when ``line_search``:
+        the step ``λ (Δx, Δp)`` is halved (λ = 1, ½, … 2⁻ᵏ, k ≤ ``max_halvings``) until the
+        residual's 2-norm falls, ``|R(x + λΔx)| ≤ (1 − 10⁻⁴ λ) |R(x)|`` (a non-finite residual
+        fails; with a cavity the merit adds the row, ``(|g| s / (d + cᵀK⁻¹g))²`` — the pressure step
+        the row alone asks for, as a force — to |R|²), except near convergence (max |Δx| ≤ 100 xtol, where rounding rules ‖R‖); a
+        shortened step re-assembles the tangent at the point it reaches.  Convergence is judged
+        on the full increment (Δx, Δp), never on the shortened one.  Returns (x*, p* — 0 without
+        a cavity —, iterations as a float, chord matrix)."""
+        cavity = cin is not None
+        scale = self.xtol / self.ptol if cavity else 0.0  # |Δp| measured in xtol's units
+
+        def resid(x, pc):
+            if cavity:
+                return self._free_vec(self._residual_c(x, pc, hx, hv, p, t, dt, alpha))
+            return self._free_vec(self.residual(x, hx, hv, p, t, dt, alpha))
 
         def going(it, step):
             return (it < self.max_iter) & (step > self.xtol)
 
         def cond(c):
-            *_, it, step, _, ended = c
+            *_, it, step, _, ended, _ = c
             return going(it, step) | (tangent_at_end & ~ended)
 
         def body(c):
-            x, pc, m, it, step_prev, slow, _ = c
+            x, pc, m, it, step_prev, slow, _, r = c
             ending = ~going(it, step_prev)
-            m = jax.lax.cond(slow | ending, lambda: self.factor(self.tangent_values(x, hx, p, t, dt, alpha, pc)),
+            m = jax.lax.cond(slow | ending, lambda: self.factor(self.tangent_values(x, hx, p, t, dt, alpha,
+                                                                                    pc if cavity else None)),
                              lambda: m)
 
             def newton_step():
-                r = self._free_vec(self._residual_c(x, pc, hx, hv, p, t, dt, alpha))
-                g, c_row, d, s = self._cavity_terms(x, pc, t, cin, alpha, dt)
-                # one callback, one factorisation, two right-hand sides (the matrix with a batch axis of 1)
-                ab = self._linear_solve((m[0][None], m[1][None]), jnp.stack([-r, g]))
-                a, b = ab[0], ab[1]
-                dp = -(s + jnp.dot(c_row, a)) / (d + jnp.dot(c_row, b))
-                return a + dp * b, dp
+                if cavity:
+                    g, c_row, d, s = self._cavity_terms(x, pc, t, cin, alpha, dt)
+                    # one callback, one factorisation, two right-hand sides (the matrix with a batch axis of 1)
+                    ab = self._linear_solve((m[0][None], m[1][None]), jnp.stack([-r, g]))
+                    a, b = ab[0], ab[1]
+                    schur = d + jnp.dot(c_row, b)
+                    dp = -(s + jnp.dot(c_row, a)) / schur
+                    dx = a + dp * b
+                    # the row's share of the merit, in force units: the pressure change it asks for
+                    # alone (s / Schur) times |g|
+                    w = jnp.linalg.norm(g) / jnp.abs(schur)
+                    _, _, hV, hpa, Vc = cin
+
+                    def merit(xt, pt, rt):
+                        st = circ.phase_residual(self._volume(xt), pt, cin[0], cin[1], hV, hpa, Vc, alpha, dt)
+                        return jnp.sqrt(jnp.sum(rt * rt) + (w * st) ** 2)
+
+                    m0 = jnp.sqrt(jnp.sum(r * r) + (w * s) ** 2)
+                else:
+                    dx, dp = self._linear_solve(m, -r), jnp.zeros((), x.dtype)
+
+                    def merit(xt, pt, rt):
+                        return jnp.linalg.norm(rt)
+
+                    m0 = jnp.linalg.norm(r)
+
+                def trial(lam):
+                    xt = self._embed(x, self._free_vec(x) + lam * dx)
+                    return xt, pc + lam * dp, resid(xt, pc + lam * dp)
+
+                one = jnp.ones((), x.dtype)
+                xt, pt, rt = trial(one)
+                if self.line_search:
+                    near = jnp.max(jnp.abs(dx)) <= 100.0 * self.xtol
+
+                    def worse(lam, xt, pt, rt):
+                        return ~near & ~(merit(xt, pt, rt) <= (1.0 - 1e-4 * lam) * m0)
+
+                    def ls_cond(st):
+                        lam, k, xt, pt, rt = st
+                        return worse(lam, xt, pt, rt) & (k < self.max_halvings)
+
+                    def ls_body(st):
+                        lam, k, *_ = st
+                        return (0.5 * lam, k + 1, *trial(0.5 * lam))
+
+                    lam, _, xt, pt, rt = jax.lax.while_loop(ls_cond, ls_body, (one, jnp.asarray(0, jnp.int32), xt, pt, rt))
+                else:
+                    lam = one
+                return dx, dp, lam, xt, pt, rt
 
             def no_step():
-                return jnp.zeros(self.free.size, x.dtype), jnp.zeros((), x.dtype)
+                z = jnp.zeros((), x.dtype)
+                return jnp.zeros(self.free.size, x.dtype), z, z + 1.0, x, pc, r
 
-            dx, dp = jax.lax.cond(ending, no_step, newton_step) if tangent_at_end else newton_step()
+            dx, dp, lam, xt, pt, rt = jax.lax.cond(ending, no_step, newton_step) if tangent_at_end else newton_step()
             step = jnp.maximum(jnp.max(jnp.abs(dx)), scale * jnp.abs(dp))
             step = jnp.where(jnp.isfinite(step), step, 0.0)  # a NaN ends the loop; the caller sees it
-            x_new = self._embed(x, self._free_vec(x) + dx)
-            return (jnp.where(ending, x, x_new), jnp.where(ending, pc, pc + dp), m, jnp.where(ending, it, it + 1),
-                    jnp.where(ending, step_prev, step), step > self.contraction * step_prev, ending)
+            return (jnp.where(ending, x, xt), jnp.where(ending, pc, pt), m, jnp.where(ending, it, it + 1),
+                    jnp.where(ending, step_prev, step), (step > self.contraction * step_prev) | (lam < 1.0), ending,
+                    jnp.where(ending, r, rt))
 
         inf = jnp.asarray(jnp.inf, guess.dtype)
         fresh = ~jnp.all(jnp.isfinite(mat[0]))
-        init = (guess, pguess, mat, jnp.asarray(0, jnp.int32), inf, fresh, jnp.asarray(False))
-        x, pc, m, it, step, _, _ = jax.lax.while_loop(cond, body, init)
+        init = (guess, pguess, mat, jnp.asarray(0, jnp.int32), inf, fresh, jnp.asarray(False), resid(guess, pguess))
+        x, pc, m, it, step, _, _, _ = jax.lax.while_loop(cond, body, init)
         bad = (step > self.xtol) | ~jnp.all(jnp.isfinite(x)) | ~jnp.isfinite(pc)
         return x, pc, jnp.where(bad, self.max_iter + 1, it).astype(x.dtype), m
 
