@@ -405,7 +405,7 @@ def true_surfaces():
     from identify.observe import surface_triangles
 
     spec = CycleSpec(frames=TRUE_FRAMES, substeps=4, p_sys=4.0e-4)
-    truth_mesh = lv_mesh(n_circ=12, n_long=6, n_trans=2, order=2)
+    truth_mesh = lv_mesh(n_circ=12, n_long=12, n_trans=2, order=2)  # identify fit's built-in truth
     fine = lv_mesh(n_circ=48, n_long=24, n_trans=1)  # the rest surfaces, finely triangulated
     fit_mesh = from_surfaces((fine.points, fine.face_set("ENDO")), (fine.points, fine.face_set("EPI")),
                              n_elements=400, order=2)
@@ -421,10 +421,12 @@ TRUE_FRAMES = 8
 @pytest.mark.skipif(os.environ.get("IDENTIFY_TRUE_SURFACES") != "1",
                     reason="≈ 400 s on the shared 2-core VM (a P2 Jacobian on 761 nodes compiles and runs for "
                            "each LM iteration), beyond the suite's budget: run with IDENTIFY_TRUE_SURFACES=1")
-@pytest.mark.xfail(strict=True, reason="measured 2026-12-18 (4 LM iterations from the truth, P2 12×6×2 truth "
-                   "vs P2 advancing-front 389-tet fit, 8 gates): ν = 0.43 λ 1.52×, μ 1.03×, φ 3.05×, ψ 1.14×; "
-                   "ν = 0.48 λ 1.76×, μ 1.02×, φ 11.7×, ψ 1.15× — the two P2 meshes' motions differ by "
-                   "0.37–0.57 mm RMS, more than λ's and φ's effect on it (docs/identify.md)")
+@pytest.mark.xfail(strict=True, reason="measured 2026-12-18 (4 LM iterations from the truth, isoparametric P2 12×12×2 "
+                   "truth vs the P2 advancing-front fit on the Phong surface, 8 gates): ν = 0.43 λ 1.17×, μ 1.004×, "
+                   "φ 2.00×, ψ 1.09×; ν = 0.48 λ 0.966×, μ 1.005×, φ 3.05×, ψ 1.07× (with the old 12×6×2 truth and "
+                   "coarse-normal projector: λ 1.52×/1.76×, φ 3.05×/11.7×) — the suction beat has no mesh-converged "
+                   "limit at the clamped base (docs/beat_convergence.md E), and φ's effect is smaller than the meshes' "
+                   "difference there")
 @pytest.mark.parametrize("lam", [0.01, 0.04], ids=["nu0.43", "nu0.48"])
 def test_true_surfaces_identify_every_parameter_within_5_percent(true_surfaces, lam):
     truth, fit, fn, rest = true_surfaces
