@@ -25,6 +25,13 @@ copy of them), and the solve's matvec is its CSR product, not a jvp of R (which 
 graph into every derivative twice more): identify's residual Jacobian went from 18.4 k to 7.9 k
 HLO lines and from 19 to 8 s of XLA compile.
 
+The 0D closure. ``BDF2(circulation=Windkessel(...))`` (:mod:`heartfem.circulation`) makes the
+cavity pressure p one more unknown of each step: ``R(x) − p g(x) = 0`` with g the unit follower
+pressure on the cavity's faces, and one scalar row ``s(V(x), p) = 0`` chosen by the valves' phase
+(switched once per step, before Newton).  Newton solves the bordered system ``[K −g; cᵀ d]`` by
+block elimination with the one chord factorisation (two right-hand sides); the derivative rule
+solves the same bordered system at (x*, p*) (docs/circulation.md).
+
 Use. :class:`BDF2` is an integrator of the one driver (:mod:`heartfem.stepping.driver`):
 ``scene.compile(BDF2(inertia=True))`` (or ``"bdf2"``, ``"backward_euler"``), then
 :func:`heartfem.simulate`.  Failure is a status, not an exception, inside jit (STYLE.md, after
@@ -185,7 +192,7 @@ class BDF2(Integrator):
             consistent body force, so a free body under gravity falls rigidly).
         circulation: a :class:`heartfem.circulation.Windkessel`: the pressure in the cavity its
             ``faces`` bound becomes an unknown of each step, coupled to the cavity volume through
-            the valves' phase (the bordered Newton system of :meth:`_BoundBDF2.step`); the run's
+            the valves' phase (the bordered Newton system of :meth:`_BoundBDF2._chord_newton_c`); the run's
             ``Trajectory.extra`` is then a :class:`heartfem.circulation.CirculationRecord` (p, V,
             p_art, phase, valve flows per frame).  None (the default): no 0D closure.
         line_search: backtrack each Newton step (halve it, up to ``max_halvings`` times) until the
