@@ -309,6 +309,9 @@ def _cmd_fit(args) -> int:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="Gated SPECT → LV surfaces → tet mesh (heartfem).",
                                 epilog=EPILOG)
+    p.add_argument("--no-compile-cache", action="store_true",
+                   help="compile everything afresh (default: reuse compiled code from the cache folder, "
+                        "$HEARTFEM_CACHE/xla; HEARTFEM_COMPILE_CACHE=0 also turns it off)")
     sub = p.add_subparsers(dest="command", required=True, metavar="{phantom,surfaces,mesh,fit,view}")
     a = sub.add_parser("phantom", help="synthesise a gated SPECT study from a phantom config")
     a.add_argument("config", nargs="?", help="phantom TOML (default: every default of identify.phantom)")
@@ -351,10 +354,15 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv=None) -> int:
-    """Run the command line; returns the exit status (module docstring: 0, 1, 2, 130)."""
+def main(argv=None, *, compile_cache: bool = False) -> int:
+    """Run the command line; returns the exit status (module docstring: 0, 1, 2, 130).
+    ``compile_cache``: use JAX's persistent compilation cache (the console script's default,
+    :func:`heartfem.app.defaults.use_compilation_cache`) unless ``--no-compile-cache``."""
     parser = _parser()
     args = parser.parse_args(argv)
+    if compile_cache and not args.no_compile_cache:
+        from heartfem.app.defaults import use_compilation_cache
+        use_compilation_cache()
     try:
         with x64(getattr(args, "x64", False)):  # float64 for the commands that need it, restored after
             return int(args.run(args) or 0)
@@ -371,7 +379,7 @@ def main(argv=None) -> int:
 
 def console_main() -> None:
     """The ``identify`` console script: :func:`main`, then the process exits with its status."""
-    exit_process(main())
+    exit_process(main(compile_cache=True))
 
 
 if __name__ == "__main__":  # pragma: no cover

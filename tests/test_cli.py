@@ -273,3 +273,28 @@ def test_hdf5_round_trip(tmp_path):
         with h5py.File(tmp_path / "o.h5", "w") as f:
             f["x"] = 1
         read_hdf5(tmp_path / "o.h5")
+
+
+def test_compilation_cache_keeps_executables_and_can_be_turned_off(tmp_path):
+    """The console scripts' persistent compilation cache: a jitted function run in a fresh process
+    leaves an entry in $HEARTFEM_CACHE/xla, a second process finds it (a cache hit, counted by JAX's
+    own monitoring events), and HEARTFEM_COMPILE_CACHE=0 writes nothing. (Own processes: the cache
+    is global JAX state.)"""
+    code = textwrap.dedent("""
+        import jax, jax.numpy as jnp
+        from jax._src import monitoring
+        from heartfem.app.defaults import use_compilation_cache
+        hits = []
+        monitoring.register_event_listener(lambda name, **kw: hits.append(name) if "cache_hits" in name else None)
+        print(use_compilation_cache(min_compile_time_s=0.0))
+        print(float(jax.jit(lambda x: jnp.sin(x) @ jnp.cos(x).T)(jnp.ones((4, 4))).sum()))
+        print("hits", len(hits))
+    """)
+    env = {**__import__("os").environ, "HEARTFEM_CACHE": str(tmp_path / "c")}
+    run = lambda e: subprocess.run([sys.executable, "-c", code], env=e, capture_output=True, text=True, check=True).stdout  # noqa: E731
+    first, second = run(env), run(env)
+    assert "hits 0" in first and "hits 0" not in second, (first, second)
+    assert first.splitlines()[1] == second.splitlines()[1]  # the cached executable gives the same numbers
+    assert any((tmp_path / "c" / "xla").iterdir())
+    off = run({**env, "HEARTFEM_CACHE": str(tmp_path / "d"), "HEARTFEM_COMPILE_CACHE": "0"})
+    assert off.splitlines()[0] == "None" and not (tmp_path / "d" / "xla").exists()

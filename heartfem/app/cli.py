@@ -425,6 +425,9 @@ def _cmd_experiment(args) -> int:
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=PROG, description="heartfem: JAX soft-tissue simulator (FE + EFG).",
                                 epilog=EPILOG)
+    p.add_argument("--no-compile-cache", action="store_true",
+                   help="compile everything afresh (default: reuse compiled code from the cache folder, "
+                        "$HEARTFEM_CACHE/xla; HEARTFEM_COMPILE_CACHE=0 also turns it off)")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
     r = sub.add_parser("run", help="run a scene from a TOML config",
@@ -471,10 +474,15 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv=None) -> int:
-    """Run the ``heartfem`` command line; returns the exit status (see the module docstring)."""
+def main(argv=None, *, compile_cache: bool = False) -> int:
+    """Run the ``heartfem`` command line; returns the exit status (see the module docstring).
+    ``compile_cache``: use JAX's persistent compilation cache (the console script's default,
+    :func:`heartfem.app.defaults.use_compilation_cache`) unless ``--no-compile-cache``."""
     parser = _parser()
     args = parser.parse_args(argv)
+    if compile_cache and not args.no_compile_cache:
+        from .defaults import use_compilation_cache
+        use_compilation_cache()
     if getattr(args, "func", None) is None:
         parser.print_help(sys.stderr)
         return 2
@@ -490,7 +498,7 @@ def main(argv=None) -> int:
 
 def console_main() -> None:
     """The ``heartfem`` console script: :func:`main`, then the process exits with its status."""
-    exit_process(main())
+    exit_process(main(compile_cache=True))
 
 
 if __name__ == "__main__":

@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 from .config import load_config, RunConfig
 
-__all__ = ["cache_dir", "DEFAULT_CONFIG", "TABLE1_HEART", "source_root", "configs_dir", "default_config"]
+__all__ = ["cache_dir", "use_compilation_cache", "DEFAULT_CONFIG", "TABLE1_HEART", "source_root", "configs_dir", "default_config"]
 
 DEFAULT_CONFIG = "table1_heart.toml"
 
@@ -71,3 +71,23 @@ def cache_dir(*parts: str) -> Path:
     d.mkdir(parents=True, exist_ok=True)
     return d
 
+
+
+def use_compilation_cache(enabled: bool = True, *, min_compile_time_s: float = 0.2) -> Path | None:
+    """Turn on JAX's persistent compilation cache in :func:`cache_dir` ``("xla")``, so that a second
+    run of a command loads its compiled executables instead of compiling them again; returns the
+    folder, or None when off (``enabled`` False, or ``$HEARTFEM_COMPILE_CACHE`` = ``0``).
+
+    Every executable that took ≥ ``min_compile_time_s`` to compile is kept.  JAX (0.10) does not cache executables
+    that call back into Python (``pure_callback``): BDF2's SuperLU solve is one, so the implicit
+    scenes and ``identify fit``'s cycle compile on every run; the explicit schemes, the renderers
+    and the small jits around them are cached.  The console scripts call this (``--no-compile-cache``
+    turns it off); library code and tests never do."""
+    if not enabled or os.environ.get("HEARTFEM_COMPILE_CACHE", "1") == "0":
+        return None
+    import jax
+
+    d = cache_dir("xla")
+    jax.config.update("jax_compilation_cache_dir", str(d))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_s))
+    return d
