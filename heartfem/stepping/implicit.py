@@ -197,7 +197,9 @@ class BDF2(Integrator):
             p_art, phase, valve flows per frame).  None (the default): no 0D closure.
         line_search: backtrack each Newton step (halve it, up to ``max_halvings`` times) until the
             residual's norm falls (:meth:`_BoundBDF2._general_newton`); None (the default): on
-            with a circulation, off without (the plain loop, unchanged).
+            with a circulation, off without (the plain loop, unchanged).  With ``max_iter=30`` it
+            converges issue 21's static column (``column(8)``), where the plain loop stops.
+        max_halvings: the line search's most halvings of one step.
 
     The compiled model's held components (``FixedNodes``) stay at their rest positions; its
     damping flag decides whether φ, ψ act.  FE scenes only (no refinement patch).  Stable at any
