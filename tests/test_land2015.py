@@ -6,10 +6,11 @@ measured error, and the passing tests assert what they do — convergence from b
 that falls as κ/C grows at a fixed mesh.  Quadratic tets (P2) at n = 2 are within 5 % and
 converge towards the consensus; their 1 % (the Richardson limit over n = 1, 2, 3 is 4.1714 mm,
 +0.04 %) needs n = 3, a few minutes here, so it is measured in the experiment and the affordable
-mesh's 1 % is a strict xfail.  Problem 2 (the inflated LV) against the benchmark's consensus on the
-locking-free ANP tet at 663 tets: it converges at κ/C = 1000, where linear tets do not, but is not
-within 1 % on so coarse a mesh (strict xfail with the error).  The benchmark's own fibre field
-(problem 3) is checked against its definition.
+mesh's 1 % is a strict xfail.  Problem 2 (the inflated LV) against the benchmark's consensus on
+663 tets at κ/C = 1000: the locking-free ANP tet converges, where linear tets do not, but is not
+within 1 % (strict xfail with the error); isoparametric quadratic tets put both apex z positions
+(the benchmark's reported quantity) within 1 %, though not yet the apex descent (a strict xfail).
+The benchmark's own fibre field (problem 3) is checked against its definition.
 """
 
 import jax
@@ -130,12 +131,54 @@ def test_problem2_locking_free_tets_converge_near_incompressibility(lv_anp):
 
 
 @pytest.mark.xfail(strict=True, reason="663 ANP tets give endo −26.336 (−2.9 %) and epi −28.858 mm (+7.0 %) "
-                   "against the consensus −26.612 / −28.279; P2 at the same 663 tets: +2.6 % / +0.8 % (250 s "
-                   "here) — within 1 % needs a finer LV than the suite affords (docs/land2015.md)")
+                   "against the consensus −26.612 / −28.279 (of the apex descent); P2 at the same 663 tets: "
+                   "+2.4 % / +0.95 % (test_problem2_quadratic_tets_…, docs/land2015.md)")
 @pytest.mark.xdist_group("test_land2015-lv_anp")
 def test_problem2_within_one_percent_of_the_consensus(lv_anp):
     for key in ("p2_endo_apex_z", "p2_epi_apex_z"):
         assert abs(L.error_pct(key, lv_anp[key])) <= 1.0
+
+
+def _z_error_pct(key, z):
+    """Error [%] of an apex z position against the consensus z, relative to |z| — the quantity the
+    benchmark tabulates, and the measure in which its codes agree within 0.2 % (docs/land2015.md)."""
+    ref = L.CONSENSUS[key]["value"]
+    return 100.0 * (z - ref) / abs(ref)
+
+
+@pytest.fixture(scope="module")
+def lv_p2():
+    """Problem 2 on isoparametric quadratic tets (``lv_ellipsoid(order=2)``, every mid-edge node at
+    the wall map's image of its edge's mean parameters) at level 0 with one transmural cell (663 tets,
+    1368 nodes), κ/C = 1000, 4 initial load increments (106 Newton iterations; ≈ 63 s of CPU, 49 user
+    + 14 system, on the shared 2-core VM; 10 increments give the same apexes to 10⁻¹⁰ mm in 125)."""
+    mesh = L.lv_mesh(0, 1, order=2)
+    return _x64(lambda: L.solve_problem(2, mesh, kappa_over_C=1000.0, load_steps=4))
+
+
+@pytest.mark.slow
+@pytest.mark.xdist_group("test_land2015-lv_p2")
+def test_problem2_quadratic_tets_within_one_percent_of_the_consensus(lv_p2):
+    """The apex z positions the benchmark reports, within 1 % of the consensus −26.612 / −28.279 mm
+    (measured −26.846, −0.88 %; −28.357, −0.28 %), and the descent of both apexes within 3 % of the
+    consensus descent 9.612 / 8.279 mm (measured +2.4 %, +0.95 %: too much descent, the sign of the
+    remaining compressibility of κ/C = 1000 and of the coarse wall).  Two transmural cells (1326
+    tets, 242 s of CPU) give −0.55 % / −0.08 % in z and +1.5 % / +0.26 % in the descent."""
+    assert "failed" not in lv_p2, lv_p2
+    for key in ("p2_endo_apex_z", "p2_epi_apex_z"):
+        assert abs(_z_error_pct(key, lv_p2[key])) <= 1.0
+        assert 0.0 < L.error_pct(key, lv_p2[key]) < 3.0
+    assert lv_p2["p2_epi_apex_z"] < lv_p2["p2_endo_apex_z"] < -17.0
+
+
+@pytest.mark.xfail(strict=True, reason="P2 at 663 tets moves the endo apex 2.4 % more than the consensus descent "
+                   "9.612 mm (epi +0.95 % of 8.279 mm); at 1326 tets (two transmural cells, 242 s of CPU) +1.5 % "
+                   "/ +0.26 %; κ/C = 3000 at 663 tets takes 0.46 % / 0.66 % off: compressibility (docs/land2015.md)")
+@pytest.mark.slow
+@pytest.mark.xdist_group("test_land2015-lv_p2")
+def test_problem2_quadratic_tets_descent_within_one_percent_of_the_consensus(lv_p2):
+    for key in ("p2_endo_apex_z", "p2_epi_apex_z"):
+        assert abs(L.error_pct(key, lv_p2[key])) <= 1.0
 
 
 def test_benchmark_fibres_follow_the_benchmark_definition():
