@@ -116,24 +116,51 @@ def lv_mesh(
 TET10_SPLIT = ((0, 4, 6, 7), (4, 1, 5, 8), (6, 5, 2, 9), (7, 8, 9, 3), (6, 8, 4, 5), (6, 8, 5, 9), (6, 8, 9, 7),
                (6, 8, 7, 4))
 
+#: the other two cuts of the inner octahedron: along 01–23 (nodes 4–9) and 12–03 (nodes 5–7)
+_OCTAHEDRON_CUTS = (TET10_SPLIT[4:], ((4, 9, 5, 6), (4, 9, 6, 7), (4, 9, 7, 8), (4, 9, 8, 5)),
+                    ((5, 7, 4, 6), (5, 7, 6, 9), (5, 7, 9, 8), (5, 7, 8, 4)))
+
+
+def _six_volumes(P: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """6 × signed volumes of the linear tets ``T (..., 4)`` of points ``P``."""
+    a = P[T[..., 0]]
+    return np.einsum("...i,...i->...", P[T[..., 1]] - a, np.cross(P[T[..., 2]] - a, P[T[..., 3]] - a))
+
 
 def linear_view(mesh: TetMesh) -> tuple[TetMesh, int]:
     """A linear mesh over all nodes of ``mesh`` and the number of its tets per tet of ``mesh``.
 
-    A linear mesh is returned as is (1). A quadratic one becomes 8 linear tets per 10-node tet
-    (:data:`TET10_SPLIT`, positively oriented at rest) with each 6-node face split into its four
-    sub-triangles (:func:`identify.observe.surface_triangles`) — the same points, so a trajectory of
-    ``mesh`` is one of the view: the scanner model (:mod:`identify.spect`) renders and stores it.
-    Tet e of ``mesh`` owns the view's tets 8e … 8e + 7.
+    A linear mesh is returned as is (1). A quadratic one becomes 8 linear tets per 10-node tet — the
+    four corner tets of :data:`TET10_SPLIT` and the inner octahedron cut along whichever of its three
+    diagonals keeps its four tets largest (smallest signed volume the greatest), each oriented as it
+    is in the straight-sided element — with each 6-node face split into its four sub-triangles
+    (:func:`identify.observe.surface_triangles`). The same points, so a trajectory of ``mesh`` is one
+    of the view: the scanner model (:mod:`identify.spect`) renders and stores it. Tet e of ``mesh``
+    owns the view's tets 8e … 8e + 7. A curved element whose interior mid nodes have moved (an
+    isoparametric wall) can turn one fixed cut's octahedron tets inside out; the choice of cut keeps
+    them positive, so the view's tets tile the curved element without overlap.
     """
     if mesh.order == 1:
         return mesh, 1
     from .observe import surface_triangles
 
-    T = np.asarray(mesh.tets)[:, np.asarray(TET10_SPLIT)].reshape(-1, 4)
-    P = np.asarray(mesh.points)
-    vol = np.einsum("ij,ij->i", P[T[:, 1]] - P[T[:, 0]], np.cross(P[T[:, 2]] - P[T[:, 0]], P[T[:, 3]] - P[T[:, 0]]))
-    T[vol < 0] = T[vol < 0][:, [0, 2, 1, 3]]
+    tets = np.asarray(mesh.tets)
+    P = np.asarray(mesh.points, np.float64)
+    straight = P.copy()  # the chord-midpoint element: each sub-tet's orientation in the reference element
+    edges = ((0, 1), (1, 2), (0, 2), (0, 3), (1, 3), (2, 3))
+    for k, (i, j) in enumerate(edges):
+        straight[tets[:, 4 + k]] = 0.5 * (P[tets[:, i]] + P[tets[:, j]])
+
+    def oriented(split):
+        T = tets[:, np.asarray(split)]  # (E, n, 4)
+        flip = _six_volumes(straight, T) < 0
+        T[flip] = T[flip][:, [0, 2, 1, 3]]
+        return T
+
+    cuts = [oriented(c) for c in _OCTAHEDRON_CUTS]
+    best = np.argmax(np.stack([_six_volumes(P, T).min(axis=1) for T in cuts]), axis=0)  # (E,)
+    inner = np.stack(cuts)[best, np.arange(len(tets))]
+    T = np.concatenate([oriented(TET10_SPLIT[:4]), inner], axis=1).reshape(-1, 4)
     faces = {k: surface_triangles(mesh, k) for k in mesh.face_sets}
     return TetMesh(P, T, dict(mesh.node_sets), faces), len(TET10_SPLIT)
 
