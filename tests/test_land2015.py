@@ -173,7 +173,8 @@ def test_problem2_quadratic_tets_within_one_percent_of_the_consensus(lv_p2):
 
 @pytest.mark.xfail(strict=True, reason="P2 at 663 tets moves the endo apex 2.4 % more than the consensus descent "
                    "9.612 mm (epi +0.95 % of 8.279 mm); at 1326 tets (two transmural cells, 242 s of CPU) +1.5 % "
-                   "/ +0.26 %, and at κ/C = 3000 on 1326 tets +1.38 % / −0.05 % (docs/land2015.md)")
+                   "/ +0.26 %, at κ/C = 3000 on 1326 tets +1.38 % / −0.05 %, level 1 (5460 tets) +1.22 % / +0.61 % "
+                   "(docs/land2015.md)")
 @pytest.mark.slow
 @pytest.mark.xdist_group("test_land2015-lv_p2")
 def test_problem2_quadratic_tets_descent_within_one_percent_of_the_consensus(lv_p2):
