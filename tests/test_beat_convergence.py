@@ -78,3 +78,20 @@ def test_material_points_are_found_by_the_inverse_map(order):
 def test_series_must_be_nested():
     with pytest.raises(ValueError, match="nested"):
         B.Series(name="P1", meshes=[[4, 2, 1], [8, 4, 1]])
+
+
+def test_base_grading_study_runs_its_meshes_and_reports_their_status(tmp_path):
+    """experiments.beat_base_grading, shortened: the P2 beat's EF rises from 4 × 2 × 1 to 8 × 4 × 1
+    cells (the long-axis convergence of docs/beat_convergence.md section E, from below), every
+    status is reported, and a malformed mesh item is refused by name."""
+    import json
+
+    from experiments import beat_base_grading as B
+
+    out = tmp_path / "b.json"
+    B.main(["--meshes", "4x2x1:0,8x4x1:0", "--out", str(out)])
+    runs = json.loads(out.read_text())["runs"]
+    assert [r["status"] for r in runs] == ["ok", "ok"]
+    assert 0.3 < runs[0]["ef_gate6"] < runs[1]["ef_gate6"] < 0.45
+    with pytest.raises(ValueError, match="'12x6' is not CIRCxLONGxTRANS"):
+        B.parse_meshes("12x6x1:0,12x6")
