@@ -20,7 +20,7 @@ from heartfem.app.defaults import cache_dir
 from heartfem.app.runner import RunRecord, load_experiment, results_folder, run_experiment
 from heartfem.app.schema import read_toml
 
-__all__ = ["parser", "read_study", "run_options", "Outputs"]
+__all__ = ["parser", "read_study", "run_options", "Outputs", "output_file"]
 
 
 def parser(doc: str) -> argparse.ArgumentParser:
@@ -82,3 +82,10 @@ class Outputs:
             self.written.append(shown)
         self.ctx.summary["outputs"] = self.written
         return path
+
+
+def output_file(ctx, out: str | None, default: str) -> Path:
+    """The path of a script's one output file: ``out`` when given (its folder the script's output
+    folder), else ``default`` in the run's results folder (listed in provenance.json)."""
+    path = Path(out) if out else None
+    return Outputs(ctx, path and str(path.parent))(path.name if path else default)

@@ -23,7 +23,7 @@ from pydantic import Field
 
 from heartfem.app.runner import ExperimentConfig
 
-from ._cli import Outputs, parser, run_options
+from ._cli import output_file, parser, run_options
 
 DEFAULT_MESHES = "12x6x1:0,12x12x1:0,12x18x1:0,12x12x2:0,12x6x1:2,12x12x1:2,12x12x1:3"
 
@@ -56,8 +56,7 @@ def run(cfg: Config, ctx) -> dict:
     with x64(True):  # identify's beat runs in float64; the caller's mode is restored after
         rows = _simulate(cfg, ctx)
     out = {"nu": cfg.nu, "theta": list(map(float, _theta(cfg.nu))), "runs": rows}
-    path = Path(cfg.out) if cfg.out else None
-    with open(Outputs(ctx, path and str(path.parent))(path.name if path else "beat_base_grading.json"), "w") as fh:
+    with open(output_file(ctx, cfg.out, "beat_base_grading.json"), "w") as fh:
         json.dump(out, fh, indent=1)
     return {"runs": len(rows), "failed": sum(r["status"] != "ok" for r in rows)}
 

@@ -24,7 +24,7 @@ from pydantic import Field
 
 from heartfem.app.runner import ExperimentConfig
 
-from ._cli import Outputs, parser, run_options
+from ._cli import output_file, parser, run_options
 
 
 class Config(ExperimentConfig):
@@ -80,8 +80,7 @@ def run(cfg: Config, ctx) -> dict:
         ctx.log(f"{name:>26}: {out['seconds'][name]:.3f} s (median of {cfg.repeats}; compile {out['compile_seconds'][name]:.1f} s)")
     base = out["seconds"]["forward"]
     out["ratio_to_forward"] = {k: v / base for k, v in out["seconds"].items()}
-    path = Path(cfg.out) if cfg.out else None
-    with open(Outputs(ctx, path and str(path.parent))(path.name if path else "bench_identify.json"), "w") as fh:
+    with open(output_file(ctx, cfg.out, "bench_identify.json"), "w") as fh:
         json.dump(out, fh, indent=1)
     ctx.log(json.dumps(out["ratio_to_forward"], indent=1))
     return {"ratio_to_forward": out["ratio_to_forward"]}

@@ -32,7 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from heartfem.app.view import ViewError, require_viser, start_server, wait_until_stopped, warn_if_exposed
+from heartfem.app.view import (ViewError, add_server_arguments, check_server_arguments, require_viser, start_server,
+                               wait_until_stopped, warn_if_exposed)
 
 __all__ = ["FitResults", "ResultsApp", "ResultsError", "plane_contours", "theta_table", "serve", "add_view_parser"]
 
@@ -397,16 +398,11 @@ def add_view_parser(sub) -> None:
                                    "the observed and fitted surfaces of every gate, the counts as three slices "
                                    "with both contours, and θ with its 95 % intervals.")
     v.add_argument("results", metavar="RESULTS_DIR", help="folder written by identify fit --out")
-    v.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
-    v.add_argument("--port", type=int, default=8080, help="port (default 8080; 0: a free one)")
-    v.add_argument("--duration", type=float, help="stop after this many seconds (default: at Ctrl-C)")
+    add_server_arguments(v)
     v.set_defaults(run=_cmd_view)
 
 
 def _cmd_view(args) -> int:
-    if not (0 <= args.port < 65536):
-        raise ResultsError(f"--port must be in 0..65535, got {args.port}")
-    if args.duration is not None and not args.duration > 0:
-        raise ResultsError(f"--duration must be positive, got {args.duration}")
+    check_server_arguments(args, ResultsError)
     return serve(args.results, host=args.host, port=args.port, duration=args.duration,
                  out=lambda m: print(m, flush=True))

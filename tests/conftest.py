@@ -104,12 +104,34 @@ def _port_open(port: int) -> bool:
         return False
 
 
+def _open_local_page(browser, port: int, url: str, frames: list, external: list):
+    """A 1200 × 800 page of ``browser`` on ``url`` that may fetch only from 127.0.0.1:``port`` (and
+    data:/blob:): every other request is aborted and its URL appended to ``external``; every
+    websocket frame received is appended to ``frames``. Returns the page once its canvas exists."""
+    page = browser.new_page(viewport={"width": 1200, "height": 800})
+    page.set_default_timeout(30_000)
+
+    def route(r):
+        if r.request.url.startswith((f"http://127.0.0.1:{port}", f"ws://127.0.0.1:{port}", "data:", "blob:")):
+            r.continue_()
+        else:
+            external.append(r.request.url)
+            r.abort()
+
+    page.route("**/*", route)
+    page.on("websocket", lambda ws: ws.on("framereceived", lambda f: frames.append(f)))
+    page.goto(url)
+    page.wait_for_selector("canvas")
+    return page
+
+
 @pytest.fixture(scope="session")
 def viser_wire():
     """What the browser tests (test_view.py, test_identify_view.py) share: ``decode(frame)`` of a
-    viser websocket frame, ``vertices(messages, name)`` of a mesh node, ``port_open(port)``, and
+    viser websocket frame, ``vertices(messages, name)`` of a mesh node, ``port_open(port)``,
+    ``open_page(browser, port, url, frames, external)`` (a page that may fetch only from the app), and
     Debian's ``chromium`` with the launch flags of a headless software-GL run (no browser download)."""
     return types.SimpleNamespace(
-        decode=_decode_frame, vertices=_mesh_vertices, port_open=_port_open,
+        decode=_decode_frame, vertices=_mesh_vertices, port_open=_port_open, open_page=_open_local_page,
         chromium=shutil.which("chromium") or "/usr/bin/chromium",
         launch_args=["--no-sandbox", "--use-gl=swiftshader", "--enable-unsafe-swiftshader"])

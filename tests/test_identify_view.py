@@ -111,21 +111,7 @@ def test_the_results_in_a_browser_follow_the_gate_slider(results, tmp_path, vise
             browser = pw.chromium.launch(executable_path=viser_wire.chromium, headless=True,
                                          args=viser_wire.launch_args)
             try:
-                page = browser.new_page(viewport={"width": 1200, "height": 800})
-                page.set_default_timeout(30_000)
-
-                def route(r):
-                    url = r.request.url
-                    if url.startswith((f"http://127.0.0.1:{port}", f"ws://127.0.0.1:{port}", "data:", "blob:")):
-                        r.continue_()
-                    else:
-                        external.append(url)
-                        r.abort()
-
-                page.route("**/*", route)
-                page.on("websocket", lambda ws: ws.on("framereceived", lambda f: frames.append(f)))
-                page.goto(app.url)
-                page.wait_for_selector("canvas")
+                page = viser_wire.open_page(browser, port, app.url, frames, external)
                 page.get_by_text("95 % interval").first.wait_for()
                 page.get_by_text("gate 0 of 4").first.wait_for()
                 n_before = len(frames)

@@ -139,24 +139,10 @@ def test_browser_drags_the_tool_into_the_heart(session, tmp_path, viser_wire):
         app.start()
         assert viser_wire.port_open(port)
         with sync_api.sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=CHROMIUM, headless=True,
-                                         args=["--no-sandbox", "--use-gl=swiftshader", "--enable-unsafe-swiftshader"])
+            browser = pw.chromium.launch(executable_path=viser_wire.chromium, headless=True,
+                                         args=viser_wire.launch_args)
             try:
-                page = browser.new_page(viewport={"width": 1200, "height": 800})
-                page.set_default_timeout(30_000)
-
-                def route(r):
-                    url = r.request.url
-                    if url.startswith((f"http://127.0.0.1:{port}", f"ws://127.0.0.1:{port}", "data:", "blob:")):
-                        r.continue_()
-                    else:
-                        external.append(url)
-                        r.abort()
-
-                page.route("**/*", route)
-                page.on("websocket", lambda ws: ws.on("framereceived", lambda f: frames.append(f)))
-                page.goto(app.url)
-                page.wait_for_selector("canvas")
+                page = viser_wire.open_page(browser, port, app.url, frames, external)
                 status = page.get_by_text("steps/s").first
                 status.wait_for()
                 deadline = time.monotonic() + 30

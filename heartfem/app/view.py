@@ -49,7 +49,7 @@ from ..scene import Scene
 from ..stepping import OK, REASONS, State
 
 __all__ = ["ViewError", "ViewOptions", "Session", "ViewApp", "compile_count", "serve", "free_port", "require_viser",
-           "warn_if_exposed", "start_server", "wait_until_stopped"]
+           "warn_if_exposed", "start_server", "wait_until_stopped", "add_server_arguments", "check_server_arguments"]
 
 
 class ViewError(ValueError):
@@ -847,8 +847,7 @@ def add_view_parser(sub, epilog: str = "") -> None:
                                    "— default the Table 1 heart — with the physics at real time, an EFG patch "
                                    "under the tool and θ, Δt sliders that never recompile.", epilog=epilog)
     v.add_argument("config", nargs="?", metavar="CONFIG.toml", help="run config (default: configs/table1_heart.toml)")
-    v.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
-    v.add_argument("--port", type=int, default=8080, help="port (default 8080; 0: a free one)")
+    add_server_arguments(v)
     v.add_argument("--no-patch", action="store_true", help="plain FE: no EFG refinement under the tool")
     v.add_argument("--patch-radius", type=float, default=ViewOptions.patch_radius)
     v.add_argument("--patch-spacing", type=float, default=ViewOptions.patch_spacing)
@@ -857,15 +856,27 @@ def add_view_parser(sub, epilog: str = "") -> None:
     v.add_argument("--speed", type=float, default=1.0, help="simulated time per wall second (default 1: real time)")
     v.add_argument("--tool-speed", type=float, default=ViewOptions.tool_speed,
                    help="most the tool moves per unit of simulated time (default %(default)s)")
-    v.add_argument("--duration", type=float, help="stop after this many seconds (default: at Ctrl-C)")
     v.set_defaults(func=_cmd_view)
 
 
-def _cmd_view(args) -> int:
+def add_server_arguments(parser) -> None:
+    """The options every browser view has: ``--host``, ``--port``, ``--duration``."""
+    parser.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1: this machine only)")
+    parser.add_argument("--port", type=int, default=8080, help="port (default 8080; 0: a free one)")
+    parser.add_argument("--duration", type=float, help="stop after this many seconds (default: at Ctrl-C)")
+
+
+def check_server_arguments(args, error=ViewError) -> None:
+    """Refuse a ``--port`` outside 0..65535 or a ``--duration`` that is not positive (``error``: the
+    command's bad-input exception)."""
     if not (0 <= args.port < 65536):
-        raise ViewError(f"--port must be in 0..65535, got {args.port}")
+        raise error(f"--port must be in 0..65535, got {args.port}")
     if args.duration is not None and not args.duration > 0:
-        raise ViewError(f"--duration must be positive, got {args.duration}")
+        raise error(f"--duration must be positive, got {args.duration}")
+
+
+def _cmd_view(args) -> int:
+    check_server_arguments(args)
     opts = ViewOptions(patch=not args.no_patch, patch_radius=args.patch_radius, patch_spacing=args.patch_spacing,
                        dtype=args.dtype, speed=args.speed, tool_speed=args.tool_speed)
     return serve(args.config, host=args.host, port=args.port, options=opts, duration=args.duration,
