@@ -615,7 +615,7 @@ class TetMesh:
 
     # ---------------------------------------------------------------- order conversion
 
-    def to_quadratic(self, project=None, *, interior: str | None = "elastic") -> TetMesh:
+    def to_quadratic(self, project=None, *, interior: str | None = "elastic", mid_nodes=None) -> TetMesh:
         """The same mesh with 10-node tets: a mid node on every edge, shared by its tets.
 
         New nodes are numbered after the existing ones, in the order of :meth:`edges`; mid nodes
@@ -638,13 +638,18 @@ class TetMesh:
         warning naming how many moved.  Without ``project`` (or when it moves nothing) every mid
         node is a chord midpoint.
 
+        ``mid_nodes``: (M, 3) positions of every mid node, in :meth:`edges` order, instead (a map
+        known everywhere, e.g. an isoparametric wall); ``project`` must then be None, nothing is
+        moved back, and a fold is an error.
+
         Sets: face sets keep their triangles (their implied node sets gain the faces' mid nodes);
         any other node set gains the mid nodes of the edges with both ends in the set, except
         chords through the body (interior edges between two boundary nodes).
 
         Raises:
-            MeshError: for a mesh that is already quadratic, a ``project`` result of the wrong
-                shape or non-finite, an unknown ``interior``, or curved tets that fold (det J ≤ 0).
+            MeshError: for a mesh that is already quadratic, a ``project`` result or ``mid_nodes``
+                of the wrong shape or non-finite, both given, an unknown ``interior``, or curved
+                tets that fold (det J ≤ 0).
         """
         if self.order == 2:
             raise MeshError("to_quadratic: the mesh is already quadratic")
@@ -653,6 +658,14 @@ class TetMesh:
         edges = self.edges()
         p = self.points
         mid = 0.5 * (p[edges[:, 0]] + p[edges[:, 1]])
+        if mid_nodes is not None:
+            given = np.asarray(mid_nodes, dtype=np.float64)
+            if project is not None:
+                raise MeshError("to_quadratic: give project or mid_nodes, not both")
+            if given.shape != mid.shape or not np.isfinite(given).all():
+                raise MeshError(f"to_quadratic: mid_nodes must be finite positions of shape {mid.shape}, got "
+                                f"{given.shape}{'' if np.isfinite(given).all() else ' with non-finite entries'}")
+            mid = given
         bf = self.boundary_faces()
         bedges = np.unique(np.sort(bf[:, TRI6_EDGES].reshape(-1, 2), axis=1), axis=0)
         bidx = lookup_rows(edges, bedges)

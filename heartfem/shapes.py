@@ -454,8 +454,7 @@ def truncated_ellipsoid_wall(
     sa = np.where(pa[:, 1] == 0.0, pb[:, 2], pa[:, 2])  # an apex end has no azimuth: the other end's
     sb = np.where(pb[:, 1] == 0.0, pa[:, 2], pb[:, 2])
     mid = wall(0.5 * (pa[:, 0] + pb[:, 0]), 0.5 * (pa[:, 1] + pb[:, 1]), sa + 0.5 * np.angle(np.exp(1j * (sb - sa))))
-    quad = mesh.to_quadratic()  # the topology and sets; mid nodes n … n + len(edges) − 1 in edges() order
-    return TetMesh(np.concatenate([points, mid]), quad.tets, quad.node_sets, quad.face_sets)
+    return mesh.to_quadratic(mid_nodes=mid)
 
 
 def ellipsoid_shell_volume(outer=(1.5, 1.0, 1.0), inner_ratio: float = 0.6) -> float:

@@ -287,3 +287,24 @@ def test_base_graded_levels():
     assert np.allclose(base_graded_levels(5, 0.0), np.linspace(0, 1, 6))
     with pytest.raises(ValueError, match="grading"):
         base_graded_levels(5, -1.0)
+
+
+def test_to_quadratic_takes_every_mid_node_or_refuses_them_by_name():
+    """``mid_nodes`` places every mid node (the chord midpoints reproduce the plain call); a wrong
+    shape, a non-finite entry or a ``project`` beside it is refused."""
+    from heartfem.mesh import MeshError
+
+    m = lv_ellipsoid(4, 2, 1)
+    e = m.edges()
+    chord = 0.5 * (m.points[e[:, 0]] + m.points[e[:, 1]])
+    a, b = m.to_quadratic(interior=None), m.to_quadratic(mid_nodes=chord)
+    assert np.array_equal(a.points, b.points) and np.array_equal(a.tets, b.tets)
+    assert all(np.array_equal(a.node_sets[k], b.node_sets[k]) for k in a.node_sets)
+    with pytest.raises(MeshError, match="mid_nodes must be finite positions of shape"):
+        m.to_quadratic(mid_nodes=chord[:-1])
+    bad = chord.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(MeshError, match="non-finite"):
+        m.to_quadratic(mid_nodes=bad)
+    with pytest.raises(MeshError, match="not both"):
+        m.to_quadratic(lambda mid, a, b: mid, mid_nodes=chord)
