@@ -192,7 +192,7 @@ class BDF2(Integrator):
             consistent body force, so a free body under gravity falls rigidly).
         circulation: a :class:`heartfem.circulation.Windkessel`: the pressure in the cavity its
             ``faces`` bound becomes an unknown of each step, coupled to the cavity volume through
-            the valves' phase (the bordered Newton system of :meth:`_BoundBDF2._chord_newton_c`); the run's
+            the valves' phase (the bordered Newton system of :meth:`_BoundBDF2._general_newton`); the run's
             ``Trajectory.extra`` is then a :class:`heartfem.circulation.CirculationRecord` (p, V,
             p_art, phase, valve flows per frame).  None (the default): no 0D closure.
         line_search: backtrack each Newton step (halve it, up to ``max_halvings`` times) until the
@@ -522,26 +522,20 @@ class _BoundBDF2(Integrator):
         return g, sV * self._free_vec(dV), sp, row(V, pc)
 
     def _newton_c(self, guess, pguess, mat, hx, hv, p, t, dt, alpha, cin):
-        """Chord–Newton on (x, p) for a step with the 0D closure (:meth:`_chord_newton_c`)."""
-        return self._chord_newton_c(guess, pguess, mat, hx, hv, p, t, dt, alpha, cin, tangent_at_end=False)
+        """Chord–Newton on (x, p) for a step with the 0D closure (:meth:`_general_newton` with ``cin``)."""
+        return self._general_newton(guess, pguess, mat, hx, hv, p, t, dt, alpha, cin, tangent_at_end=False)
 
-    def _chord_newton_c(self, guess, pguess, mat, hx, hv, p, t, dt, alpha, cin, *, tangent_at_end: bool):
-        """:meth:`_chord_newton` with the cavity pressure p as one more unknown: each iteration
-        solves the bordered system
+    def _general_newton(self, guess, pguess, mat, hx, hv, p, t, dt, alpha, cin, *, tangent_at_end: bool):
+        """The chord–Newton loop of :meth:`_chord_newton`, with the cavity pressure p as one more
+        unknown when ``cin`` is not None — each iteration then solves the bordered system
 
             [K  −g] [Δx]     [r]
             [cᵀ  d] [Δp] = − [s]
 
-        by block elimination with the one (chord) factorisation of K — a = −K⁻¹r and b = K⁻¹g
-        in one solve of two right-hand sides, then ``Δp = −(s + cᵀa)/(d + cᵀb)``, ``Δx = a + Δp b``.
-        It stops when the largest Δx is below ``xtol`` and |Δp| below ``ptol``.  Returns
-        (x*, p*, iterations as a float — ``max_iter + 1`` if not converged —, chord matrix).
-        (:meth:`_general_newton` with ``cin``.)"""
-        return self._general_newton(guess, pguess, mat, hx, hv, p, t, dt, alpha, cin, tangent_at_end=tangent_at_end)
-
-    def _general_newton(self, guess, pguess, mat, hx, hv, p, t, dt, alpha, cin, *, tangent_at_end: bool):
-        """The chord–Newton loop of :meth:`_chord_newton`, with the cavity pressure (``cin`` not
-        None: :meth:`_chord_newton_c`) and with a backtracking line search when ``line_search``:
+        by block elimination with the one (chord) factorisation of K: a = −K⁻¹r and b = K⁻¹g in one
+        solve of two right-hand sides, then ``Δp = −(s + cᵀa)/(d + cᵀb)``, ``Δx = a + Δp b``; it stops
+        when the largest Δx is below ``xtol`` and |Δp| below ``ptol`` — and with a backtracking line
+        search when ``line_search``:
         the step ``λ (Δx, Δp)`` is halved (λ = 1, ½, … 2⁻ᵏ, k ≤ ``max_halvings``) until the
         residual's 2-norm falls, ``|R(x + λΔx)| ≤ (1 − 10⁻⁴ λ) |R(x)|`` (a non-finite residual
         fails; with a cavity the merit adds the row, ``(|g| s / (d + cᵀK⁻¹g))²`` — the pressure step
@@ -650,7 +644,7 @@ class _BoundBDF2(Integrator):
         _, _, _, dhx, dhv, dp, dt_t, ddt, _, dcin = tangents
         phase, prm, hV, hpa, Vc = cin
         _, dprm, dhV, dhpa, dVc = dcin
-        x, pc, it, m = self._chord_newton_c(*primals, tangent_at_end=self.exact_tangent)
+        x, pc, it, m = self._general_newton(*primals, tangent_at_end=self.exact_tangent)
         xf = self._free_vec(x)
 
         def r_in(hx, hv, p, t, dt):
