@@ -24,6 +24,26 @@ through the step's Newton iterations (no discontinuity inside Newton):
 * ejection → isovolumic relaxation when the aortic flow reverses (``dV/dt > 0``);
 * isovolumic relaxation → filling when ``p < p_atrial``.
 
+**Smooth valves** (``Windkessel(valves="smooth")``): the valves are resistances that open
+with the pressure difference across them, not phases switched once a step — the flows are
+continuous (indeed smooth) functions of the state, so a beat's motion is a smooth function of θ,
+R and C (a fit's Jacobian sees no jump when a valve event moves by a step), and no valve closes a
+step late.  With the BDF2 aorta ``C (α p_art + h_pa)/Δt + (p_art − p_out)/R_p = q_ao``, let
+``a = C α/Δt + 1/R_p`` and ``p_c = (p_out/R_p − C h_pa/Δt)/a`` (the draining aorta's pressure);
+the aortic valve (``R_s = R_aortic + Z_c``, in series) gives the open-branch excess
+``δ = (p − p_c)/(1 + a R_s)``, and
+
+    p_art = p_c + ε softplus(δ/ε),     q_ao = a (p_art − p_c),
+    q_mi = ε softplus((p_atrial − p)/ε) / R_mitral,
+    s = R_mitral (dV/dt + q_ao) − ε softplus((p_atrial − p)/ε)      (dV/dt = q_mi − q_ao),
+
+with ``ε = valve_width`` [stress] (ε → 0: ideal resistive valves; the Windkessel's BDF2 balance
+holds exactly with q_ao).  The isovolumic phases are the stretches where both flows vanish
+(p_atrial < p < p_art), held by BDF2's dV/dt = 0 (the volume drifts by the history's
+extrapolation, well inside 1 % at clinical steps).  The record's ``phase`` is then read from the
+pressures: filling while p < p_atrial, ejection while p > p_art, else isovolumic (contraction
+while p rises).
+
 The parameters (:class:`CirculationParams`) are arrays in the solver state, so a new R or C does
 not recompile and ``jax.jacfwd`` reaches them (:func:`initial_solver_state`).  Units are the
 scene's: with lengths in mm, times in s and stresses in MPa, a resistance is MPa·s/mm³, a
@@ -40,13 +60,15 @@ import numpy as np
 
 __all__ = [
     "Windkessel", "CirculationParams", "CirculationState", "CirculationRecord",
-    "FILLING", "ISOVOLUMIC_CONTRACTION", "EJECTION", "ISOVOLUMIC_RELAXATION", "PHASES",
-    "MMHG", "initial_solver_state", "phase_residual", "arterial_pressure", "switch_valves", "pv_loop",
+    "FILLING", "ISOVOLUMIC_CONTRACTION", "EJECTION", "ISOVOLUMIC_RELAXATION", "PHASES", "SMOOTH_VALVES",
+    "MMHG", "mitral_flow", "smooth_phase", "initial_solver_state", "phase_residual", "arterial_pressure", "switch_valves", "pv_loop",
 ]
 
 #: the phases of the valves, in the order a beat visits them
 FILLING, ISOVOLUMIC_CONTRACTION, EJECTION, ISOVOLUMIC_RELAXATION = 0, 1, 2, 3
 PHASES = ("filling", "isovolumic contraction", "ejection", "isovolumic relaxation")
+#: the solver state's phase when the valves are smooth resistances (no switching; module docstring)
+SMOOTH_VALVES = 4
 
 #: one mmHg in MPa (the scene units mm, s, MPa)
 MMHG = 133.322e-6
@@ -56,7 +78,9 @@ class CirculationParams(NamedTuple):
     """The circulation's parameters (traced arrays): ``R_p`` peripheral resistance and ``C``
     arterial compliance of the Windkessel, ``Z_c`` its characteristic impedance (0: two-element),
     ``p_out`` the pressure it drains to, ``p_atrial`` the preload, ``R_mitral`` the mitral
-    resistance.  Units: resistances [stress·time/length³], C [length³/stress], pressures [stress]."""
+    resistance; with smooth valves ``R_aortic`` the aortic valve's resistance and ``valve_width``
+    ε the pressure over which a valve opens.  Units: resistances [stress·time/length³], C
+    [length³/stress], pressures [stress]."""
 
     R_p: jnp.ndarray
     C: jnp.ndarray
@@ -64,6 +88,8 @@ class CirculationParams(NamedTuple):
     p_out: jnp.ndarray
     p_atrial: jnp.ndarray
     R_mitral: jnp.ndarray
+    R_aortic: jnp.ndarray
+    valve_width: jnp.ndarray
 
 
 class CirculationState(NamedTuple):
@@ -103,7 +129,7 @@ def _phase_index(phase) -> int:
         key = phase.replace("_", " ").strip().lower()
         if key in PHASES:
             return PHASES.index(key)
-    elif isinstance(phase, (int, np.integer)) and 0 <= int(phase) < 4:
+    elif isinstance(phase, (int, np.integer)) and 0 <= int(phase) <= SMOOTH_VALVES:
         return int(phase)
     raise ValueError(f"Windkessel.phase: {phase!r} is not a phase; choose one of {list(PHASES)} (or 0..3)")
 
@@ -128,6 +154,10 @@ class Windkessel:
         p0: the cavity pressure at the start (None: ``p_atrial``).
         pressure_scale: Newton's pressure tolerance is BDF2's ``tol`` × this (None: the largest of
             |p_art0|, |p_atrial|, |p0|).
+        valves: "ideal" (diodes switched once a step: the phases) or "smooth" (resistances that
+            open with the pressure across them: module docstring; needs R_mitral > 0).
+        R_aortic: the aortic valve's resistance (smooth valves) [stress·time/length³], ≥ 0.
+        valve_width: ε of the smooth valves [stress], > 0 (None: 1e-3 × the pressure scale).
     """
 
     R_p: float
@@ -141,11 +171,21 @@ class Windkessel:
     phase: str | int = "filling"
     p0: float | None = None
     pressure_scale: float | None = None
+    valves: str = "ideal"
+    R_aortic: float = 0.0
+    valve_width: float | None = None
 
     def __post_init__(self):
         _phase_index(self.phase)
+        if self.valves not in ("ideal", "smooth"):
+            raise ValueError(f"Windkessel.valves must be 'ideal' or 'smooth', got {self.valves!r}")
+        if self.valves == "smooth" and not self.R_mitral > 0:
+            raise ValueError(f"Windkessel: smooth valves need R_mitral > 0 (the mitral valve's resistance), "
+                             f"got {self.R_mitral}")
+        if self.valve_width is not None and not (np.isfinite(self.valve_width) and self.valve_width > 0):
+            raise ValueError(f"Windkessel.valve_width must be > 0 and finite, got {self.valve_width}")
         for name, low, strict in (("R_p", 0.0, True), ("C", 0.0, True), ("R_mitral", 0.0, False),
-                                  ("Z_c", 0.0, False)):
+                                  ("Z_c", 0.0, False), ("R_aortic", 0.0, False)):
             v = getattr(self, name)
             if not np.isfinite(v) or (v <= low if strict else v < low):
                 raise ValueError(f"Windkessel.{name} must be {'>' if strict else '≥'} 0 and finite, got {v}")
@@ -155,7 +195,7 @@ class Windkessel:
 
     @property
     def phase_index(self) -> int:
-        return _phase_index(self.phase)
+        return SMOOTH_VALVES if self.valves == "smooth" else _phase_index(self.phase)
 
     @property
     def tolerance_scale(self) -> float:
@@ -166,7 +206,10 @@ class Windkessel:
 
     def params(self, dtype=jnp.float64) -> CirculationParams:
         """The parameters as arrays of ``dtype``."""
-        return CirculationParams(*(jnp.asarray(getattr(self, k), dtype) for k in CirculationParams._fields))
+        width = 1e-3 * self.tolerance_scale if self.valve_width is None else self.valve_width
+        values = {k: getattr(self, k) for k in CirculationParams._fields if k != "valve_width"}
+        return CirculationParams(**{k: jnp.asarray(v, dtype) for k, v in values.items()},
+                                 valve_width=jnp.asarray(width, dtype))
 
 
 def switch_valves(cs: CirculationState) -> CirculationState:
@@ -203,14 +246,44 @@ def phase_residual(V, p, phase, prm: CirculationParams, hV, hpa, V_closed, alpha
     scale = prm.C * alpha / dt + 1.0 / prm.R_p
     eject = (prm.C * _rate(pa, hpa, alpha, dt) - q + (pa - prm.p_out) / prm.R_p) / scale
     iso = V - V_closed
-    return jnp.where(phase == FILLING, fill, jnp.where(phase == EJECTION, eject, iso))
+    smooth = prm.R_mitral * (dVdt + _smooth_aortic(p, prm, hpa, alpha, dt)[1]) - _soft(prm.p_atrial - p, prm.valve_width)
+    return jnp.where(phase == SMOOTH_VALVES, smooth,
+                     jnp.where(phase == FILLING, fill, jnp.where(phase == EJECTION, eject, iso)))
+
+
+def _soft(u, eps):
+    """``ε softplus(u/ε)``: max(u, 0) smoothed over ε (stable for large |u|/ε)."""
+    return eps * jnp.logaddexp(0.0, u / eps)
+
+
+def _smooth_aortic(p, prm: CirculationParams, hpa, alpha, dt):
+    """(p_art, q_ao) of a step with smooth valves (module docstring)."""
+    a = prm.C * alpha / dt + 1.0 / prm.R_p
+    pc = (prm.p_out / prm.R_p - prm.C * hpa / dt) / a
+    delta = (p - pc) / (1.0 + a * (prm.R_aortic + prm.Z_c))
+    excess = _soft(delta, prm.valve_width)
+    return pc + excess, a * excess
+
+
+def mitral_flow(p, prm: CirculationParams):
+    """The smooth mitral valve's flow into the cavity, ``ε softplus((p_atrial − p)/ε) / R_mitral``."""
+    return _soft(prm.p_atrial - p, prm.valve_width) / prm.R_mitral
+
+
+def smooth_phase(p, p_prev, p_art, prm: CirculationParams):
+    """The phase a smooth-valve beat is in, read from its pressures (module docstring)."""
+    rising = p >= p_prev
+    return jnp.where(p < prm.p_atrial, FILLING,
+                     jnp.where(p > p_art, EJECTION,
+                               jnp.where(rising, ISOVOLUMIC_CONTRACTION, ISOVOLUMIC_RELAXATION))).astype(jnp.int32)
 
 
 def arterial_pressure(phase, p, dVdt, prm: CirculationParams, hpa, alpha, dt):
     """``p_art`` at the step's end: ``p − Z_c q`` in ejection (q = −dV/dt), else the draining
     Windkessel's BDF2 step ``C (α p_art + hpa)/Δt = −(p_art − p_out)/R_p`` solved for p_art."""
     drained = (prm.p_out / prm.R_p - prm.C * hpa / dt) / (prm.C * alpha / dt + 1.0 / prm.R_p)
-    return jnp.where(phase == EJECTION, p + prm.Z_c * dVdt, drained)
+    smooth = _smooth_aortic(p, prm, hpa, alpha, dt)[0]
+    return jnp.where(phase == SMOOTH_VALVES, smooth, jnp.where(phase == EJECTION, p + prm.Z_c * dVdt, drained))
 
 
 def initial_solver_state(model, state0, params, dt, t0=0.0, circulation: CirculationParams | None = None, *,

@@ -24,6 +24,7 @@ __all__ = [
     "PhantomConfigError",
     "GeometryConfig",
     "MaterialConfig",
+    "BeatKeys",
     "CycleConfig",
     "PlacementConfig",
     "DefectConfig",
@@ -96,27 +97,72 @@ class GeometryConfig(Strict):
 
 
 class MaterialConfig(Strict):
-    """θ of the ground truth [MPa, MPa·s]: Table 1's heart μ and ψ; λ = 0.01 (ν = 0.43 instead of
-    the paper's 0.48, where linear tets lock so badly that the cavity's motion changes by 20 %
-    between meshes of 3k and 27k tets) and φ = 1e-3 (10× the paper's, so that the bulk damper
-    visibly delays the motion). docs/identify.md reports each parameter's sensitivity."""
+    """θ of the ground truth [MPa, MPa·s]: the small-strain Lamé moduli λ, μ (ν = 0.43) of a wall
+    that can carry a physiological beat — μ = 20 kPa, the effective shear stiffness of passive
+    myocardium at end-diastolic stretch (the paper's surgical-scene heart, μ = 1.6 kPa, deforms by
+    35 mm in isovolumic contraction under a 30 kPa twitch and never ejects: docs/identify.md) —
+    and the paper's viscous φ, ψ with relaxation times φ/λ = 0.1 s and ψ/μ = 0.0625 s."""
 
-    lam: float = Field(0.01, gt=0)
-    mu: float = Field(1.6e-3, gt=0)
-    phi: float = Field(1.0e-3, ge=0)
-    psi: float = Field(1.0e-4, ge=0)
+    lam: float = Field(0.125, gt=0)
+    mu: float = Field(0.02, gt=0)
+    phi: float = Field(0.0125, ge=0)
+    psi: float = Field(1.25e-3, ge=0)
 
 
-class CycleConfig(Strict):
-    """Gating and the systolic load (module docstring)."""
+class BeatKeys(Strict):
+    """The beat's keys, shared by the phantom's ``[cycle]`` and the fit's ``[forward]``
+    (:class:`identify.observe.CycleSpec`, which takes them in scene units through :meth:`beat`).
+
+    ``load``: "active" (contraction along the fibres against a Windkessel aorta) or "suction" (the
+    paper's passive wall pulled in by ``p_sys``); ``average``: frames are gate means. Active:
+    ``t_max`` peak tension [MPa], its sin² twitch from ``onset`` for ``duration`` [s]; the fibre
+    helix angle ``helix`` = (ENDO, EPI) [deg]; the Windkessel's ``r_p``, ``z_c`` and the valves'
+    ``r_mitral``, ``r_aortic`` [mmHg·s/mL], ``compliance`` [mL/mmHg], the pressure ``valve_width``
+    [mmHg] over which a valve opens; ``p_art0`` the aortic pressure at the R
+    wave above the end-diastolic pressure [mmHg] (the cuff's diastolic minus EDP); ``pressure_sd``
+    the log standard deviation of that pressure scale."""
+
+    load: Literal["active", "suction"] = "active"
+    average: bool = True
+    p_sys: float = Field(5.0e-4, ge=0)
+    t_max: float = Field(0.2, gt=0)
+    onset: float = Field(0.0, ge=0)
+    duration: float = Field(0.5, gt=0)
+    helix: Pair = (60.0, -60.0)
+    r_p: float = Field(1.0, gt=0)
+    compliance: float = Field(1.5, gt=0)
+    z_c: float = Field(0.05, ge=0)
+    r_mitral: float = Field(0.01, gt=0)
+    r_aortic: float = Field(0.005, ge=0)
+    valve_width: float = Field(0.01, gt=0)
+    p_art0: float = Field(72.0, ge=0)
+    pressure_sd: float = Field(0.1, ge=0)
+
+    def beat(self) -> dict:
+        """The keys as :class:`identify.observe.CycleSpec` arguments (mm, s, MPa)."""
+        mmhg = 133.322e-6
+        return dict(load=self.load, average=self.average, p_sys=self.p_sys, t_max=self.t_max, onset=self.onset,
+                    duration=self.duration, helix=tuple(self.helix), R_p=self.r_p * mmhg / 1000.0,
+                    C=self.compliance * 1000.0 / mmhg, Z_c=self.z_c * mmhg / 1000.0,
+                    R_mitral=self.r_mitral * mmhg / 1000.0, R_aortic=self.r_aortic * mmhg / 1000.0,
+                    valve_width=self.valve_width * mmhg, p_art0=self.p_art0 * mmhg, pressure_sd=self.pressure_sd)
+
+
+class CycleConfig(BeatKeys):
+    """Gating and the beat of the truth (module docstring): richer than the fit's by default — a
+    ±70° fibre helix (the fit's: ±60°), 8 steps per gate, and ``beats`` beats whose R–R varies
+    by ``rr_sd`` (relative) averaged into each gate as a clinical acquisition does."""
 
     frames: int = Field(16, ge=2, le=64)
     rr: float = Field(1.0, gt=0)
-    p_sys: float = Field(5.0e-4, ge=0)
     dynamics: Literal["viscoelastic", "quasistatic"] = "viscoelastic"
-    substeps: int = Field(4, ge=1, le=64)
+    substeps: int = Field(8, ge=1, le=64)
     density: float = Field(1.0e-9, ge=0)
     base: Literal["fixed", "sliding"] = "fixed"
+    helix: Pair = (70.0, -70.0)
+    beats: int = Field(1, ge=1, le=16)
+    rr_sd: float = Field(0.0, ge=0, lt=0.5)
+    samples: int = Field(4, ge=1, le=16)
 
 
 class PlacementConfig(Strict):
@@ -269,10 +315,15 @@ class MeshConfig(MeshFileKeys):
         return self
 
 
-class ForwardConfig(Strict):
-    """The cycle model (identify.observe.CycleSpec); frames and R–R come from the study."""
+class ForwardConfig(BeatKeys):
+    """The cycle model (identify.observe.CycleSpec); frames and R–R come from the study. Its
+    ``t_max``, ``r_p`` and ``compliance`` are the fit's initial guesses and the centres of their
+    priors (population values; the built-in patient's truth is 0.2 MPa, 1.0, 1.5)."""
 
-    p_sys: float = Field(5.0e-4, ge=0)
+    t_max: float = Field(0.15, gt=0)
+    r_p: float = Field(1.3, gt=0)
+    compliance: float = Field(1.2, gt=0)
+
     substeps: int = Field(4, ge=1, le=64)
     base: Literal["fixed", "sliding"] = "fixed"
     density: float = Field(1.0e-9, ge=0)
@@ -315,6 +366,11 @@ class FitOptions(Strict):
     spread: float = Field(2.0, ge=1.0)
     initial: ThetaConfig = Field(default_factory=lambda: ThetaConfig(lam=0.02, mu=3.0e-3, phi=4.0e-4, psi=2.5e-4))
     max_iter: int = Field(30, ge=1)
+    max_step: Optional[float] = Field(0.3, gt=0)  # LM's trust region in log θ (lm only; None: off)
+    # the active beat's nuisances: log-normal priors about forward's t_max, r_p, compliance (their log sd)
+    nuisance_sd: dict[Literal["t_max", "R_p", "C"], float] = Field(
+        default_factory=lambda: {"t_max": 1.0, "R_p": 0.5, "C": 0.5})
+    prior_sigma: float = Field(1.0, gt=0)  # [mm] the residual sd the first pass weights the priors with
     huber: Optional[float] = Field(None, gt=0)
     frames: Optional[list[int]] = None
     frame_weights: Optional[list[float]] = None

@@ -39,9 +39,12 @@ import numpy as np
 from jax.sharding import PartitionSpec
 
 NAMES = ("lam", "mu", "phi", "psi")
-SYMBOLS = {"lam": "λ", "mu": "μ", "phi": "φ", "psi": "ψ"}
+SYMBOLS = {"lam": "λ", "mu": "μ", "phi": "φ", "psi": "ψ", "t_max": "T_max", "R_p": "R_p", "C": "C"}
+#: how each parameter scales with the pressures (stress: +1, compliance: −1): a pressure scale
+#: off by a factor s moves the best fit of log θ by ``SCALING[name] · log s`` (identify.observe.CycleModel)
+SCALING = {"lam": 1.0, "mu": 1.0, "phi": 1.0, "psi": 1.0, "t_max": 1.0, "R_p": 1.0, "C": -1.0}
 
-__all__ = ["NAMES", "Problem", "FitResult", "Uncertainty", "levenberg_marquardt", "lbfgs", "adam", "multistart",
+__all__ = ["NAMES", "SYMBOLS", "SCALING", "Problem", "FitResult", "Uncertainty", "levenberg_marquardt", "lbfgs", "adam", "multistart",
            "laplace", "spread_starts", "fit_cohort", "stack_data", "optax_minimize"]
 
 
@@ -123,15 +126,18 @@ class FitResult:
 
 def levenberg_marquardt(problem: Problem, z0, *, max_iter: int = 30, gtol: float = 1e-9, xtol: float = 1e-6,
                         ftol: float = 1e-10, stat_tol: float | None = 0.05, damping: float = 1e-3,
-                        progress=None) -> FitResult:
+                        max_step: float | None = None, progress=None) -> FitResult:
     """Levenberg–Marquardt in z (module docstring).
 
     Stops when the scaled gradient ``max |Jᵀr| / (‖r‖ ‖J_k‖)`` ≤ gtol ("gradient"), the step
-    ``max |Δz|`` ≤ xtol ("step": a relative change of θ below xtol), every component of an
-    accepted step is below ``stat_tol`` times its standard error ``s √((JᵀJ)⁻¹)_kk`` with
+    ``max |Δz|`` ≤ xtol ("step": a relative change of θ below xtol), every component of the
+    Gauss–Newton step from an accepted point is below ``stat_tol`` times its standard error ``s √((JᵀJ)⁻¹)_kk`` with
     ``s² = ‖r‖²/(n − p)`` ("step below stat_tol of the standard errors": further iterations
     would move θ by a negligible fraction of its uncertainty; None: off), the relative decrease of
     the loss over an accepted step ≤ ftol ("loss"), or after ``max_iter`` iterations ("max_iter").
+    ``max_step``: a trial step longer than this in any component (a factor e^max_step of a
+    parameter) is shortened to it — a trust region in log space, so one step cannot carry a weakly
+    seen parameter (a Windkessel's R or C) into a regime where the model degenerates.
     """
     tic = time.perf_counter()
     z = np.asarray(z0, np.float64)
@@ -154,6 +160,8 @@ def levenberg_marquardt(problem: Problem, z0, *, max_iter: int = 30, gtol: float
             break
         while True:
             dz = np.linalg.solve(A + mu * np.diag(D), -g)
+            if max_step is not None and np.max(np.abs(dz)) > max_step:
+                dz = dz * (max_step / np.max(np.abs(dz)))
             z_new = z + dz
             r_new, J_new = problem.rj(z_new)
             loss_new = math.inf if r_new is None else 0.5 * float(r_new @ r_new)
@@ -180,10 +188,14 @@ def levenberg_marquardt(problem: Problem, z0, *, max_iter: int = 30, gtol: float
             reason, converged = "step", True
             break
         if stat_tol is not None:
+            # the distance to the optimum is the undamped Gauss–Newton step from here (a damped or
+            # capped step is short because of the damping, not because the optimum is near)
             s2 = float(r @ r) / max(r.size - z.size, 1)
             live = np.abs(J).max(axis=0) > 0  # parameters the residuals do not see cannot stop it
-            se = np.sqrt(np.maximum(np.diag(np.linalg.pinv(J[:, live].T @ J[:, live])) * s2, 0.0))
-            if live.any() and np.all(np.abs(dz[live]) <= stat_tol * se):
+            Ai = np.linalg.pinv(J[:, live].T @ J[:, live])
+            se = np.sqrt(np.maximum(np.diag(Ai) * s2, 0.0))
+            gn = -Ai @ (J[:, live].T @ r)
+            if live.any() and np.all(np.abs(gn) <= stat_tol * se):
                 reason, converged = f"step below {stat_tol:g} of the standard errors", True
                 break
         if rel <= ftol:
@@ -341,7 +353,7 @@ class Uncertainty:
 
 
 def laplace(z, r, J, *, names: Sequence[str] = NAMES, inflation: float = 1.0, max_se: float = math.log(10.0) / 1.96,
-            sigma: float | None = None) -> Uncertainty:
+            sigma: float | None = None, scale_sd: float = 0.0) -> Uncertainty:
     """Laplace approximation from the residuals ``r (n,)`` and Jacobian ``J (n, p)`` at ``z`` (p,).
 
     Args:
@@ -350,6 +362,9 @@ def laplace(z, r, J, *, names: Sequence[str] = NAMES, inflation: float = 1.0, ma
         max_se: a parameter whose standard error in log space exceeds this (default: a 95 %
             interval wider than a factor 10 either way) is reported as not identified.
         sigma: the residual standard deviation if known; default the estimate ‖r‖ / √(n − p).
+        scale_sd: the log standard deviation of the pressure scale the model was given (a cuff
+            pressure): every stress of the model scales with it, so the images fix only θ / p and
+            its uncertainty adds ``scale_sd² v vᵀ`` to Cov(z), v = :data:`SCALING` of ``names``.
     """
     z, r, J = (np.asarray(a, np.float64) for a in (z, r, J))
     n, p = J.shape
@@ -366,6 +381,9 @@ def laplace(z, r, J, *, names: Sequence[str] = NAMES, inflation: float = 1.0, ma
     keep = w > 1e-14 * w[-1]
     cov_s = (V[:, keep] / w[keep]) @ V[:, keep].T
     cov = s**2 * inflation * cov_s / np.outer(ds, ds)
+    if scale_sd > 0:
+        v = np.array([SCALING.get(nm, 0.0) for nm in names])
+        cov = cov + scale_sd**2 * np.outer(v, v)
     se = np.sqrt(np.maximum(np.diag(cov), 0.0))
     if (~keep).any():  # a direction the data do not see: the parameters in it are unbounded
         for j in range(p):

@@ -44,7 +44,7 @@ from heartfem.shapes import from_surfaces
 
 from .config import FitConfig, FitConfigError, PhantomConfig, PhantomConfigError, load_phantom_config
 from .figures import fit_figure, loss_figure
-from .fit import NAMES, SYMBOLS, Problem, laplace, multistart, spread_starts
+from .fit import NAMES, SYMBOLS, Problem, laplace, levenberg_marquardt, multistart, spread_starts
 from .formats import read_study, write_study, write_surfaces
 from .geometry import point_to_surface
 from .observe import (CycleModel, CycleSpec, Observation, check_gates, correlation_inflation, heart_frame,
@@ -89,12 +89,12 @@ class FitReport(dict):
 
     def table(self) -> str:
         true = self.get("true")
-        lines = [f"{'':4}{'true':>11}{'estimate':>12}{'95 % interval':>27}"]
-        for k in NAMES:
-            t = f"{true[k]:11.4g}" if true else f"{'—':>11}"
+        lines = [f"{'':6}{'true':>11}{'estimate':>12}{'95 % interval':>27}"]
+        for k in self.get("names", NAMES):
+            t = f"{true[k]:11.4g}" if true and k in true else f"{'—':>11}"
             lo, hi = self["ci95"][k]
             ci = f"[{lo:.4g}, {hi:.4g}]" if np.isfinite(lo) else "not identified"
-            lines.append(f"{SYMBOLS[k]:4}{t}{self['estimate'][k]:12.4g}{ci:>27}")
+            lines.append(f"{SYMBOLS[k]:6}{t}{self['estimate'][k]:12.4g}{ci:>27}")
         lines.append(f"{self['n_frames']} frames, loss {self['loss']:.4g} mm², residual sd {self['sigma_mm']:.3f} mm, "
                      f"{self['method']} stopped on '{self['reason']}' after {self['iterations']} iterations; "
                      f"{self['seconds']:.1f} s in all")
@@ -203,8 +203,9 @@ def _run_fit(cfg, dest, out, folder, progress, log, verbose) -> FitReport:
     # 4. forward model and observations
     fw = cfg.forward
     wave = {} if fw.waveform_phase is None else {"waveform": (tuple(fw.waveform_phase), tuple(fw.waveform_value))}
-    spec = CycleSpec(frames=F, rr=rr, p_sys=fw.p_sys, substeps=fw.substeps, base=fw.base, density=fw.density,
-                     dynamics=fw.dynamics, **wave)
+    spec = CycleSpec(frames=F, rr=rr, substeps=fw.substeps, base=fw.base, density=fw.density,
+                     dynamics=fw.dynamics, **wave, **fw.beat())
+    names = NAMES + spec.nuisance_names  # θ, then the beat's nuisances (the active beat's T_max, R_p, C)
     model = CycleModel(mesh, spec)
     frames = cfg.fit.frames
     if frames is not None and any(not 0 <= g < F for g in frames):
@@ -213,28 +214,62 @@ def _run_fit(cfg, dest, out, folder, progress, log, verbose) -> FitReport:
     if cfg.fit.rest_offset:  # each surface node's distance at rest to the surfaces the mesh was built from
         obs = obs.with_rest_offset(model, axis.to_local(f0.endo.vertices)[np.asarray(f0.endo.triangles)],
                                    axis.to_local(f0.epi.vertices)[np.asarray(f0.epi.triangles)])
-    problem = Problem(residual_function(model, cfg.fit.huber), obs)
     ini = cfg.fit.initial
-    z0 = np.log([ini.lam, ini.mu, ini.phi, ini.psi])
+    z0 = np.log([ini.lam, ini.mu, ini.phi, ini.psi, *spec.nuisance])  # the nuisances start at the config's values
+    fn = residual_function(model, cfg.fit.huber)
+    n_prior = len(spec.nuisance_names)
+    prior_sd = np.array([cfg.fit.nuisance_sd.get(k, 1.0) for k in spec.nuisance_names])
+
+    def data(sigma):  # the observation, with the nuisances' priors weighted for a residual sd σ [mm]
+        if not n_prior:
+            return obs
+        return obs, (jnp.asarray(z0[4:]), jnp.asarray(sigma / prior_sd))
+
+    problem = Problem(fn, data(cfg.fit.prior_sigma))
     starts = spread_starts(z0, cfg.fit.starts, cfg.fit.spread)
 
     def report(k, it, loss, z):
-        say(f"    start {k}: iteration {it}: loss {loss:.5g}, θ = " + ", ".join(f"{v:.4g}" for v in np.exp(z)))
+        say(f"    start {k}: iteration {it}: loss {loss:.5g}, " + _values(names, z))
 
     def begin(k, z):
         first = " (its first iteration compiles the residual Jacobian)" if k == 0 else ""
-        say(f"    start {k + 1} of {len(starts)} ({cfg.fit.method}) from θ = "
-            + ", ".join(f"{v:.4g}" for v in np.exp(z)) + first)
+        say(f"    start {k + 1} of {len(starts)} ({cfg.fit.method}) from " + _values(names, z) + first)
 
-    best = multistart(problem, starts, cfg.fit.method, progress=report, on_start=begin, max_iter=cfg.fit.max_iter)
+    lm_options = {"max_step": cfg.fit.max_step} if cfg.fit.method == "lm" else {}
+    best = multistart(problem, starts, cfg.fit.method, progress=report, on_start=begin, max_iter=cfg.fit.max_iter,
+                      **lm_options)
     stage("fit")
 
     # 5. uncertainty: Laplace, with the covariance inflated for the residuals' measured correlation
-    if cfg.fit.correlated:
-        infl, corr_info = correlation_inflation(best.r, model, len(obs.frames))
+    def spread(res):  # the data residuals' sd and correlation inflation
+        r_data = res.r[:res.r.size - n_prior]
+        s = float(np.sqrt(r_data @ r_data / max(r_data.size - res.z.size, 1)))
+        return (s, *(correlation_inflation(r_data, model, len(obs.frames)) if cfg.fit.correlated else (1.0, {})))
+
+    sigma, infl, corr_info = spread(best)
+    if n_prior:  # the priors re-weighted for the residuals' own sd and correlation, then LM to that posterior's mode
+        polish = levenberg_marquardt(Problem(fn, data(sigma * math.sqrt(infl))), best.z, max_iter=cfg.fit.max_iter,
+                                     **lm_options)
+        best = dataclasses.replace(polish, runs=best.runs, history=best.history + polish.history[1:],
+                                   iterations=best.iterations + polish.iterations, start=best.start)
+        sigma, infl, corr_info = spread(best)
+        stage("polish")
+    scale_sd = spec.pressure_sd if spec.load == "active" else 0.0
+    unc = laplace(best.z, best.r, best.J, names=names, inflation=infl, scale_sd=scale_sd, sigma=sigma)
+    for j, k in enumerate(spec.nuisance_names):
+        ratio = unc.se[4 + j] / prior_sd[j]
+        if ratio > 0.7:
+            unc.statements.append(f"{SYMBOLS[k]} is set mostly by its prior (posterior sd {ratio:.2f} of the prior's "
+                                  f"{prior_sd[j]:.2g} in log): the images say little about it.")
+    if spec.load == "active":
+        unc.statements.append(
+            "What the images determine: the motion fixes every stress relative to the cavity pressure (θ, T_max and "
+            "R_p over p, C times p); the pressure alone sets their absolute scale, and its uncertainty "
+            f"({100 * scale_sd:.0f} % log-sd, forward.pressure_sd) is in every interval.")
     else:
-        infl, corr_info = 1.0, {}
-    unc = laplace(best.z, best.r, best.J, inflation=infl)
+        unc.statements.append(
+            "What the images determine: θ / p_sys (the suction's amplitude is given, not measured); every stiffness "
+            "printed is scaled by it.")
     unc.statements.append(
         f"The intervals are statistical: the residuals' measured correlation widens them ×{math.sqrt(infl):.2g}; "
         "they do not include the bias of the model itself (mesh resolution, time step, reconstructed surfaces).")
@@ -247,21 +282,22 @@ def _run_fit(cfg, dest, out, folder, progress, log, verbose) -> FitReport:
         def report_r(it, loss, z):
             say(f"    regional: iteration {it}: loss {loss:.5g}, θ = " + ", ".join(f"{v:.4g}" for v in np.exp(z)))
 
-        regional = fit_defect(model_r, rec, axis, obs, best.z, sigma=unc.sigma, inflation=infl,
+        regional = fit_defect(model_r, rec, axis, obs, best.z[:4], sigma=unc.sigma, inflation=infl,
+                              nuisance=tuple(np.exp(best.z[4:])) or None,
                               threshold=rc.threshold, field=rc.field, prior_sd=rc.prior_sd, method=rc.method,
                               huber=cfg.fit.huber, max_iter=rc.max_iter, truth=truth, regions=given,
                               progress=report_r)
         stage("regional")
     seconds = time.perf_counter() - tic0
-    est = dict(zip(NAMES, np.exp(best.z).tolist()))
+    est = dict(zip(names, np.exp(best.z).tolist()))
     summary = FitReport(
-        name=cfg.name, estimate=est, ci95={k: list(v) for k, v in unc.ci95.items()},
-        true=dict(zip(NAMES, np.asarray(truth.params, float).tolist())) if truth is not None else None,
+        name=cfg.name, names=list(names), estimate=est, ci95={k: list(v) for k, v in unc.ci95.items()},
+        true=_true_values(truth, names),
         seconds=seconds, n_frames=int(F), loss=float(best.loss), method=best.method, reason=best.reason,
         iterations=int(best.iterations), converged=bool(best.converged), sigma_mm=unc.sigma,
-        n_residuals=int(best.r.size), statements=unc.statements, uncertainty=unc.as_dict(),
+        n_residuals=int(best.r.size - n_prior), statements=unc.statements, uncertainty=unc.as_dict(),
         stages=stages, evaluations=problem.evaluations, residual_correlation=corr_info, mesh={"tets": mesh.n_tets, "nodes": mesh.n_nodes, "order": mesh.order, **mesh_info},
-        starts=[{"initial": dict(zip(NAMES, np.exp(r.start).tolist())), "estimate": dict(zip(NAMES, r.theta.tolist())),
+        starts=[{"initial": dict(zip(names, np.exp(r.start).tolist())), "estimate": dict(zip(names, r.theta.tolist())),
                  "loss": r.loss, "reason": r.reason, "iterations": r.iterations} for r in best.runs],
         loss_history=[float(v) for v in best.history], runs_history=[[float(v) for v in r.history] for r in best.runs],
         study=study.source, config=cfg.model_dump(mode="json"),
@@ -274,6 +310,25 @@ def _run_fit(cfg, dest, out, folder, progress, log, verbose) -> FitReport:
         with open(Path(dest) / "summary.json", "w") as fh:
             json.dump(jsonable(dict(summary)), fh, indent=1)
     return summary
+
+
+def _values(names, z) -> str:
+    return ", ".join(f"{SYMBOLS.get(k, k)} = {v:.4g}" for k, v in zip(names, np.exp(np.asarray(z))))
+
+
+def _true_values(truth, names) -> dict | None:
+    """A synthetic study's true θ and, for the active beat, the true T_max, R_p, C of its phantom
+    config (scene units); None for a patient's study."""
+    if truth is None:
+        return None
+    out = dict(zip(NAMES, np.asarray(truth.params, float).tolist()))
+    cycle = (truth.info or {}).get("config", {}).get("cycle")
+    if cycle is not None and len(names) > 4:
+        from .config import CycleConfig
+
+        beat = CycleConfig(**cycle).beat()
+        out.update({k: float(beat[k]) for k in names[4:] if k in beat})
+    return out
 
 
 def _sha256(path) -> str:
@@ -370,8 +425,9 @@ def _write_outputs(out: Path, summary, cfg, model, axis, best, rec, obs, study) 
         z = np.log([reg["estimate"][k] for k in (*NAMES, f"{reg['field']}_ratio")])
         theta = regional_params(jnp.asarray(z), np.asarray(reg["regions"], np.int32), reg["field"])
     else:
-        theta = Params(*jnp.exp(jnp.asarray(best.z)))
-    x = np.asarray(model.positions(theta, nan_if_failed=False))
+        theta = Params(*jnp.exp(jnp.asarray(best.z[:4])))
+    nuisance = tuple(np.exp(best.z[4:])) or None
+    x = np.asarray(model.positions(theta, nuisance, nan_if_failed=False))
     t = model.spec.gate_times
     xw = axis.to_world(x)
     m = model.mesh

@@ -43,8 +43,10 @@ import numpy as np
 
 from heartfem import Params
 from heartfem.discretize import quadrature_points
-from heartfem.effects import FixedNodes, Pressure
-from heartfem.stepping import BDF2, Trajectory, simulate
+from heartfem.circulation import MMHG, Windkessel, initial_solver_state
+from heartfem.effects import ActiveStress, FixedNodes, Pressure, twitch
+from heartfem.laws import NeoHookeanParams
+from heartfem.stepping import BDF2, Trajectory, gate_windows, simulate, window_weights
 from heartfem.mesh import TetMesh
 from heartfem.scene import Scene
 
@@ -52,7 +54,7 @@ from .geometry import closest_on_triangles
 from .spect import StudyError
 from .surfaces import LVAxis, Reconstruction
 
-__all__ = ["WAVE_PHASE", "WAVE_VALUE", "volume_waveform", "CycleSpec", "CycleModel", "Observation", "signed_distance",
+__all__ = ["WAVE_PHASE", "WAVE_VALUE", "LOADS", "NUISANCES", "volume_waveform", "CycleSpec", "CycleModel", "Observation", "signed_distance",
            "TRI6_SPLIT", "surface_triangles",
            "residuals", "residual_function", "correlation_inflation", "check_gates", "heart_frame"]
 
@@ -62,19 +64,43 @@ __all__ = ["WAVE_PHASE", "WAVE_VALUE", "volume_waveform", "CycleSpec", "CycleMod
 WAVE_PHASE = (0.0, 0.05, 0.12, 0.20, 0.28, 0.35, 0.40, 0.47, 0.55, 0.65, 0.75, 0.85, 0.92, 1.0)
 WAVE_VALUE = (0.0, 0.05, 0.30, 0.62, 0.88, 1.00, 0.92, 0.60, 0.30, 0.20, 0.16, 0.14, 0.05, 0.0)
 
+#: the cycle's loads: the contracting, pressurised beat and the paper's passive suction
+LOADS = ("active", "suction")
+#: the active beat's nuisance parameters (fitted with θ): peak tension [MPa], R_p [MPa·s/mm³], C [mm³/MPa]
+NUISANCES = ("t_max", "R_p", "C")
+
 
 def volume_waveform(phase) -> np.ndarray:
     """Normalised systolic load w ∈ [0, 1] at cycle phase(s) ∈ [0, 1] (piecewise linear, periodic)."""
     return np.interp(np.mod(np.asarray(phase, dtype=np.float64), 1.0), WAVE_PHASE, WAVE_VALUE)
 
 
+#: the physiological beat's defaults (gauge pressures above the end-diastolic pressure; module docstring)
+MMHG_S_PER_ML = MMHG / 1000.0  # 1 mmHg·s/mL in MPa·s/mm³
+
+
 @dataclasses.dataclass(frozen=True)
 class CycleSpec:
     """How the cycle is simulated (module docstring). Lengths mm, times s, stresses MPa.
 
-    ``waveform``: (phase, value) knots of the normalised load w ∈ [0, 1] over one R–R (default:
-    the clinical-shaped curve); ``dynamics``: "viscoelastic" (damper and inertia), "quasistatic"
-    (neither: equilibrium at each gate, φ and ψ invisible) or "elastic-dynamic" (inertia, no damper).
+    ``load``: "active" (the default: the wall contracts along its fibres against a Windkessel
+    aorta, neo-Hookean law) or "suction" (the paper's passive wall pulled in by ``p_sys · w(t)``,
+    St Venant–Kirchhoff).  ``average``: each frame is the mean of the motion over its gate
+    window (a clinical gate), not a sample at the gate's start.
+
+    Suction: ``waveform``, (phase, value) knots of the normalised load w ∈ [0, 1] over one R–R
+    (default: the clinical-shaped curve); ``p_sys`` its amplitude.  Active: the twitch
+    ``t_max · sin²(π (t − onset)/duration)`` [MPa] along fibres whose helix angle runs linearly
+    from ``helix[0]`` (ENDO) to ``helix[1]`` (EPI) [deg]; the three-element Windkessel ``R_p``,
+    ``C``, ``Z_c``, the valves' resistances ``R_mitral``, ``R_aortic`` (MPa·s/mm³, mm³/MPa) and
+    the pressure ``valve_width`` over which they open (smooth valves:
+    :mod:`heartfem.circulation`, so the motion is a smooth function of θ); ``p_art0`` the
+    aortic pressure at the R wave; all pressures are gauge pressures above the end-diastolic one
+    (the ED frame is the stress-free reference: module docstring).  ``pressure_sd``: the log
+    standard deviation of the pressure scale (the cuff), propagated into θ's intervals.
+    ``dynamics``: "viscoelastic" (damper and inertia), "quasistatic" (neither: equilibrium at each
+    step, φ and ψ invisible) or "elastic-dynamic" (inertia, no damper).  ``max_iter`` None: 12
+    (suction) or 30 (active; the coupled chord-Newton takes 5–13 iterations a step).
     """
 
     frames: int = 16
@@ -86,18 +112,42 @@ class CycleSpec:
     dynamics: str = "viscoelastic"
     waveform: tuple = (WAVE_PHASE, WAVE_VALUE)
     tol: float = 1e-7
-    max_iter: int = 12
+    max_iter: int | None = None
+    load: str = "active"
+    average: bool = True
+    t_max: float = 0.1
+    onset: float = 0.0
+    duration: float = 0.5
+    helix: tuple = (60.0, -60.0)
+    R_p: float = 1.0 * MMHG_S_PER_ML
+    C: float = 1.5e3 / MMHG
+    Z_c: float = 0.05 * MMHG_S_PER_ML
+    R_mitral: float = 0.01 * MMHG_S_PER_ML
+    R_aortic: float = 0.005 * MMHG_S_PER_ML
+    valve_width: float = 0.01 * MMHG
+    p_art0: float = 72.0 * MMHG
+    pressure_sd: float = 0.1
 
     def __post_init__(self):
         if self.base not in ("sliding", "fixed"):
             raise ValueError(f"base must be 'sliding' or 'fixed', got {self.base!r}")
         if self.dynamics not in ("viscoelastic", "quasistatic", "elastic-dynamic"):
             raise ValueError(f"dynamics must be 'viscoelastic', 'quasistatic' or 'elastic-dynamic', got {self.dynamics!r}")
+        if self.load not in LOADS:
+            raise ValueError(f"load must be one of {LOADS}, got {self.load!r}")
         if self.frames < 2 or self.substeps < 1:
             raise ValueError(f"need frames ≥ 2 and substeps ≥ 1, got {self.frames}, {self.substeps}")
         ph, val = (np.asarray(a, np.float64) for a in self.waveform)
         if ph.shape != val.shape or ph.ndim != 1 or ph.size < 2 or np.any(np.diff(ph) <= 0) or ph[0] < 0 or ph[-1] > 1:
             raise ValueError("waveform must be two equal-length lists (phase increasing in [0, 1], value)")
+        for name in ("t_max", "duration", "R_p", "C", "R_mitral", "valve_width"):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
+                raise ValueError(f"CycleSpec.{name} must be positive and finite, got {getattr(self, name)}")
+        for name in ("Z_c", "R_aortic", "pressure_sd", "p_art0"):
+            if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"CycleSpec.{name} must be ≥ 0 and finite, got {getattr(self, name)}")
+        if len(self.helix) != 2 or not all(np.isfinite(self.helix)):
+            raise ValueError(f"CycleSpec.helix must be two finite angles (ENDO, EPI) [deg], got {self.helix}")
 
     @property
     def dt(self) -> float:
@@ -106,6 +156,21 @@ class CycleSpec:
     @property
     def gate_times(self) -> np.ndarray:
         return self.rr * np.arange(self.frames) / self.frames
+
+    @property
+    def iterations(self) -> int:
+        return int(self.max_iter) if self.max_iter is not None else (30 if self.load == "active" else 12)
+
+    @property
+    def nuisance_names(self) -> tuple[str, ...]:
+        """The beat's parameters fitted beside θ: the peak tension and the Windkessel's R_p and C
+        (active); none for the suction, whose amplitude ``p_sys`` is given."""
+        return NUISANCES if self.load == "active" else ()
+
+    @property
+    def nuisance(self) -> tuple[float, ...]:
+        """Their values in this spec (the fit's initial guess; the phantom's truth)."""
+        return tuple(float(getattr(self, k)) for k in self.nuisance_names)
 
 
 def _constraints(mesh: TetMesh, base: str):
@@ -125,8 +190,10 @@ class CycleModel:
     """The patient's LV through one cycle (module docstring); ``mesh`` in the heart frame.
 
     ``positions(θ)`` → (F, N, 3) at the gates, traced in θ (``jax.jacfwd``/``jax.grad``/``vmap``);
-    θ may be per element ((E,) leaves). ``checkpoint``: reverse mode keeps one state per gate
-    (``simulate(checkpoint=True)``), so ``jax.grad``'s memory does not grow with the substeps.
+    θ may be per element ((E,) leaves). ``positions(θ, nuisance)``: the active beat's
+    ``(t_max, R_p, C)`` traced too (default: the spec's). ``checkpoint``: reverse mode keeps one
+    state per save (``simulate(checkpoint=True)``), so ``jax.grad``'s memory does not grow with the
+    substeps.
     """
 
     def __init__(self, mesh: TetMesh, spec: CycleSpec = CycleSpec(), dtype: str = "float64", checkpoint: bool = False,
@@ -135,20 +202,40 @@ class CycleModel:
             if name not in mesh.face_sets and name not in mesh.node_sets:
                 raise StudyError(f"the heart mesh has no {name} set (sets: {sorted(mesh.face_sets)})")
         self.mesh, self.spec = mesh, spec
-        ph, val = (np.asarray(a, np.float64) for a in spec.waveform)
-        load = Pressure("ENDO", times=tuple(spec.rr * ph), values=tuple(-spec.p_sys * val))
         damping = spec.dynamics == "viscoelastic"
-        # ``formulation`` (e.g. "fbar", a locking-free linear tet) is passed to the Scene only when given
+        # ``formulation`` (e.g. "anp", a locking-free linear tet) is passed to the Scene only when given
         extra = {} if formulation is None else {"formulation": formulation}
-        self.model = Scene(mesh, (load,) + _constraints(mesh, spec.base), density=spec.density, damping=damping,
-                           dtype=dtype, **extra).compile(BDF2(inertia=spec.dynamics != "quasistatic", tol=spec.tol,
-                                                     max_iter=spec.max_iter))
+        integ = dict(inertia=spec.dynamics != "quasistatic", tol=spec.tol, max_iter=spec.iterations)
+        if spec.load == "suction":
+            ph, val = (np.asarray(a, np.float64) for a in spec.waveform)
+            effects = (Pressure("ENDO", times=tuple(spec.rr * ph), values=tuple(-spec.p_sys * val)),)
+            self.windkessel = None
+        else:
+            fib = {"helix_endo": float(spec.helix[0]), "helix_epi": float(spec.helix[1])}
+            effects = (ActiveStress(*twitch(spec.t_max, spec.onset, spec.duration), fibres=fib),)
+            extra["law"] = "neo_hookean"
+            # gauge pressures above EDP: the beat starts at the R wave, both valves shut, p = 0
+            self.windkessel = Windkessel(R_p=spec.R_p, C=spec.C, Z_c=spec.Z_c, R_mitral=spec.R_mitral,
+                                         p_art0=spec.p_art0, p_atrial=0.0, faces="ENDO", p0=0.0,
+                                         pressure_scale=max(spec.p_art0, 10.0 * MMHG), valves="smooth",
+                                         R_aortic=spec.R_aortic, valve_width=spec.valve_width)
+            integ["circulation"] = self.windkessel
+        self.model = Scene(mesh, effects + _constraints(mesh, spec.base), density=spec.density, damping=damping,
+                           dtype=dtype, **extra).compile(BDF2(**integ))
         self.checkpoint = bool(checkpoint)
         self._points_per_tet = len(quadrature_points(mesh)) // mesh.n_tets
         # the predicted surface points: every node of the ENDO / EPI faces, mid-edge nodes included
         # on quadratic meshes (the curved surface passes through them)
         self.endo_nodes = mesh.face_set_nodes("ENDO")
         self.epi_nodes = mesh.face_set_nodes("EPI")
+        # the saves and, when frames are gate means, the (F, T) window weights over them
+        if spec.average:
+            self.n_steps, self.save_every = spec.frames * spec.substeps, 1
+            times = spec.dt * np.arange(self.n_steps + 1)
+            self.weights = window_weights(times, *gate_windows(spec.rr, spec.frames))
+        else:
+            self.n_steps, self.save_every = (spec.frames - 1) * spec.substeps, spec.substeps
+            self.weights = None
 
     def _per_point(self, params: Params) -> Params:
         """θ with per-element leaves ((E,)) repeated to the quadrature points of a quadratic mesh
@@ -159,24 +246,56 @@ class CycleModel:
             return params
         return type(params)(*(jnp.repeat(q, k) if jnp.ndim(q) == 1 and jnp.shape(q)[0] == E else q for q in params))
 
-    def run(self, params: Params) -> Trajectory:
-        """The cycle's :class:`~heartfem.stepping.Trajectory` at the gates (frame 0: rest)."""
-        s = self.spec
-        m = self.model
-        params = self._per_point(params)
-        return simulate(m, m.initial_state(), params, s.dt, (s.frames - 1) * s.substeps, s.substeps,
-                        checkpoint=self.checkpoint)
+    def law_params(self, params: Params, scale=1.0):
+        """The Scene law's θ for ``params`` = (λ, μ, φ, ψ), every stress × ``scale``: the suction's
+        St Venant–Kirchhoff takes them as they are; the active beat's neo-Hookean reads λ, μ as
+        its small-strain Lamé moduli (shear μ, bulk κ = λ + 2μ/3)."""
+        lam, mu, phi, psi = (scale * jnp.asarray(q) for q in params)
+        if self.spec.load == "suction":
+            return Params(lam, mu, phi, psi)
+        return NeoHookeanParams(mu, lam + 2.0 * mu / 3.0, phi, psi)
 
-    def positions(self, params: Params, nan_if_failed: bool = True) -> jax.Array:
-        """(F, N, 3) positions at the gates (gate 0: rest).
+    def run(self, params: Params, nuisance=None, rr=None) -> Trajectory:
+        """The cycle's :class:`~heartfem.stepping.Trajectory` at its saves (every step when frames
+        are gate means, else the gates; frame 0: the R wave). ``rr``: this beat's R–R [s] (default
+        the spec's; traced Δt, so another R–R does not recompile); the gates stay the same fractions
+        of it, and the twitch keeps its duration in seconds."""
+        s, m = self.spec, self.model
+        dt = s.dt if rr is None else rr / (s.frames * s.substeps)
+        params = self._per_point(params)
+        if self.windkessel is None:
+            return simulate(m, m.initial_state(), self.law_params(params), dt, self.n_steps, self.save_every,
+                            checkpoint=self.checkpoint)
+        # the model runs at its own peak tension s.t_max; a beat of tension T is the same motion with every
+        # stress × k = s.t_max / T (pressures, moduli, dampers; R × k, C / k) — exact but for inertia
+        t_max, R_p, C = (s.t_max, s.R_p, s.C) if nuisance is None else nuisance
+        k = s.t_max / jnp.asarray(t_max)
+        lp = self.law_params(params, k)
+        dtype = m.dtype
+        cp = self.windkessel.params(dtype)._replace(R_p=jnp.asarray(R_p, dtype) * k, C=jnp.asarray(C, dtype) / k,
+                                                    Z_c=s.Z_c * k, R_mitral=s.R_mitral * k, R_aortic=s.R_aortic * k,
+                                                    valve_width=s.valve_width * k)
+        st0 = m.initial_state()
+        s0 = initial_solver_state(m, st0, lp, dt, 0.0, cp, p0=jnp.zeros((), dtype), p_art0=s.p_art0 * k)
+        return simulate(m, st0, lp, dt, self.n_steps, self.save_every, checkpoint=self.checkpoint,
+                        solver_state=s0)
+
+    def frames_of(self, x):
+        """(F, ...) frames of saved values ``x (T, ...)``: the gate means, or the saves themselves."""
+        return x if self.weights is None else jnp.tensordot(jnp.asarray(self.weights, x.dtype), x, axes=1)
+
+    def positions(self, params: Params, nuisance=None, nan_if_failed: bool = True) -> jax.Array:
+        """(F, N, 3) positions of the gates: their window means (``spec.average``) or the states at
+        their starts (gate 0: rest).
 
         A simulation that failed (a step's Newton did not converge, an element inverted) returns
         NaN positions when ``nan_if_failed`` (the default; an optimiser then rejects the point).
         """
-        res = self.run(params)
+        res = self.run(params, nuisance)
+        x = self.frames_of(res.x)
         if not nan_if_failed:
-            return res.x
-        return jnp.where(res.first_bad < 0, res.x, jnp.nan)
+            return x
+        return jnp.where(res.first_bad < 0, x, jnp.nan)
 
     def check(self, result: Trajectory) -> None:
         """Raise :class:`heartfem.stepping.ConvergenceError` (Newton failed) or
@@ -364,10 +483,20 @@ def signed_distance(points, tris, k: int = 6):
 
 def residual_function(model: CycleModel, huber: float | None = None, k: int = 6):
     """``fn(z, data) → r``: the residuals of ``θ = exp(z)`` against the observation ``data`` (the
-    form :class:`identify.fit.Problem` compiles once per model)."""
+    form :class:`identify.fit.Problem` compiles once per model). ``z`` (4,) is log θ, or (4 + 3,)
+    with the active beat's log (T_max, R_p, C); ``data`` an :class:`Observation`, or
+    ``(obs, (mean, weight))``: a Gaussian prior on the nuisances' logs appended as the rows
+    ``weight · (z[4:] − mean)`` (weight = σ / prior sd, σ the residuals' standard deviation [mm],
+    so that ½‖r‖²/σ² is the negative log posterior; the weights are data: no recompilation)."""
 
     def fn(z, data):
-        return residuals(model.positions(Params(*jnp.exp(z))), model, data, huber, k)
+        theta = jnp.exp(z)
+        nuisance = tuple(theta[4:]) if theta.shape[0] > 4 else None  # the active beat's (t_max, R_p, C)
+        if isinstance(data, Observation):
+            return residuals(model.positions(Params(*theta[:4]), nuisance), model, data, huber, k)
+        obs, (mean, weight) = data  # a Gaussian prior on the nuisances' logs: rows weight · (z − mean)
+        r = residuals(model.positions(Params(*theta[:4]), nuisance), model, obs, huber, k)
+        return jnp.concatenate([r, weight * (z[4:] - mean)])
 
     return fn
 

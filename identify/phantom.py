@@ -191,60 +191,85 @@ def rotation_to(axis, roll_deg: float = 0.0) -> np.ndarray:
     return R @ Rz
 
 
-@dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass
 class GatedCycle:
-    """Quasi-static frames of one R–R interval in the heart frame.
+    """The truth's frames of one R–R interval in the heart frame.
 
-    ``times (F,)`` [s], ``x (F, N, 3)`` [mm], ``pressure (F,)`` (the ENDO follower pressure at each
-    gate), ``iterations`` Newton iterations per frame.
+    ``times (F,)`` [s] the gates' starts, ``x (F, N, 3)`` [mm] each gate's mean position,
+    ``pressure (F,)`` each gate's mean ENDO pressure [MPa] (the suction's −p_sys·w; the active
+    beat's cavity pressure above EDP), ``iterations`` the most Newton iterations of a step in each
+    beat; ``samples (F, S, N, 3)`` the positions the scanner sees within each gate (S per gate,
+    over every beat: the renderer averages their images) — ``x[:, None]`` for snapshot frames;
+    ``volume (F,)`` the cavity volume per gate [mm³] of the active beat (else None).
     """
 
     times: np.ndarray
     x: np.ndarray
     pressure: np.ndarray
     iterations: list
+    samples: np.ndarray | None = None
+    volume: np.ndarray | None = None
 
 
-def gated_cycle(mesh: TetMesh, params, *, n_frames: int = 16, rr: float = 1.0, p_sys: float = 5.0e-4,
-                progress=None, dynamics: str = "viscoelastic", substeps: int = 4, density: float = 1.0e-9,
-                base: str = "fixed") -> GatedCycle:
-    """Frames at the gate times ``t_g = g · rr / n_frames`` (module docstring).
+def gated_cycle(mesh: TetMesh, params, spec: CycleSpec | None = None, *, beats: int = 1, rr_sd: float = 0.0,
+                samples: int = 4, seed: int = 0, progress=None) -> GatedCycle:
+    """The truth's gated frames: the beat of :class:`identify.observe.CycleModel` on the phantom's own
+    mesh and time step, averaged over its gates as a clinical acquisition is (module docstring).
 
-    The cycle is simulated by :class:`identify.observe.CycleModel` — the model :mod:`identify.fit`
-    identifies, here on the phantom's own (finer) mesh and time step: ``substeps`` BDF2 steps per
-    gate interval, density ``density`` [t/mm³], the base ``"fixed"`` or ``"sliding"``.
-    ``dynamics="viscoelastic"``: damper and inertia; ``"quasistatic"``: an equilibrium at every
-    step (φ, ψ play no role; the substeps are the load continuation).
-    Runs in float64 when JAX's x64 mode is on, else float32 (the caller chooses; library code
-    never flips the flag).
+    With ``spec.average``, ``beats`` beats are simulated, beat b with R–R ``rr · (1 + rr_sd ξ_b)``
+    (ξ_b standard normal from ``seed``; the twitch keeps its duration in seconds, so a short beat has
+    a short diastole), each gate the same fraction of each beat; a gate's frame is the mean over its
+    windows of every beat (exact means of the piecewise-linear trajectory), and its ``samples`` are
+    the positions at ``samples`` equally spaced times inside each window, for the renderer.
+    Without it, one beat's states at the gates' starts (frame 0: the rest position exactly).
+    Runs in float64 when JAX's x64 mode is on, else float32 (library code never flips the flag).
 
     Args:
         mesh: the rest (end-diastolic) LV with sets ENDO, EPI, BASE (and APEX).
         params: θ = heartfem.Params (scalars, or (E,) arrays: one value per tet of ``mesh``).
-        n_frames: gates per cycle (8 or 16 clinically).
-        rr: R–R interval [s].
-        p_sys: end-systolic suction on ENDO [MPa] (p = −p_sys · w(t)).
-        progress: optional callable(frame) called once the cycle is done.
-
-    Returns:
-        :class:`GatedCycle`; frame 0 is the rest position exactly.
+        spec: the beat (default :class:`CycleSpec()`); its tolerance is tightened to 1e-9 (float64).
 
     Raises:
         heartfem.stepping.StabilityError: a step's Newton iteration failed (ConvergenceError) or an element inverted.
     """
+    spec = CycleSpec() if spec is None else spec
     dtype = "float64" if jax.config.jax_enable_x64 else "float32"
-    times = rr * np.arange(n_frames) / n_frames
-    cm = CycleModel(mesh, CycleSpec(frames=n_frames, rr=rr, p_sys=p_sys, substeps=substeps, density=density,
-                                    dynamics=dynamics, base=base, tol=1e-9 if dtype == "float64" else 1e-5),
-                    dtype=dtype)
-    res = cm.run(params)
-    cm.check(res)
-    xs = np.asarray(res.x, np.float64)
+    spec = dataclasses.replace(spec, tol=1e-9 if dtype == "float64" else 1e-5)
+    F, rr = spec.frames, spec.rr
+    times = spec.gate_times
+    cm = CycleModel(mesh, spec, dtype=dtype)
+    if not spec.average:
+        beats = 1
+    rng = np.random.default_rng(seed)
+    rrs = rr * (1.0 + rr_sd * rng.standard_normal(beats)) if rr_sd > 0 else np.full(beats, rr)
+    means, pressures, volumes, subs, iters = [], [], [], [], []
+    for rr_b in rrs:
+        res = cm.run(params, rr=float(rr_b))
+        cm.check(res)
+        xs = np.asarray(res.x, np.float64)
+        iters.append(int(np.asarray(res.iterations).max()))
+        if spec.load == "suction":
+            t_saved = np.asarray(res.t, np.float64)
+            p_saved = -spec.p_sys * volume_waveform(t_saved / spec.rr)  # the table is in seconds of spec.rr
+        else:
+            p_saved = np.asarray(res.extra.p, np.float64)
+            volumes.append(np.asarray(cm.frames_of(np.asarray(res.extra.V, np.float64))))
+        means.append(np.asarray(cm.frames_of(xs)))
+        pressures.append(np.asarray(cm.frames_of(p_saved)))
+        if spec.average:  # positions inside each window, linear between the saved steps
+            u = (np.arange(F)[:, None] + (np.arange(samples)[None, :] + 0.5) / samples) / F  # (F, S) fractions
+            pos = u * (xs.shape[0] - 1)
+            i0 = np.minimum(np.floor(pos).astype(int), xs.shape[0] - 2)
+            w = (pos - i0)[..., None, None]
+            subs.append((1 - w) * xs[i0] + w * xs[i0 + 1])
+        else:
+            subs.append(xs[:, None])
     if progress is not None:
-        for g in range(n_frames):
+        for g in range(F):
             progress(g)
-    w = volume_waveform(times / rr)
-    return GatedCycle(times, xs, -p_sys * w, [int(i) for i in np.asarray(res.iterations)])
+    return GatedCycle(times, np.mean(means, axis=0), np.mean(pressures, axis=0), iters,
+                      samples=np.concatenate(subs, axis=1),
+                      volume=np.mean(volumes, axis=0) if volumes else None)
 
 
 # --------------------------------------------------------------------------------------------
@@ -302,9 +327,11 @@ def _motion(key: str):
     mesh = lv_mesh(g.endo, g.epi, g.base_z, g.n_circ, g.n_long, g.n_trans, order=g.order, base_grading=g.base_grading)
     ep = element_params(mesh, m, None if mech is None else DefectConfig(**mech))
     theta = Params(m.lam, m.mu, m.phi, m.psi) if ep is None else Params(*(np.asarray(c_) for c_ in ep.T))
-    cyc = gated_cycle(mesh, theta, n_frames=c.frames, rr=c.rr, p_sys=c.p_sys,
-                      dynamics=c.dynamics, substeps=c.substeps, density=c.density, base=c.base)
-    cyc.x.setflags(write=False)
+    spec = CycleSpec(frames=c.frames, rr=c.rr, substeps=c.substeps, density=c.density, dynamics=c.dynamics,
+                     base=c.base, **c.beat())
+    cyc = gated_cycle(mesh, theta, spec, beats=c.beats, rr_sd=c.rr_sd, samples=c.samples, seed=0)
+    for a in (cyc.x, cyc.samples):
+        a.setflags(write=False)
     return mesh, cyc
 
 
@@ -343,7 +370,8 @@ def make_phantom(config: PhantomConfig | None = None, *, progress=None, keep_exp
     grid = Grid.centered(sc.matrix, sc.voxel, sc.center)
     surfaces = closed_surfaces(mesh.tets, mesh.face_set("ENDO"), uptake)
     xw = to_world(cycle.x)
-    lo, hi = grid.to_index(xw.reshape(-1, 3)).min(axis=0), grid.to_index(xw.reshape(-1, 3)).max(axis=0)
+    sw = to_world(cycle.samples)  # (F, S, N, 3): what the scanner sees within each gate
+    lo, hi = grid.to_index(sw.reshape(-1, 3)).min(axis=0), grid.to_index(sw.reshape(-1, 3)).max(axis=0)
     if (lo < -0.5).any() or (hi > np.asarray(grid.shape) - 0.5).any():
         raise PhantomConfigError(
             f"scanner: the heart (world {np.round(xw.reshape(-1, 3).min(0), 1).tolist()} to "
@@ -351,11 +379,12 @@ def make_phantom(config: PhantomConfig | None = None, *, progress=None, keep_exp
             f"({sc.matrix} voxels of {sc.voxel} mm about {list(sc.center)}); enlarge scanner.matrix"
         )
     expected = np.empty((F,) + grid.shape)
-    for f in range(F):
-        act = render_frame(mesh.tets, xw[f], mesh.face_set("ENDO"), grid, uptake=uptake,
-                           blood=cfg.uptake.blood, background=cfg.uptake.background, fwhm=sc.fwhm,
-                           oversample=sc.oversample or None, supersample=sc.supersample, surfaces=surfaces)
-        expected[f] = expected_counts(act, grid, sc.counts_per_ml)
+    for f in range(F):  # a gate's image: the mean of its samples' images (the counts of the whole window)
+        acts = [render_frame(mesh.tets, xs, mesh.face_set("ENDO"), grid, uptake=uptake,
+                             blood=cfg.uptake.blood, background=cfg.uptake.background, fwhm=sc.fwhm,
+                             oversample=sc.oversample or None, supersample=sc.supersample, surfaces=surfaces)
+                for xs in sw[f]]
+        expected[f] = expected_counts(np.mean(acts, axis=0), grid, sc.counts_per_ml)
         if report is not None:
             report("render", f)
     images = poisson_counts(expected, cfg.seed) if sc.noise else expected.astype(np.float32)
@@ -368,7 +397,8 @@ def make_phantom(config: PhantomConfig | None = None, *, progress=None, keep_exp
         pressure=cycle.pressure, element_params=None if ep is None else np.repeat(ep, per_tet, axis=0),
         info={"config": cfg.model_dump(mode="json"), "seed": cfg.seed, "heartfem": heartfem.__version__,
               "newton_iterations": cycle.iterations, "mesh_order": int(mech_mesh.order),
-              "mechanics_tets": int(mech_mesh.n_tets),
+              "mechanics_tets": int(mech_mesh.n_tets), "samples_per_gate": int(sw.shape[1]),
+              "cavity_volume_ml": None if cycle.volume is None else (np.asarray(cycle.volume) / 1000).tolist(),
               "x64": bool(jax.config.jax_enable_x64)},
     )
     meta = {"name": cfg.name, "description": cfg.description, "fwhm_mm": sc.fwhm, "counts_per_ml": sc.counts_per_ml,

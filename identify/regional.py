@@ -54,21 +54,23 @@ def regional_params(z, regions, field: str = "mu") -> Params:
     return Params(*theta)
 
 
-def regional_residual_function(model: CycleModel, regions, field: str = "mu", huber: float | None = None):
+def regional_residual_function(model: CycleModel, regions, field: str = "mu", huber: float | None = None,
+                               nuisance=None):
     """``fn(z, (obs, α)) → (r, √α s)``: the residuals of :func:`regional_params` against the
     observation ``obs`` with the ridge rows appended — the form :class:`identify.fit.Problem`
     takes (its ``jax.jacfwd`` Jacobian has 4 + R columns); α is data, so a new weight does not
     recompile; nor does asking again for the same model, regions, field and huber (one cached
     function, so :class:`identify.fit.Problem`'s compilation is reused)."""
     regions = np.asarray(regions, np.int32)
-    key = (id(model), regions.tobytes(), field, huber)
+    nuisance = None if nuisance is None else tuple(float(v) for v in nuisance)  # the beat's, held at the homogeneous fit's
+    key = (id(model), regions.tobytes(), field, huber, nuisance)
     hit = _RESIDUAL_FNS.get(key)
     if hit is not None and hit[0] is model:
         return hit[1]
 
     def fn(z, data):
         obs, alpha = data
-        r = residuals(model.positions(regional_params(z, regions, field)), model, obs, huber)
+        r = residuals(model.positions(regional_params(z, regions, field), nuisance), model, obs, huber)
         return jnp.concatenate([r, jnp.sqrt(alpha) * z[4:]])
 
     if len(_RESIDUAL_FNS) >= 8:
@@ -81,9 +83,9 @@ _RESIDUAL_FNS: dict = {}
 
 
 def regional_loss(model: CycleModel, regions, obs, alpha: float = 1.0, field: str = "mu",
-                  huber: float | None = None):
+                  huber: float | None = None, nuisance=None):
     """``loss(z)`` = ½‖r‖² + ½ α ‖s‖² [mm²] (module docstring), differentiable in reverse mode."""
-    fn = regional_residual_function(model, regions, field, huber)
+    fn = regional_residual_function(model, regions, field, huber, nuisance)
     data = (obs, jnp.asarray(alpha, jnp.float64))
 
     def loss(z):
@@ -146,13 +148,13 @@ def uptake_regions(uptake, threshold: float = 0.8) -> np.ndarray:
 
 def fit_regional(model: CycleModel, regions, obs, z0, *, alpha: float = 1.0, field: str = "mu",
                  huber: float | None = None, max_iter: int = 100, gtol: float = 1e-6, ftol: float = 1e-12,
-                 progress=None):
+                 progress=None, nuisance=None):
     """Minimise :func:`regional_loss` with optax L-BFGS (zoom line search) on reverse-mode
     gradients (stopping rules of :func:`identify.fit.optax_minimize`); returns (z, loss,
     iterations, reason)."""
     import optax
 
-    loss = regional_loss(model, regions, obs, alpha, field, huber)
+    loss = regional_loss(model, regions, obs, alpha, field, huber, nuisance)
     opt = optax.lbfgs(linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=20))
     z, value, it, reason, _, _ = optax_minimize(loss, z0, opt, max_iter=max_iter, gtol=gtol, linesearch=True,
                                                 ftol=ftol, progress=progress)
@@ -183,7 +185,8 @@ def true_regions(truth, axis, mesh, field: str = "mu"):
 
 def fit_defect(model: CycleModel, rec, axis, obs, z_hom, *, sigma: float, inflation: float = 1.0,
                threshold: float = 0.8, field: str = "mu", prior_sd: float = 1.0, method: str = "lm",
-               huber: float | None = None, max_iter: int = 60, truth=None, regions=None, progress=None) -> dict:
+               huber: float | None = None, max_iter: int = 60, truth=None, regions=None, progress=None,
+               nuisance=None) -> dict:
     """The defect's ``field`` ratio ``exp(s)`` from the study (module docstring): region from the
     images; a first ridge weight from the homogeneous fit (``z_hom`` (4,), its residual sd
     ``sigma`` [mm] and correlation ``inflation``); fitted from ``(z_hom, 0)`` by ``method`` —
@@ -219,11 +222,11 @@ def fit_defect(model: CycleModel, rec, axis, obs, z_hom, *, sigma: float, inflat
         return out
     alpha = prior_weight(sigma, prior_sd, inflation)
     z0 = np.r_[np.asarray(z_hom, np.float64), 0.0]
-    fn = regional_residual_function(model, regions, field, huber)
+    fn = regional_residual_function(model, regions, field, huber, nuisance)
     weight = lambda a: (obs, jnp.asarray(a, jnp.float64))  # noqa: E731
     if method == "lbfgs":
         z, _, it, reason = fit_regional(model, regions, obs, z0, alpha=alpha, field=field, huber=huber,
-                                        max_iter=max_iter, ftol=1e-6, progress=progress)  # LM polishes
+                                        max_iter=max_iter, ftol=1e-6, progress=progress, nuisance=nuisance)  # LM polishes
         r_ext = Problem(fn, weight(alpha)).residual_and_jacobian(z)[0]
     elif method == "lm":
         res = levenberg_marquardt(Problem(fn, weight(alpha)), z0, max_iter=max_iter)

@@ -728,6 +728,11 @@ class _BoundBDF2(Integrator):
             return None
         cs = solver_state[-1]
         zero = jnp.zeros_like(cs.dVdt)
+        if self.circulation.valves == "smooth":  # the flows from the valve laws, the phase from the pressures
+            prm = cs.params
+            q_mi = circ.mitral_flow(cs.p, prm)
+            return circ.CirculationRecord(cs.p, cs.V, cs.p_art, circ.smooth_phase(cs.p, cs.p_prev, cs.p_art, prm),
+                                          q_mi, q_mi - cs.dVdt)
         return circ.CirculationRecord(cs.p, cs.V, cs.p_art, cs.phase, jnp.where(cs.phase == circ.FILLING, cs.dVdt, zero),
                                       jnp.where(cs.phase == circ.EJECTION, -cs.dVdt, zero))
 
