@@ -19,9 +19,11 @@ then the next, so that load from other jobs on the machine falls on all of them 
   nodes, λ = 250, μ = 100, 4 load steps, float64): heartfem's ``BDF2(inertia=False,
   line_search=True, max_iter=30)`` under ``jax.value_and_grad`` (Newton on the sparse jacfwd tangent,
   the implicit-function derivative rule) against torch-fem's ``Solid`` with a ``Hyperelastic3D`` SVK
-  energy (full Newton, direct sparse solve, the adjoint through ``differentiable_parameters``) and
-  JAX-FEM.  Check: displacements agree to 1e-7 of the largest displacement and the gradients to
-  1e-5 relative (both Newton loops stop near 1e-9 relative; measured ~1e-8 and ~4e-7).
+  energy (full Newton, direct sparse solve, the adjoint through ``differentiable_parameters``; torch
+  on one thread unless ``--torch-threads``) and JAX-FEM's ``Problem`` with SVK's first Piola stress
+  (its Newton and UMFPACK solves, ``ad_wrapper``'s adjoint at the final load step).  Check: displacements agree to 1e-8 of the largest displacement and the gradients to
+  1e-7 relative (heartfem's Newton stops at increments below 1e-9 × the mesh size, torch-fem's at
+  a relative residual of 1e-10; measured 5e-11 to 3e-10 and 3e-10 to 2e-9).
 
 Each peer's import is tried first; one that cannot be imported is kept in the JSON (``peers``)
 with ``available: false`` and the exact error, and its rows in the table say so.  heartfem's own
@@ -64,7 +66,8 @@ LAM, MU, FORCE, LOAD_STEPS = 250.0, 100.0, (0.5, 0.0, -2.0), 4  # issue 21's sta
 PEERS = ("newton", "torchfem", "jax_fem")
 #: the agreement the checks ask for (module docstring)
 STEP_TOL, STEP_FALL = 0.02, 5.0
-STATIC_U_TOL, STATIC_GRAD_TOL = 1e-7, 1e-5
+STATIC_U_TOL, STATIC_GRAD_TOL = 1e-8, 1e-7
+JAX_FEM_MAX_ITER = 40  # Newton iterations of one JAX-FEM solve before it is reported as not converged
 
 
 class Config(ExperimentConfig):
@@ -72,7 +75,9 @@ class Config(ExperimentConfig):
     "static"; ``step_meshes``: of STEP_MESHES; ``columns``: the n of ``shapes.column(n)`` (24 n³
     tets); ``peers``: those to try (of PEERS); ``steps``: explicit steps per timed run;
     ``repeats``: timed runs per code (interleaved); ``static_repeats``: the same for the static
-    solve; ``newton_device``: Warp's device ("cpu", or "cuda:0" where a GPU is present)."""
+    solve; ``newton_device``: Warp's device ("cpu", or "cuda:0" where a GPU is present);
+    ``torch_threads``: torch's intra-op threads for torch-fem (1 by default: on the shared 2-core VM
+    two OpenMP threads beside another job ran torch-fem 5–20× slower than one)."""
 
     out: str | None = None
     cases: list[str] = Field(default_factory=lambda: ["step", "static"], min_length=1)
@@ -83,6 +88,7 @@ class Config(ExperimentConfig):
     repeats: int = Field(5, ge=1)
     static_repeats: int = Field(3, ge=1)
     newton_device: str = "cpu"
+    torch_threads: int = Field(1, ge=1)
 
 
 # ------------------------------------------------------------------------------ machine, peers
@@ -119,8 +125,10 @@ _PEER_SPECS = {
                  "Solid.solve: full Newton, direct sparse solve (scipy spsolve, or pypardiso), 4 load "
                  "increments with cutback; the gradient by its adjoint (differentiable_parameters)"),
     "jax_fem": (("jax_fem", "jax_fem.problem", "jax_fem.solver"), ("jax-fem", "petsc4py"),
-                "St Venant–Kirchhoff first Piola stress through Problem.get_tensor_map",
-                "jax_fem.solver (Newton, PETSc matrices for the boundary rows) and ad_wrapper (adjoint)"),
+                "St Venant–Kirchhoff first Piola stress through Problem.get_tensor_map (TET4, one point); the "
+                "nodal load subtracted from its residual",
+                "jax_fem.solver: Newton without load stepping of its own (steps 1-3 chained by initial_guess), "
+                "PETSc direct LU solves; the last step under ad_wrapper (adjoint)"),
 }
 
 
@@ -134,12 +142,15 @@ def probe_peers(names) -> dict:
         modules, dists, physics, solver = _PEER_SPECS[name]
         rec = {"available": True, "error": None, "versions": {d: _version(d) for d in dists},
                "physics": physics, "solver": solver}
+        x64_before = bool(jax.config.jax_enable_x64)
         for mod in modules:
             try:
                 importlib.import_module(mod)
             except Exception as exc:  # noqa: BLE001 — any failure to import is the peer's status, reported as is
                 rec.update(available=False, error=f"{type(exc).__name__}: {exc}".strip())
                 break
+        # jax_fem.solver turns jax_enable_x64 on when imported: the other cases keep the run's setting
+        jax.config.update("jax_enable_x64", x64_before)
         out[name] = rec
     return out
 
@@ -242,7 +253,7 @@ def _step_check(name, mesh, held: str, nt_undamped: _NewtonStep, dt: float, log)
     ok = rel[1e-3] <= STEP_TOL and rel[1e-2] >= STEP_FALL * rel[1e-3]
     log(f"check step {name}: one step's velocities, newton vs heartfem: {rel[1e-3]:.2e} at 1e-3 h, "
         f"{rel[1e-2]:.2e} at 1e-2 h ({'ok' if ok else 'FAILED'})")
-    return {"case": "step", "mesh": name, "peer": "newton", "quantity": "max|dv|/max|v| after one step from rest",
+    return {"case": "step", "mesh": name, "peer": "newton", "against": "heartfem", "quantity": "max|dv|/max|v| after one step from rest",
             "value": rel[1e-3], "value_at_1e-2": rel[1e-2], "tolerance": STEP_TOL,
             "rule": f"<= {STEP_TOL} at a perturbation of 1e-3 h, and >= {STEP_FALL}x that at 1e-2 h "
                     "(the laws agree to first order in the strain)", "ok": bool(ok)}
@@ -325,7 +336,7 @@ def _heartfem_static(mesh):
     return run, first, tr.message
 
 
-def _torchfem_static(mesh):
+def _torchfem_static(mesh, threads: int):
     """torch-fem's run of the same problem: (runner → (L, u, ∇L)), the solver method."""
     import torch
     from torchfem import Solid
@@ -340,8 +351,9 @@ def _torchfem_static(mesh):
     bottom = torch.tensor(np.array(mesh.node_sets["bottom"]), dtype=torch.long)
 
     def run():
-        prev = torch.get_default_dtype()
+        prev, prev_threads = torch.get_default_dtype(), torch.get_num_threads()
         torch.set_default_dtype(torch.float64)
+        torch.set_num_threads(threads)
         try:
             params = torch.tensor([LAM, MU], requires_grad=True)
             m = Solid(torch.tensor(np.array(mesh.points)), torch.tensor(np.array(mesh.tets), dtype=torch.long),
@@ -355,16 +367,90 @@ def _torchfem_static(mesh):
             return float(L.detach()), u.detach().numpy(), params.grad.numpy().copy()
         finally:
             torch.set_default_dtype(prev)
+            torch.set_num_threads(prev_threads)
 
-    return run, resolve_method(3 * mesh.n_nodes, None, True), torch.get_num_threads()
+    return run, resolve_method(3 * mesh.n_nodes, None, True)
 
 
 def _jax_fem_static(mesh):
-    """JAX-FEM's run of the same problem.  Not built: JAX-FEM 0.0.11 could not be imported where
-    this script was written (its solver needs petsc4py, whose PETSc build failed), so no adapter
-    could be checked against the other two codes; an unchecked one would be a guess."""
-    raise NotImplementedError("JAX-FEM imported, but this script has no checked JAX-FEM adapter yet "
-                              "(it could not be imported where the script was written)")
+    """JAX-FEM's run of the same problem: a ``Problem`` whose tensor map is SVK's first Piola
+    stress (λ, μ as internal variables), TET4 with one point, the nodal load subtracted from its
+    residual (JAX-FEM loads surfaces, not nodes); load steps 1–3 by ``solver`` from the previous
+    solution, the last under ``ad_wrapper`` (its adjoint at the final equilibrium, which the
+    gradient of an equilibrium needs); PETSc's direct LU (``preonly``/``lu``) for every linear
+    solve: JAX-FEM's "umfpack" option is scipy's ``spsolve`` without scikit-umfpack, ~20 s a solve
+    on column(8) here.  JAX-FEM's Newton has no iteration cap; this one stops after
+    ``JAX_FEM_MAX_ITER`` residual evaluations in one solve and reports it as a failure."""
+    import logging
+
+    import jax_fem.solver as jfs
+    from jax_fem.generate_mesh import Mesh
+    from jax_fem.problem import Problem
+
+    logging.getLogger("jax_fem").setLevel(logging.WARNING)
+    pts = np.asarray(mesh.points, np.float64)
+    f_ext = np.zeros_like(pts)
+    top = np.asarray(mesh.node_sets["top"])
+    f_ext[top] = np.asarray(FORCE) / len(top)
+    z0 = float(pts[:, 2].min())  # the column's bottom face: shapes.column's "bottom" set
+
+    class SVK(Problem):
+        def custom_init(self):
+            self.load, self.calls = 1.0, 0
+            self.f_ext = jnp.asarray(f_ext)
+
+        def get_tensor_map(self):
+            def first_piola(u_grad, lam, mu):
+                eye = jnp.eye(3)
+                F = u_grad + eye
+                E = 0.5 * (F.T @ F - eye)
+                return F @ (lam * jnp.trace(E) * eye + 2.0 * mu * E)
+
+            return first_piola
+
+        def set_params(self, params):
+            fe = self.fes[0]
+            ones = jnp.ones((fe.num_cells, fe.num_quads))
+            self.internal_vars = [params[0] * ones, params[1] * ones]
+
+        def compute_residual(self, sol_list):
+            (r,) = super().compute_residual(sol_list)
+            return [r - self.load * self.f_ext]
+
+        def newton_update(self, sol_list):
+            self.calls += 1
+            if self.calls > JAX_FEM_MAX_ITER:
+                raise RuntimeError(f"JAX-FEM's Newton did not converge at load factor {self.load:g} within "
+                                   f"{JAX_FEM_MAX_ITER} iterations (tol {opts['tol']:g}, rel_tol {opts['rel_tol']:g})")
+            (r,) = super().newton_update(sol_list)
+            return [r - self.load * self.f_ext]
+
+    bottom = [lambda p: jnp.isclose(p[2], z0, atol=1e-9)] * 3
+    problem = SVK(Mesh(pts, np.asarray(mesh.tets), ele_type="TET4"), vec=3, dim=3, ele_type="TET4", gauss_order=1,
+                  dirichlet_bc_info=[bottom, [0, 1, 2], [lambda p: 0.0] * 3])
+    if not np.array_equal(np.sort(problem.fes[0].node_inds_list[0]), np.sort(np.asarray(mesh.node_sets["bottom"]))):
+        raise RuntimeError("JAX-FEM's bottom face is not shapes.column's 'bottom' node set")
+    lu = {"petsc_solver": {"ksp_type": "preonly", "pc_type": "lu"}}
+    opts = {**lu, "tol": 1e-12, "rel_tol": 1e-10}
+
+    def run():
+        params = jnp.asarray([LAM, MU])
+        problem.set_params(params)
+        sol = None
+        for k in range(1, LOAD_STEPS):
+            problem.load, problem.calls = k / LOAD_STEPS, 0
+            sol = jfs.solver(problem, opts if sol is None else {**opts, "initial_guess": sol})
+        problem.load, problem.calls = 1.0, 0
+        fwd = jfs.ad_wrapper(problem, {**opts, "initial_guess": sol}, dict(lu))
+
+        def loss(p):
+            u = fwd(p)[0]
+            return 0.5 * jnp.sum(u * u), u
+
+        (L, u), g = jax.value_and_grad(loss, has_aux=True)(params)
+        return float(L), np.asarray(u), np.asarray(g)
+
+    return run
 
 
 def bench_static_case(n: int, cfg: Config, peers: dict, log) -> tuple[list, list]:
@@ -379,7 +465,8 @@ def bench_static_case(n: int, cfg: Config, peers: dict, log) -> tuple[list, list
                             "message": message}
         if "torchfem" in peers and peers["torchfem"]["available"]:
             try:
-                run_t, method, threads = _torchfem_static(mesh)
+                run_t, method = _torchfem_static(mesh, cfg.torch_threads)
+                threads = cfg.torch_threads
                 first["torchfem"] = _time(run_t)
                 runners["torchfem"] = run_t
                 info["torchfem"] = {"solver": f"Solid.solve, method {method!r}, rtol 1e-10, atol 1e-12",
@@ -388,8 +475,14 @@ def bench_static_case(n: int, cfg: Config, peers: dict, log) -> tuple[list, list
                 failed["torchfem"] = f"{type(exc).__name__}: {exc}"
         if "jax_fem" in peers and peers["jax_fem"]["available"]:
             try:
-                runners["jax_fem"] = _jax_fem_static(mesh)
-            except Exception as exc:  # noqa: BLE001
+                t0 = time.perf_counter()
+                run_j = _jax_fem_static(mesh)
+                run_j()
+                first["jax_fem"] = time.perf_counter() - t0  # the Problem's set-up and JAX's compiles included
+                runners["jax_fem"] = run_j
+                info["jax_fem"] = {"solver": "jax_fem.solver (Newton, PETSc LU) for load steps 1-3, ad_wrapper "
+                                             "for the last; tol 1e-12, rel_tol 1e-10"}
+            except Exception as exc:  # noqa: BLE001 — a peer failing on the case is reported, not fatal
                 failed["jax_fem"] = f"{type(exc).__name__}: {exc}"
         for peer, err in failed.items():
             log(f"static {name}: {peer} failed: {err}")
@@ -414,15 +507,20 @@ def bench_static_case(n: int, cfg: Config, peers: dict, log) -> tuple[list, list
         records.append({"case": "static", "mesh": name, "n_tets": int(mesh.n_tets), "code": peer, "available": False,
                         "error": failed.get(peer, peers[peer]["error"])})
     _, u_hf, g_hf = results["heartfem"]
-    for peer in [p for p in ("torchfem", "jax_fem") if p in results]:
+    pairs = [(p, "heartfem") for p in ("torchfem", "jax_fem") if p in results]
+    if "torchfem" in results and "jax_fem" in results:  # where heartfem's Newton tolerance is the gap
+        pairs.append(("jax_fem", "torchfem"))
+    for peer, ref in pairs:
+        _, u_hf, g_hf = results[ref]
         _, u_p, g_p = results[peer]
         du = float(np.abs(u_p - u_hf).max() / np.abs(u_hf).max())
         dg = float(np.max(np.abs(g_p - g_hf) / np.abs(g_hf)))
         ok = du <= STATIC_U_TOL and dg <= STATIC_GRAD_TOL
-        checks.append({"case": "static", "mesh": name, "peer": peer, "quantity": "max|Δu|/max|u|; max relative Δ∇L",
+        checks.append({"case": "static", "mesh": name, "peer": peer, "against": ref,
+                       "quantity": "max|Δu|/max|u|; max relative Δ∇L",
                        "value": du, "grad_value": dg, "tolerance": STATIC_U_TOL, "grad_tolerance": STATIC_GRAD_TOL,
                        "ok": bool(ok)})
-        log(f"check static {name}: {peer} vs heartfem: displacement {du:.2e} (≤ {STATIC_U_TOL:g}), "
+        log(f"check static {name}: {peer} vs {ref}: displacement {du:.2e} (≤ {STATIC_U_TOL:g}), "
             f"gradient {dg:.2e} (≤ {STATIC_GRAD_TOL:g}) ({'ok' if ok else 'FAILED'})")
     return records, checks
 
@@ -441,6 +539,41 @@ def ratios(records: list[dict]) -> list[dict]:
                 out.append({"case": case, "mesh": mesh, "n_tets": r["n_tets"], "peer": code, "against": ref,
                             "ratio": r["median_s"] / base[case, mesh, ref]["median_s"]})
     return out
+
+
+def table(result: dict) -> str:
+    """The Markdown table of docs/bench_peers.md from a run's JSON object: one row per case, mesh
+    and peer, the peer's median against heartfem's (and heartfem on one thread where timed), the
+    check, or the peer's error."""
+    rows = ["| case | mesh | tets | peer (version) | peer | heartfem | ratio peer/heartfem | check |",
+            "|---|---|---|---|---|---|---|---|"]
+    recs = result["step"] + result["static"]
+    by = {(r["case"], r["mesh"], r["code"]): r for r in recs}
+    checks = {(c["case"], c["mesh"], c["peer"]): c for c in result["checks"] if c.get("against", "heartfem") == "heartfem"}
+    unit = {"step": lambda r: f"{r['us_per_step']:.1f} µs/step", "static": lambda r: f"{r['median_s']:.3g} s"}
+    for r in recs:
+        if r["code"].startswith("heartfem"):
+            continue
+        peer = result["peers"].get(r["code"], {})
+        ver = ", ".join(f"{k} {v}" for k, v in peer.get("versions", {}).items() if v) or "not installed"
+        hf_ = by.get((r["case"], r["mesh"], "heartfem"))
+        serial = by.get((r["case"], r["mesh"], "heartfem_serial"))
+        if not r.get("available"):
+            rows.append(f"| {r['case']} | {r['mesh']} | {r['n_tets']:,} | {r['code']} ({ver}) | unavailable: "
+                        f"`{r['error']}` | {unit[r['case']](hf_) if hf_ else ''} | — | — |")
+            continue
+        ratio = f"{r['median_s'] / hf_['median_s']:.2f}×"
+        base = unit[r["case"]](hf_)
+        if serial:
+            ratio += f" ({r['median_s'] / serial['median_s']:.2f}× one thread)"
+            base += f" ({unit[r['case']](serial)} one thread)"
+        c = checks.get((r["case"], r["mesh"], r["code"]))
+        chk = "" if c is None else (f"{c['value']:.1e}" + (f", ∇ {c['grad_value']:.1e}" if "grad_value" in c else
+                                                           f" (1e-2 h: {c['value_at_1e-2']:.1e})")
+                                    + (" ok" if c["ok"] else " FAILED"))
+        rows.append(f"| {r['case']} | {r['mesh']} | {r['n_tets']:,} | {r['code']} ({ver}) | {unit[r['case']](r)} | "
+                    f"{base} | {ratio} | {chk} |")
+    return "\n".join(rows)
 
 
 def run(cfg: Config, ctx) -> dict:
@@ -471,11 +604,14 @@ def run(cfg: Config, ctx) -> dict:
     mach["loadavg_end"] = list(os.getloadavg())
     result = {"machine": mach, "peers": peers,
               "settings": {"steps": cfg.steps, "repeats": cfg.repeats, "static_repeats": cfg.static_repeats,
-                           "newton_device": cfg.newton_device, "step_params": list(map(float, TH_STEP)),
-                           "static": {"lam": LAM, "mu": MU, "force": FORCE, "load_steps": LOAD_STEPS}},
+                           "newton_device": cfg.newton_device, "torch_threads": cfg.torch_threads, "step_params": list(map(float, TH_STEP)),
+                           "static": {"lam": LAM, "mu": MU, "force": FORCE, "load_steps": LOAD_STEPS},
+                           "tolerances": {"step": STEP_TOL, "step_fall": STEP_FALL, "static_u": STATIC_U_TOL,
+                                          "static_grad": STATIC_GRAD_TOL}},
               "step": [r for r in records if r["case"] == "step"],
               "static": [r for r in records if r["case"] == "static"],
               "ratios": rat, "checks": checks}
+    ctx.log("\n" + table(result))
     path = output_file(ctx, cfg.out, "bench_peers.json")
     with open(path, "w") as f:
         json.dump(jsonable(result), f, indent=1)
@@ -494,9 +630,12 @@ def main(argv=None):
     ap.add_argument("--columns", default=None, help="comma-separated n of shapes.column(n)")
     ap.add_argument("--peers", default=",".join(PEERS), help="comma-separated, of " + ", ".join(PEERS) + " (or none)")
     ap.add_argument("--repeats", type=int, default=None)
+    ap.add_argument("--steps", type=int, default=None, help="explicit steps per timed run (default 1000)")
     ap.add_argument("--newton-device", default="cpu")
+    ap.add_argument("--torch-threads", type=int, default=1)
     args = ap.parse_args(argv)
     opts = {"out": args.out, "cases": args.cases.split(","), "newton_device": args.newton_device,
+            "torch_threads": args.torch_threads,
             "peers": [p for p in args.peers.split(",") if p and p != "none"]}
     if args.quick:
         opts.update(step_meshes=["lv"], columns=[4], steps=200, repeats=3, static_repeats=2)
@@ -504,6 +643,8 @@ def main(argv=None):
         opts["step_meshes"] = [m for m in args.step_meshes.split(",") if m]
     if args.columns is not None:
         opts["columns"] = [int(n) for n in args.columns.split(",") if n]
+    if args.steps is not None:
+        opts["steps"] = args.steps
     if args.repeats is not None:
         opts["repeats"] = opts["static_repeats"] = args.repeats
     run_options("bench_peers", opts, outputs=Path(args.out).parent)
