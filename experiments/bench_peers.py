@@ -21,9 +21,11 @@ then the next, so that load from other jobs on the machine falls on all of them 
   the implicit-function derivative rule) against torch-fem's ``Solid`` with a ``Hyperelastic3D`` SVK
   energy (full Newton, direct sparse solve, the adjoint through ``differentiable_parameters``; torch
   on one thread unless ``--torch-threads``) and JAX-FEM's ``Problem`` with SVK's first Piola stress
-  (its Newton and UMFPACK solves, ``ad_wrapper``'s adjoint at the final load step).  Check: displacements agree to 1e-8 of the largest displacement and the gradients to
-  1e-7 relative (heartfem's Newton stops at increments below 1e-9 × the mesh size, torch-fem's at
-  a relative residual of 1e-10; measured 5e-11 to 3e-10 and 3e-10 to 2e-9).
+  (its Newton with PETSc LU solves, ``ad_wrapper``'s adjoint at the final load step).  Check:
+  displacements agree to 1e-8 of the largest displacement and the gradients to 1e-7 relative
+  (heartfem's Newton stops at increments below 1e-9 × the mesh size, the peers' at a relative
+  residual of 1e-10; measured 5e-11 to 3e-10 and 3e-10 to 2e-9 against heartfem, 1e-13 and
+  less between the two peers).  docs/bench_peers.md has the measured table.
 
 Each peer's import is tried first; one that cannot be imported is kept in the JSON (``peers``)
 with ``available: false`` and the exact error, and its rows in the table say so.  heartfem's own
