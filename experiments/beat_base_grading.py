@@ -77,7 +77,7 @@ def _simulate(cfg: Config, ctx) -> list[dict]:
     from identify.phantom import lv_mesh
 
     theta = _theta(cfg.nu)
-    spec = CycleSpec(frames=16, rr=1.0, p_sys=5e-4, substeps=4)
+    spec = CycleSpec(frames=16, rr=1.0, p_sys=5e-4, substeps=4, load="suction", average=False)  # the paper's passive beat
     rows = []
     for c, n, t, g in parse_meshes(cfg.meshes):
         mesh = lv_mesh(n_circ=c, n_long=n, n_trans=t, order=2, base_grading=g)

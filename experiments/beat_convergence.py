@@ -4,7 +4,7 @@
 
 The beat is identify's phantom cycle (:class:`identify.observe.CycleModel`): the default patient's
 geometry, μ, φ, ψ, systolic suction p_sys, waveform, gates and BDF2 substeps from the phantom
-config (``configs/phantom_default.toml``), the base clamped (``base = "fixed"``, identify's
+config (``configs/phantom_suction.toml``: the paper's passive beat), the base clamped (``base = "fixed"``, identify's
 default).  λ is set from each Poisson ratio with μ fixed: ``λ = 2 μ ν / (1 − 2 ν)``.
 
 Every series is a list of nested structured meshes (:func:`identify.phantom.lv_mesh`, cells
@@ -104,7 +104,7 @@ class Config(ExperimentConfig):
     n_long]); ``repeats``: timed runs per cost; ``jacobian_max_nodes``; ``quick``: the keys
     ``--quick`` puts over these (command line only); ``out``: the JSON file."""
 
-    phantom: str = "configs/phantom_default.toml"
+    phantom: str = "configs/phantom_suction.toml"
     cycle: dict = Field(default_factory=dict)
     nu: list[float] = Field(default_factory=lambda: [0.43, 0.48, 0.495], min_length=1)
     series: list[Series] = Field(min_length=1)
@@ -314,8 +314,8 @@ def run(cfg: Config, ctx) -> dict:
     if cfg.cycle:
         ph = ph.replace(cycle=dict(cfg.cycle))
     cy, mat = ph.cycle, ph.material
-    spec = CycleSpec(frames=cy.frames, rr=cy.rr, p_sys=cy.p_sys, substeps=cy.substeps, base=cy.base,
-                     density=cy.density, dynamics=cy.dynamics, tol=1e-9)
+    spec = CycleSpec(frames=cy.frames, rr=cy.rr, substeps=cy.substeps, base=cy.base, density=cy.density,
+                     dynamics=cy.dynamics, tol=1e-9, **cy.beat())
     meshes = {}
 
     def mesh_of(key, make):

@@ -38,23 +38,24 @@ class Config(ExperimentConfig):
 
 
 def _true_surface_fit(fcfg, study):
-    """The mesh-and-time-step bias alone: fit to the truth's own surfaces (heart frame)."""
+    """The mesh-and-time-step bias alone: fit to the truth's own surfaces (heart frame), by the
+    main job's estimate (:func:`identify.estimate.fit_cycle`)."""
 
     from heartfem.shapes import from_surfaces
-    from identify.fit import Problem, laplace, levenberg_marquardt
-    from identify.observe import CycleModel, CycleSpec, Observation, residual_function
+    from identify.estimate import fit_cycle
+    from identify.observe import CycleModel, CycleSpec, Observation
 
     tr = study.truth
     H = tr.heart_to_world
     loc = lambda p: (p - H[:3, 3]) @ H[:3, :3]  # noqa: E731
     Ve, Te = tr.surface("ENDO", 0)
     Vp, Tp = tr.surface("EPI", 0)
-    mesh = from_surfaces((loc(Ve), Te), (loc(Vp), Tp), n_elements=fcfg.mesh.elements)
+    mesh = from_surfaces((loc(Ve), Te), (loc(Vp), Tp), n_elements=fcfg.mesh.elements, order=fcfg.mesh.order)
     fw = fcfg.forward
     F = study.n_frames
     model = CycleModel(mesh, CycleSpec(frames=F, rr=float(F * (study.frame_times[1] - study.frame_times[0])),
-                                       p_sys=fw.p_sys, substeps=fw.substeps, base=fw.base, density=fw.density,
-                                       dynamics=fw.dynamics))
+                                       substeps=fw.substeps, base=fw.base, density=fw.density,
+                                       dynamics=fw.dynamics, **fw.beat()))
 
     def tris(name, g):
         V, T = tr.surface(name, g)
@@ -62,11 +63,11 @@ def _true_surface_fit(fcfg, study):
 
     obs = Observation(tuple(range(1, F)), np.stack([tris("ENDO", g) for g in range(1, F)]),
                       np.stack([tris("EPI", g) for g in range(1, F)]), np.ones(F - 1))
-    ini = fcfg.fit.initial
-    res = levenberg_marquardt(Problem(residual_function(model), obs), np.log([ini.lam, ini.mu, ini.phi, ini.psi]),
-                              max_iter=fcfg.fit.max_iter)
-    u = laplace(res.z, res.r, res.J)
-    return res, u
+    f = fcfg.fit
+    ini = f.initial
+    out = fit_cycle(model, obs, (ini.lam, ini.mu, ini.phi, ini.psi), max_iter=f.max_iter, max_step=f.max_step,
+                    correlated=False, nuisance_sd=f.nuisance_sd, prior_sigma=f.prior_sigma)
+    return out.best, out.unc
 
 
 def run(cfg: Config, ctx) -> dict:

@@ -97,15 +97,17 @@ class GeometryConfig(Strict):
 
 
 class MaterialConfig(Strict):
-    """θ of the ground truth [MPa, MPa·s]: the small-strain Lamé moduli λ, μ (ν = 0.43) of a wall
-    that can carry a physiological beat — μ = 20 kPa, the effective shear stiffness of passive
-    myocardium at end-diastolic stretch (the paper's surgical-scene heart, μ = 1.6 kPa, deforms by
-    35 mm in isovolumic contraction under a 30 kPa twitch and never ejects: docs/identify.md) —
-    and the paper's viscous φ, ψ with relaxation times φ/λ = 0.1 s and ψ/μ = 0.0625 s."""
+    """θ of the ground truth [MPa, MPa·s]: the small-strain Lamé moduli λ, μ of a wall that can
+    carry a physiological beat — μ = 20 kPa, the effective shear stiffness of passive myocardium
+    at end-diastolic stretch (the paper's surgical-scene heart, μ = 1.6 kPa, deforms by 35 mm in
+    isovolumic contraction under a 30 kPa twitch and never ejects: docs/identify.md), λ = 0.5
+    (ν = 0.48: the wall loses 14–18 % of its volume at end-systole; at ν = 0.43 it lost 26 %,
+    where a perfused myocardium loses 5–10 %) — and the paper's viscous φ, ψ with relaxation
+    times φ/λ = 0.1 s and ψ/μ = 0.0625 s."""
 
-    lam: float = Field(0.125, gt=0)
+    lam: float = Field(0.5, gt=0)
     mu: float = Field(0.02, gt=0)
-    phi: float = Field(0.0125, ge=0)
+    phi: float = Field(0.05, ge=0)
     psi: float = Field(1.25e-3, ge=0)
 
 
@@ -125,7 +127,7 @@ class BeatKeys(Strict):
     load: Literal["active", "suction"] = "active"
     average: bool = True
     p_sys: float = Field(5.0e-4, ge=0)
-    t_max: float = Field(0.2, gt=0)
+    t_max: float = Field(0.3, gt=0)
     onset: float = Field(0.0, ge=0)
     duration: float = Field(0.5, gt=0)
     helix: Pair = (60.0, -60.0)
@@ -318,9 +320,9 @@ class MeshConfig(MeshFileKeys):
 class ForwardConfig(BeatKeys):
     """The cycle model (identify.observe.CycleSpec); frames and R–R come from the study. Its
     ``t_max``, ``r_p`` and ``compliance`` are the fit's initial guesses and the centres of their
-    priors (population values; the built-in patient's truth is 0.2 MPa, 1.0, 1.5)."""
+    priors (population values; the built-in patient's truth is 0.3 MPa, 1.0, 1.5)."""
 
-    t_max: float = Field(0.15, gt=0)
+    t_max: float = Field(0.2, gt=0)
     r_p: float = Field(1.3, gt=0)
     compliance: float = Field(1.2, gt=0)
 
@@ -364,7 +366,7 @@ class FitOptions(Strict):
     method: Literal["lm", "lbfgs", "adam"] = "lm"
     starts: int = Field(1, ge=1, le=16)
     spread: float = Field(2.0, ge=1.0)
-    initial: ThetaConfig = Field(default_factory=lambda: ThetaConfig(lam=0.02, mu=3.0e-3, phi=4.0e-4, psi=2.5e-4))
+    initial: ThetaConfig = Field(default_factory=lambda: ThetaConfig(lam=1.0, mu=0.0375, phi=0.02, psi=3.1e-3))
     max_iter: int = Field(30, ge=1)
     max_step: Optional[float] = Field(0.3, gt=0)  # LM's trust region in log θ (lm only; None: off)
     # the active beat's nuisances: log-normal priors about forward's t_max, r_p, compliance (their log sd)

@@ -21,7 +21,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import math
 import os
 import time
 import xml.etree.ElementTree as ET
@@ -44,11 +43,11 @@ from heartfem.shapes import from_surfaces
 
 from .config import FitConfig, FitConfigError, PhantomConfig, PhantomConfigError, load_phantom_config
 from .figures import fit_figure, loss_figure
-from .fit import NAMES, SYMBOLS, Problem, laplace, levenberg_marquardt, multistart, spread_starts
+from .fit import NAMES, SYMBOLS
 from .formats import read_study, write_study, write_surfaces
 from .geometry import point_to_surface
-from .observe import (CycleModel, CycleSpec, Observation, check_gates, correlation_inflation, heart_frame,
-                      residual_function)
+from .estimate import fit_cycle
+from .observe import CycleModel, CycleSpec, Observation, check_gates, heart_frame
 from .phantom import cached_phantom
 from .regional import fit_defect, regional_params, true_regions
 from .surfaces import reconstruct
@@ -215,64 +214,22 @@ def _run_fit(cfg, dest, out, folder, progress, log, verbose) -> FitReport:
         obs = obs.with_rest_offset(model, axis.to_local(f0.endo.vertices)[np.asarray(f0.endo.triangles)],
                                    axis.to_local(f0.epi.vertices)[np.asarray(f0.epi.triangles)])
     ini = cfg.fit.initial
-    z0 = np.log([ini.lam, ini.mu, ini.phi, ini.psi, *spec.nuisance])  # the nuisances start at the config's values
-    fn = residual_function(model, cfg.fit.huber)
-    n_prior = len(spec.nuisance_names)
-    prior_sd = np.array([cfg.fit.nuisance_sd.get(k, 1.0) for k in spec.nuisance_names])
-
-    def data(sigma):  # the observation, with the nuisances' priors weighted for a residual sd σ [mm]
-        if not n_prior:
-            return obs
-        return obs, (jnp.asarray(z0[4:]), jnp.asarray(sigma / prior_sd))
-
-    problem = Problem(fn, data(cfg.fit.prior_sigma))
-    starts = spread_starts(z0, cfg.fit.starts, cfg.fit.spread)
+    n_starts = cfg.fit.starts
 
     def report(k, it, loss, z):
         say(f"    start {k}: iteration {it}: loss {loss:.5g}, " + _values(names, z))
 
     def begin(k, z):
         first = " (its first iteration compiles the residual Jacobian)" if k == 0 else ""
-        say(f"    start {k + 1} of {len(starts)} ({cfg.fit.method}) from " + _values(names, z) + first)
+        say(f"    start {k + 1} of {n_starts} ({cfg.fit.method}) from " + _values(names, z) + first)
 
-    lm_options = {"max_step": cfg.fit.max_step} if cfg.fit.method == "lm" else {}
-    best = multistart(problem, starts, cfg.fit.method, progress=report, on_start=begin, max_iter=cfg.fit.max_iter,
-                      **lm_options)
-    stage("fit")
-
-    # 5. uncertainty: Laplace, with the covariance inflated for the residuals' measured correlation
-    def spread(res):  # the data residuals' sd and correlation inflation
-        r_data = res.r[:res.r.size - n_prior]
-        s = float(np.sqrt(r_data @ r_data / max(r_data.size - res.z.size, 1)))
-        return (s, *(correlation_inflation(r_data, model, len(obs.frames)) if cfg.fit.correlated else (1.0, {})))
-
-    sigma, infl, corr_info = spread(best)
-    if n_prior:  # the priors re-weighted for the residuals' own sd and correlation, then LM to that posterior's mode
-        polish = levenberg_marquardt(Problem(fn, data(sigma * math.sqrt(infl))), best.z, max_iter=cfg.fit.max_iter,
-                                     **lm_options)
-        best = dataclasses.replace(polish, runs=best.runs, history=best.history + polish.history[1:],
-                                   iterations=best.iterations + polish.iterations, start=best.start)
-        sigma, infl, corr_info = spread(best)
-        stage("polish")
-    scale_sd = spec.pressure_sd if spec.load == "active" else 0.0
-    unc = laplace(best.z, best.r, best.J, names=names, inflation=infl, scale_sd=scale_sd, sigma=sigma)
-    for j, k in enumerate(spec.nuisance_names):
-        ratio = unc.se[4 + j] / prior_sd[j]
-        if ratio > 0.7:
-            unc.statements.append(f"{SYMBOLS[k]} is set mostly by its prior (posterior sd {ratio:.2f} of the prior's "
-                                  f"{prior_sd[j]:.2g} in log): the images say little about it.")
-    if spec.load == "active":
-        unc.statements.append(
-            "What the images determine: the motion fixes every stress relative to the cavity pressure (θ, T_max and "
-            "R_p over p, C times p); the pressure alone sets their absolute scale, and its uncertainty "
-            f"({100 * scale_sd:.0f} % log-sd, forward.pressure_sd) is in every interval.")
-    else:
-        unc.statements.append(
-            "What the images determine: θ / p_sys (the suction's amplitude is given, not measured); every stiffness "
-            "printed is scaled by it.")
-    unc.statements.append(
-        f"The intervals are statistical: the residuals' measured correlation widens them ×{math.sqrt(infl):.2g}; "
-        "they do not include the bias of the model itself (mesh resolution, time step, reconstructed surfaces).")
+    # 5. the estimate, then its uncertainty (Laplace; the residuals' correlation; the pressure scale)
+    fitted = fit_cycle(model, obs, (ini.lam, ini.mu, ini.phi, ini.psi), method=cfg.fit.method, starts=n_starts,
+                       spread=cfg.fit.spread, max_iter=cfg.fit.max_iter, max_step=cfg.fit.max_step,
+                       huber=cfg.fit.huber, correlated=cfg.fit.correlated, nuisance_sd=cfg.fit.nuisance_sd,
+                       prior_sigma=cfg.fit.prior_sigma, progress=report, on_start=begin, on_stage=stage)
+    best, unc, infl, corr_info, n_prior = (fitted.best, fitted.unc, fitted.inflation, fitted.correlation,
+                                           fitted.best.r.size - fitted.n_data)
     regional = None
     if cfg.fit.regions is not None:
         rc = cfg.fit.regions
@@ -296,7 +253,7 @@ def _run_fit(cfg, dest, out, folder, progress, log, verbose) -> FitReport:
         seconds=seconds, n_frames=int(F), loss=float(best.loss), method=best.method, reason=best.reason,
         iterations=int(best.iterations), converged=bool(best.converged), sigma_mm=unc.sigma,
         n_residuals=int(best.r.size - n_prior), statements=unc.statements, uncertainty=unc.as_dict(),
-        stages=stages, evaluations=problem.evaluations, residual_correlation=corr_info, mesh={"tets": mesh.n_tets, "nodes": mesh.n_nodes, "order": mesh.order, **mesh_info},
+        stages=stages, evaluations=fitted.evaluations, residual_correlation=corr_info, mesh={"tets": mesh.n_tets, "nodes": mesh.n_nodes, "order": mesh.order, **mesh_info},
         starts=[{"initial": dict(zip(names, np.exp(r.start).tolist())), "estimate": dict(zip(names, r.theta.tolist())),
                  "loss": r.loss, "reason": r.reason, "iterations": r.iterations} for r in best.runs],
         loss_history=[float(v) for v in best.history], runs_history=[[float(v) for v in r.history] for r in best.runs],

@@ -115,7 +115,7 @@ class CycleSpec:
     max_iter: int | None = None
     load: str = "active"
     average: bool = True
-    t_max: float = 0.1
+    t_max: float = 0.3
     onset: float = 0.0
     duration: float = 0.5
     helix: tuple = (60.0, -60.0)

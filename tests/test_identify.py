@@ -22,7 +22,7 @@ from identify.spect import Grid, Study, StudyError
 jax.config.update("jax_enable_x64", True)
 
 TRUTH = np.array([0.01, 1.6e-3, 1.0e-3, 1.0e-4])
-SPEC = CycleSpec(frames=8, substeps=2, p_sys=1.5e-4, tol=1e-10)
+SPEC = CycleSpec(frames=8, substeps=2, load="suction", average=False, p_sys=1.5e-4, tol=1e-10)
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +96,7 @@ def test_laplace_intervals_shrink_with_noise_and_cover(small):
 
 def test_no_dynamics_makes_the_dampers_unidentifiable():
     model = CycleModel(lv_mesh(n_circ=12, n_long=6, n_trans=1),
-                       CycleSpec(frames=8, substeps=2, p_sys=1.5e-4, dynamics="quasistatic"))
+                       CycleSpec(frames=8, substeps=2, load="suction", average=False, p_sys=1.5e-4, dynamics="quasistatic"))
     x = np.asarray(model.positions(hf.Params(*TRUTH)))
     obs = _noisy(model, x, 0.02, seed=3)
     problem = Problem(residual_function(model), obs)
@@ -244,7 +244,7 @@ from identify.fit import fit_cohort
 from identify.observe import CycleModel, CycleSpec, Observation, residual_function
 from identify.phantom import lv_mesh
 truth = np.array([0.01, 1.6e-3, 1.0e-3, 1.0e-4])
-model = CycleModel(lv_mesh(n_circ=8, n_long=4, n_trans=1), CycleSpec(frames=4, substeps=2, p_sys=1.5e-4, tol=1e-10))
+model = CycleModel(lv_mesh(n_circ=8, n_long=4, n_trans=1), CycleSpec(frames=4, substeps=2, load="suction", average=False, p_sys=1.5e-4, tol=1e-10))
 x = np.asarray(model.positions(hf.Params(*truth)))
 obs = Observation.from_positions(model, x)
 rng = np.random.default_rng(0)
@@ -291,7 +291,7 @@ def scar():
     from identify.regional import regional_params
 
     mesh = lv_mesh(n_circ=8, n_long=4, n_trans=1)
-    model = CycleModel(mesh, CycleSpec(frames=4, substeps=2, p_sys=1.5e-4, tol=1e-10), checkpoint=True)
+    model = CycleModel(mesh, CycleSpec(frames=4, substeps=2, load="suction", average=False, p_sys=1.5e-4, tol=1e-10), checkpoint=True)
     regions = defect_mask(mesh, DefectConfig(angle=0.0, width=120.0, z=(-60.0, 10.0))).astype(np.int32)
     assert 0 < regions.sum() < mesh.n_tets // 2
     z_true = np.r_[np.log(TRUTH), np.log(3.0)]
@@ -356,7 +356,7 @@ def test_quadratic_surfaces_split_through_the_mid_nodes():
     from identify.observe import surface_triangles
 
     mesh = lv_mesh(n_circ=6, n_long=3, n_trans=1, order=2)
-    spec = CycleSpec(frames=3, substeps=1, p_sys=1.5e-4)
+    spec = CycleSpec(frames=3, substeps=1, load="suction", average=False, p_sys=1.5e-4)
     model = CycleModel(mesh, spec)
     P = mesh.points
     for name, nodes in (("ENDO", model.endo_nodes), ("EPI", model.epi_nodes)):
@@ -404,7 +404,7 @@ def true_surfaces():
     from heartfem.shapes import from_surfaces
     from identify.observe import surface_triangles
 
-    spec = CycleSpec(frames=TRUE_FRAMES, substeps=4, p_sys=4.0e-4)
+    spec = CycleSpec(frames=TRUE_FRAMES, substeps=4, load="suction", average=False, p_sys=4.0e-4)
     truth_mesh = lv_mesh(n_circ=12, n_long=12, n_trans=2, order=2)  # identify fit's built-in truth
     fine = lv_mesh(n_circ=48, n_long=24, n_trans=1)  # the rest surfaces, finely triangulated
     fit_mesh = from_surfaces((fine.points, fine.face_set("ENDO")), (fine.points, fine.face_set("EPI")),

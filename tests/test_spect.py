@@ -166,14 +166,16 @@ def test_phantom_cycle_is_a_realistic_beat(study):
     tr = study.truth
     v = tr.cavity_volumes()
     ef = (v.max() - v.min()) / v.max()
-    assert 0.30 < ef < 0.60
-    assert np.argmax(v) == 0 and 2 <= np.argmin(v) <= 4  # ED at the R wave, ES at ~35 % of R–R
+    assert 0.45 < ef < 0.70  # a contracting wall against the aorta: real hearts eject 55–65 %
+    # ED at the R wave (gate 0 is the mean over isovolumic contraction and the first ejection, so
+    # the refilled last gate is as large), ES at ~35 % of R–R
+    assert np.argmax(v) in (0, len(v) - 1) and 2 <= np.argmin(v) <= 4
     exact_cav, _ = lv_volumes()
-    assert v[0] == pytest.approx(exact_cav, rel=0.05)  # human-sized: ~107 mL
-    # the wall nearly keeps its volume (ν = 0.48: −7 % at end-systole) and thickens in systole
+    assert v.max() == pytest.approx(exact_cav, rel=0.05)  # human-sized: ~107 mL
+    # the wall nearly keeps its volume (ν = 0.48: a perfused myocardium loses 5–10 % in systole) and thickens
     m = tr.mesh()
     wall = [hf.TetMesh(xf, m.tets).total_volume() for xf in tr.x]
-    assert np.ptp(wall) / wall[0] < 0.10
+    assert np.ptp(wall) / wall[0] < 0.2
     es = int(np.argmin(v))
     R, t = tr.heart_to_world[:3, :3], tr.heart_to_world[:3, 3]
     heart = (tr.x - t) @ R  # back to the heart frame (axis +z)
@@ -183,9 +185,10 @@ def test_phantom_cycle_is_a_realistic_beat(study):
         sel = np.intersect1d(m.node_set(name), np.flatnonzero(mid))
         return np.hypot(heart[f, sel, 0], heart[f, sel, 1]).mean()
 
-    assert radius("ENDO", es) < 0.9 * radius("ENDO", 0)
-    # systolic thickening: only ~6 % (real hearts 30–50 %): the passive surrogate compresses the wall
-    assert radius("EPI", es) - radius("ENDO", es) > 1.03 * (radius("EPI", 0) - radius("ENDO", 0))
+    assert radius("ENDO", es) < 0.85 * radius("ENDO", 0)
+    # systolic thickening, as real hearts' (30–50 %; the paper's passive suction gave ~6 %)
+    thick = (radius("EPI", es) - radius("ENDO", es)) / (radius("EPI", 0) - radius("ENDO", 0))
+    assert thick > 1.25, thick
     # the ground truth matches the images, in world coordinates inside the field of view
     assert tr.x.shape == (study.n_frames, m.n_nodes, 3)
     idx = study.grid.to_index(tr.x.reshape(-1, 3))
@@ -238,7 +241,7 @@ def test_stiff_defect_truth_is_per_element_and_round_trips(study, tmp_path):
     assert np.allclose(tr.element_params[d, 1], 3 * tr.params[1]) and np.allclose(tr.element_params[~d, 1], tr.params[1])
     assert np.allclose(tr.element_params[:, [0, 2, 3]], tr.params[[0, 2, 3]])
     moved = np.linalg.norm(tr.x - plain.truth.x, axis=-1).max(axis=1)
-    assert moved[0] == 0 and moved.max() > 0.5  # mm: the stiff sector moves less
+    assert moved.max() > 0.5  # mm: the stiff sector moves less
     p = tmp_path / "stiff.h5"
     write_study(p, stiff)
     assert np.array_equal(read_study(p).truth.element_params, tr.element_params)
