@@ -202,7 +202,10 @@ def test_identify_fit_end_to_end_small(tmp_path):
     s = json.loads((out / "summary.json").read_text())
     for key in ("estimate", "ci95", "true", "seconds", "n_frames", "loss"):
         assert key in s
-    assert s["n_frames"] == 8 and set(s["estimate"]) == set(NAMES) and s["true"]["lam"] == pytest.approx(0.01)
+    # θ and the contracting beat's nuisances, each with its truth from the phantom's config
+    assert s["n_frames"] == 8 and s["names"] == [*NAMES, "t_max", "R_p", "C"] and set(s["estimate"]) == set(s["names"])
+    assert s["true"]["lam"] == pytest.approx(0.5) and s["true"]["t_max"] == pytest.approx(0.3)
+    assert set(s["ci95"]) == set(s["names"])
     assert all(np.isfinite(v) and v > 0 for v in s["estimate"].values())
     assert s["loss"] < s["loss_history"][0] or s["iterations"] == 0
     for f in ("fitted.h5", "fitted.xdmf", "loss.png", "surfaces.png"):

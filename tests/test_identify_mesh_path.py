@@ -20,9 +20,10 @@ from identify.surfaces import reconstruct
 jax.config.update("jax_enable_x64", True)
 
 MARKERS = {"ENDO": 1, "EPI": 2, "BASE": 3}
-#: a coarse synthetic study: 4 gates of an 8 × 4 × 1 linear truth on a 28³ grid of 6.4 mm voxels
+#: a coarse synthetic study: 4 gates of an 8 × 4 × 1 linear truth on a 28³ grid of 6.4 mm voxels, snapshots
+#: (a gate of 4 averages a quarter of the beat: gate 0 would hold most of the ejection)
 PHANTOM = {"name": "tiny", "geometry": {"n_circ": 8, "n_long": 4, "n_trans": 1},
-           "cycle": {"frames": 4, "substeps": 2}, "scanner": {"matrix": 28}}
+           "cycle": {"frames": 4, "substeps": 2, "average": False}, "scanner": {"matrix": 28}}
 
 
 @pytest.fixture(scope="module")
