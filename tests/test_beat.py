@@ -191,3 +191,25 @@ def test_a_bad_beat_is_refused():
             CycleSpec(**bad)
     with pytest.raises(ValueError, match="valves"):
         circ.Windkessel(R_p=1.0, C=1.0, p_art0=0.0, p_atrial=0.0, valves="smooth")  # R_mitral = 0
+
+
+def test_the_physiology_study_reports_a_closed_loop_and_what_each_parameter_moves(tmp_path):
+    """experiments.beat_physiology, shortened (a 6 × 4 × 1 P1 LV, 8 gates): its PV loop closes, the
+    ejection fraction and pressures are physiological, every parameter moves the gated surfaces
+    (R_p and C far less than θ and T_max: the reason they carry priors), and bad cells are refused."""
+    import json
+
+    from experiments import beat_physiology as B
+
+    out = tmp_path / "bp.json"
+    B.main(["--cells", "6x4x1", "--order", "1", "--frames", "8", "--substeps", "4", "--out", str(out)])
+    d = json.loads(out.read_text())
+    assert 0.3 < d["EF"] < 0.7 and 70 < d["p_max_mmhg"] < 150
+    assert abs(d["loop_closes_ml"]) < 0.02 * d["EDV_ml"]
+    assert d["phase_seconds"]["ejection"] > 0.1 and d["phase_seconds"]["isovolumic contraction"] > 0
+    s = d["sensitivity_mm"]
+    assert min(s[k] for k in ("lam", "mu", "phi", "psi", "t_max")) > 0.1
+    assert 0 < max(s["R_p"], s["C"]) < 0.2 * min(s["lam"], s["mu"], s["t_max"])
+    assert (tmp_path / "bp.png").stat().st_size > 0
+    with pytest.raises(ValueError, match="'12x6' is not CIRCxLONGxTRANS"):
+        B.parse_cells("12x6")
