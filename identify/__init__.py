@@ -27,6 +27,7 @@ from .config import FitConfig, FitConfigError, PhantomConfig, PhantomConfigError
 from .fit import FitResult, Problem, Uncertainty, laplace, levenberg_marquardt, multistart
 from .formats import read_study, read_surfaces, write_study, write_surfaces
 from .geometry import TriSurface, closest_on_triangles, enclosed_volume, surface_distance
+from .estimate import CycleFit, fit_cycle
 from .job import run_fit
 from .observe import (
     CycleModel,
@@ -51,5 +52,5 @@ __all__ = [
     "make_phantom", "lv_mesh", "gated_cycle",
     "CycleModel", "CycleSpec", "Observation", "residuals", "residual_function", "signed_distance", "volume_waveform",
     "Problem", "FitResult", "Uncertainty", "levenberg_marquardt", "multistart", "laplace",
-    "run_fit", "Projector", "Activity", "ProjectorError", "crop_grid",
+    "run_fit", "fit_cycle", "CycleFit", "Projector", "Activity", "ProjectorError", "crop_grid",
 ]

@@ -152,13 +152,13 @@ class BeatKeys(Strict):
 
 class CycleConfig(BeatKeys):
     """Gating and the beat of the truth (module docstring): richer than the fit's by default — a
-    ±70° fibre helix (the fit's: ±60°), 8 steps per gate, and ``beats`` beats whose R–R varies
+    ±70° fibre helix (the fit's: ±60°), 6 steps per gate (the fit's: 4), and ``beats`` beats whose R–R varies
     by ``rr_sd`` (relative) averaged into each gate as a clinical acquisition does."""
 
     frames: int = Field(16, ge=2, le=64)
     rr: float = Field(1.0, gt=0)
     dynamics: Literal["viscoelastic", "quasistatic"] = "viscoelastic"
-    substeps: int = Field(8, ge=1, le=64)
+    substeps: int = Field(6, ge=1, le=64)
     density: float = Field(1.0e-9, ge=0)
     base: Literal["fixed", "sliding"] = "fixed"
     helix: Pair = (70.0, -70.0)
@@ -372,7 +372,9 @@ class FitOptions(Strict):
     # the active beat's nuisances: log-normal priors about forward's t_max, r_p, compliance (their log sd)
     nuisance_sd: dict[Literal["t_max", "R_p", "C"], float] = Field(
         default_factory=lambda: {"t_max": 1.0, "R_p": 0.5, "C": 0.5})
-    prior_sigma: float = Field(1.0, gt=0)  # [mm] the residual sd the first pass weights the priors with
+    # [mm] the first pass weights the priors for this residual scale (σ √inflation: the surfaces' residuals
+    # are ~1 mm and correlated ~50×, so ~8 mm); the second pass re-weights with the measured one
+    prior_sigma: float = Field(8.0, gt=0)
     huber: Optional[float] = Field(None, gt=0)
     frames: Optional[list[int]] = None
     frame_weights: Optional[list[float]] = None

@@ -55,7 +55,7 @@ class CycleFit:
 
 def fit_cycle(model: CycleModel, obs: Observation, theta0, *, method: str = "lm", starts: int = 1,
               spread: float = 2.0, max_iter: int = 30, max_step: float | None = 0.3, huber: float | None = None,
-              correlated: bool = True, nuisance_sd: dict | None = None, prior_sigma: float = 1.0,
+              correlated: bool = True, nuisance_sd: dict | None = None, prior_sigma: float = 8.0,
               progress=None, on_start=None, on_stage=None) -> CycleFit:
     """Fit ``model`` to ``obs`` from ``theta0`` = (λ, μ, φ, ψ) (module docstring).
 

@@ -2,16 +2,39 @@
 
 Forward model (:class:`CycleModel`)
 -----------------------------------
-The patient mesh (rest = end-diastolic frame, in the heart frame: z from apex to base, the valve
-plane at the BASE face set) carries a known ENDO follower pressure ``p(t) = −p_sys · w(t/rr)``
-(``w`` the clinical-shaped systolic waveform :func:`volume_waveform`, or a user's table); the
-base is held along the axis and slides in its plane (``base="sliding"``: the lowest node is also
-held in x, y and one base node in y, which removes the in-plane rigid modes) or is clamped
-(``base="fixed"``). The wall obeys the paper's law with its Kelvin–Voigt damper (φ, ψ) and its
-inertia, integrated with :class:`heartfem.stepping.BDF2` (``substeps`` steps per gate
-interval; a heart's elastic waves are far faster than the cycle and its damper makes explicit
-steps microseconds long). Positions are sampled at the gate times ``t_g = g · rr / F``; gate 0 is
-the rest state.
+The patient mesh is in the heart frame (z from apex to base, the valve plane at the BASE face
+set); the base is clamped (``base="fixed"``) or held along the axis and free to slide in its plane
+(``base="sliding"``: the lowest node is also held in x, y and one base node in y, which removes
+the in-plane rigid modes). The wall's motion is integrated with :class:`heartfem.stepping.BDF2`,
+damper and inertia included (``substeps`` steps per gate interval; a heart's elastic waves are far
+faster than the cycle and its damper makes explicit steps microseconds long). Two beats:
+
+* ``load = "active"`` (the default; MODEL.md §9): the wall contracts. Active tension
+  ``T(t) = T_max sin²(π (t − onset)/duration)`` acts along rule-based fibres whose helix angle runs
+  linearly from ``helix[0]`` at ENDO to ``helix[1]`` at EPI (:func:`heartfem.fibres.lv_fibres`), on a
+  compressible neo-Hookean wall whose small-strain Lamé moduli are θ's λ, μ (shear μ, bulk
+  κ = λ + 2μ/3; the paper's St Venant–Kirchhoff law softens in compression and its Newton fails in
+  isovolumic contraction), with the paper's viscous stress (φ, ψ). The cavity pressure is an
+  unknown coupled to the cavity volume (:mod:`heartfem.circulation`): a three-element Windkessel
+  aorta (R_p, C, Z_c) behind an aortic valve, an atrium behind a mitral valve — smooth valves that
+  open with the pressure across them, so the motion is a smooth function of every parameter.
+  Isovolumic contraction, ejection, isovolumic relaxation and filling follow. The beat starts at
+  the R wave from the mesh, the end-diastolic frame, taken as stress-free: pressures are gauge
+  pressures above the end-diastolic one (``p_art0`` the aortic pressure at the R wave minus EDP),
+  so the atrium sits at 0 and the loop closes at the mesh (the unloaded reference of issue 18
+  item 2, :func:`heartfem.unload`, is not yet in this beat: the ED wall stress is neglected).
+  ``positions(θ, (T_max, R_p, C))`` takes the three as traced nuisances: the model runs at its own
+  reference tension ``spec.t_max``, and a beat of tension T is the same motion with every stress
+  scaled by k = spec.t_max / T (moduli, dampers, pressures; R × k, C / k) — exact but for inertia
+  (a 20 % change of reference moves the surfaces by < 0.05 mm; tests/test_beat.py).
+* ``load = "suction"``: the paper's passive wall (St Venant–Kirchhoff with its Kelvin–Voigt damper)
+  pulled inward by an ENDO follower pressure ``p(t) = −p_sys · w(t/rr)`` (``w`` the clinical-shaped
+  systolic waveform :func:`volume_waveform`, or a user's table). The images then fix only θ / p_sys.
+
+Frames (``average``): a clinical gate sums the counts of its whole window, so by default each
+frame is the mean of the state over its gate ``[g, g + 1) · rr / F`` — exact window means of the
+piecewise-linear trajectory saved at every step (:func:`heartfem.stepping.window_weights`).
+``average = False`` samples the gates' starts instead (gate 0: the rest state).
 
 Units: mm, s, MPa (N/mm²) and t/mm³, so θ = (λ, μ) in MPa and (φ, ψ) in MPa·s; the paper's heart
 (λ = 0.04, μ = 1.6e-3) is then a 40 kPa / 1.6 kPa wall, and ρ = 1e-9 t/mm³ is water.

@@ -8,26 +8,20 @@ pair ``x = r_s sin t cos s, y = r_s sin t sin s, z = r_l cos t`` (MODEL.md §8).
 :data:`~identify.config.HUMAN_LV`, is the Land et al. benchmark LV made human-sized: endocardium
 (r_s, r_l) = (25, 60) mm, epicardium (35, 70) mm, base plane z = +15 mm: 85 mm from the epicardial
 apex to the base, a 10 mm wall at the equator and at the apex, cavity 107.4 mL, wall 142.2 mL. This is the
-**end-diastolic** (frame 0) shape and the unloaded rest state of the simulation.
+**end-diastolic** shape: the beat's stress-free reference at the R wave.
 
 Cycle
 -----
-The paper's law is passive (St Venant–Kirchhoff plus a Kelvin–Voigt damper), so it cannot
-contract. The phantom's systole is driven by an *effective* transmural load standing in for the
-active fibre stress: a negative (suction) follower pressure on ENDO, ``p(t) = −p_sys · w(t)``,
-whose normalised waveform ``w(t)`` ∈ [0, 1] (:func:`identify.observe.volume_waveform`) has the
-shape of a clinical LV volume curve (0 at end-diastole, 1 at end-systole at ~35 % of R–R, rapid
-filling, diastasis, atrial kick back to 0).
-The beat is simulated — damper and inertia included — by :class:`identify.observe.CycleModel`,
-the very model :mod:`identify.fit` identifies (here on the phantom's own finer, structured mesh),
-and sampled at the gates; the base (valve plane) is clamped by default. Units: mm, s, MPa and
-t/mm³. With the default θ (λ = 0.01, μ = 1.6e-3, φ = 1e-3, ψ = 1e-4: a 1.6 kPa shear modulus,
-ν = 0.43) and ``p_sys`` = 5e-4 MPa the cavity of the old linear truth (24 × 12 × 2 cells, 3312
-tets) went 105.6 → 69.2 mL (EF 34.5 %) — a locked value: the default truth is now quadratic
-(``geometry.order = 2``, 12 × 6 × 2 cells, 792 ten-node tets), which moves more
-(docs/beat_convergence.md gives EF, apex motion and wall thickening by mesh and element order);
-end-systole falls one gate after the load's peak (the damper's lag). Known differences from a real beat: EF and thickening are
-low (real: 55–65 %, 30–50 %), and the apex, not the base, moves along the axis.
+The truth's beat is :class:`identify.observe.CycleModel`'s — the model :mod:`identify.fit`
+identifies — on a richer discretization than the fit's: the phantom's own structured mesh, 6 BDF2
+steps per gate (the fit's default: 4), and a ±70° fibre helix where the fit assumes ±60°. By
+default the wall contracts along its fibres against a Windkessel aorta (``cycle.load = "active"``;
+θ = λ 0.5, μ 0.02, φ 0.05, ψ 1.25e-3, T_max 0.3 MPa: EF ≈ 0.54 and a peak pressure ≈ 117 mmHg above
+EDP on the 12 × 6 × 2 P2 wall, docs/identify.md); ``cycle.load = "suction"`` gives the paper's
+passive wall pulled in by ``p_sys`` (configs/phantom_suction.toml). A scanner sums its counts over
+each gate's window: the truth renders ``cycle.samples`` positions inside every window (of
+``cycle.beats`` beats whose R–R varies by ``cycle.rr_sd``) and averages their images; the stored
+frames are the gate-mean positions (:func:`gated_cycle`). Units: mm, s, MPa and t/mm³.
 ``cycle.dynamics = "quasistatic"`` gives an equilibrium per step instead (φ, ψ then play no role).
 
 The config schema (:class:`~identify.config.PhantomConfig`, its sections and loader) is
@@ -418,10 +412,31 @@ def _source_digest() -> str:
         root = Path(pkg.__file__).parent
         for p in sorted(root.rglob("*")):
             if p.suffix in (".py", ".c", ".cc", ".h") and p.is_file():
-                h.update(p.relative_to(root.parent).as_posix().encode() + b"\0" + p.read_bytes())
+                h.update(p.relative_to(root.parent).as_posix().encode() + b"\0" + _code_of(p))
     h.update(f"jax {jax.__version__} jaxlib {jaxlib.__version__} numpy {np.__version__} scipy {scipy.__version__} "
              f"x64 {bool(jax.config.jax_enable_x64)}".encode())
     return h.hexdigest()
+
+
+def _code_of(path: Path) -> bytes:
+    """A source file's code without its comments and docstrings (Python: its AST with every
+    docstring removed), so editing documentation does not re-make the cached studies; other files
+    as they are."""
+    import ast
+
+    src = path.read_bytes()
+    if path.suffix != ".py":
+        return src
+    try:
+        tree = ast.parse(src)
+    except SyntaxError:
+        return src
+    for node in ast.walk(tree):
+        body = getattr(node, "body", None)
+        if (isinstance(body, list) and body and isinstance(body[0], ast.Expr)
+                and isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str)):
+            node.body = body[1:] or [ast.Pass()]
+    return ast.dump(tree).encode()
 
 
 def phantom_key(config: PhantomConfig | None = None) -> str:
