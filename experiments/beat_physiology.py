@@ -7,7 +7,7 @@ its LV, θ, twitch, Windkessel and fibres) on ``identify.phantom.lv_mesh(CIRC, L
 through one beat of :class:`identify.observe.CycleModel`. Recorded per BDF2 step: the cavity
 volume and pressure, the aortic pressure and the valve phase (``Trajectory.extra``); per gate: the
 gate-mean cavity volume, and the wall thickness at mid-ventricle (the mean EPI − ENDO radius of
-the nodes 10–30 mm below the base, in the heart frame). From them: EDV, ESV, EF, stroke volume,
+the nodes 23–47 mm below the base, in the heart frame). From them: EDV, ESV, EF, stroke volume,
 peak pressures, the phases' durations, systolic wall thickening and the wall's volume change.
 The sensitivity of the gated surfaces to each parameter: ``jax.jacfwd`` of the gate-mean
 ENDO/EPI node positions in ``log`` (λ, μ, φ, ψ, T_max, R_p, C), as the RMS over nodes and gates
@@ -99,7 +99,7 @@ def _beat(cfg: Config, ctx) -> dict:
     Vg = np.asarray(model.frames_of(jnp.asarray(V)))
     wall = np.array([hf.TetMesh(xf, mesh.tets).total_volume() for xf in np.asarray(res.x)])
     z = mesh.points[:, 2]
-    mid = (z < g.base_z - 10.0) & (z > g.base_z - 30.0)
+    mid = np.abs(z - (g.base_z - 35.0)) < 12.0  # mid-ventricle, 23–47 mm below the base
 
     def thickness(xf):
         r = np.hypot(xf[:, 0], xf[:, 1])

@@ -56,9 +56,10 @@ class CycleFit:
 def fit_cycle(model: CycleModel, obs: Observation, theta0, *, method: str = "lm", starts: int = 1,
               spread: float = 2.0, max_iter: int = 30, max_step: float | None = 0.3, huber: float | None = None,
               correlated: bool = True, nuisance_sd: dict | None = None, prior_sigma: float = 8.0,
-              progress=None, on_start=None, on_stage=None) -> CycleFit:
+              nuisance0=None, progress=None, on_start=None, on_stage=None) -> CycleFit:
     """Fit ``model`` to ``obs`` from ``theta0`` = (λ, μ, φ, ψ) (module docstring).
 
+    ``nuisance0``: the nuisances' start and prior centres (default: the spec's values).
     ``nuisance_sd``: the log sd of each nuisance's prior (default T_max 1.0, R_p and C 0.5);
     ``progress(k, it, loss, z)``, ``on_start(k, z0)``: multistart's callbacks; ``on_stage(name)``
     after each pass ("fit", "polish").
@@ -66,7 +67,7 @@ def fit_cycle(model: CycleModel, obs: Observation, theta0, *, method: str = "lm"
     spec = model.spec
     names = NAMES + spec.nuisance_names
     sd = {"t_max": 1.0, "R_p": 0.5, "C": 0.5, **(nuisance_sd or {})}
-    z0 = np.log([*np.asarray(theta0, np.float64), *spec.nuisance])
+    z0 = np.log([*np.asarray(theta0, np.float64), *(spec.nuisance if nuisance0 is None else nuisance0)])
     fn = residual_function(model, huber)
     n_prior = len(spec.nuisance_names)
     prior_sd = np.array([sd[k] for k in spec.nuisance_names])

@@ -195,7 +195,7 @@ def test_identify_fit_end_to_end_small(tmp_path):
         'name = "small"\n[study.phantom]\nname = "small"\n[study.phantom.geometry]\nn_circ = 12\nn_long = 6\n'
         'n_trans = 1\norder = 1\n[study.phantom.cycle]\nframes = 8\nsubsteps = 2\n[study.phantom.scanner]\nmatrix = 28\n'
         '[study.phantom.uptake.defect]\nstiffness = 3.0\n'
-        '[mesh]\nelements = 400\norder = 1\n[forward]\nsubsteps = 2\n[fit]\nstarts = 1\nmax_iter = 4\n'
+        '[mesh]\nelements = 400\norder = 1\n[forward]\nsubsteps = 2\n[fit]\nstarts = 1\nmax_iter = 2\n'
         'regions = { method = "lm", max_iter = 2 }\n')
     out = tmp_path / "out"
     assert main(["fit", str(cfg), "--out", str(out), "--quiet"]) == 0

@@ -400,3 +400,16 @@ def test_cached_phantom_is_made_once_and_read_back_unchanged(study, tmp_path, mo
     entry.write_bytes(b"not hdf5")
     _, how3 = ph.cached_phantom(SMALL, folder=tmp_path)
     assert how3 == "made" and made == [SMALL.seed] * 2 and not list(tmp_path.glob(".*"))
+
+
+def test_the_cache_key_reads_code_not_documentation(tmp_path):
+    """A phantom's cache key digests the packages' code: a docstring or comment edit keeps the key
+    (no 26-minute re-make for a documentation change), a code edit changes it."""
+    from identify.phantom import _code_of
+
+    base = 'def f(x):\n    """Doc."""\n    return x + 1  # one\n'
+    (tmp_path / "a.py").write_text(base)
+    (tmp_path / "b.py").write_text(base.replace("Doc.", "Other words.").replace("# one", "# two"))
+    (tmp_path / "c.py").write_text(base.replace("x + 1", "x + 2"))
+    a, b, c = (_code_of(tmp_path / f"{k}.py") for k in "abc")
+    assert a == b != c
