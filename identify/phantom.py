@@ -402,8 +402,9 @@ def make_phantom(config: PhantomConfig | None = None, *, progress=None, keep_exp
 
 @functools.cache
 def _source_digest() -> str:
-    """sha256 of everything a phantom's numbers depend on besides its config: the source of the
-    heartfem and identify packages and the versions of jax, jaxlib, numpy and scipy."""
+    """sha256 of everything a phantom's numbers depend on besides its config: the code of the
+    heartfem package and of identify's modules but the fit's (:data:`_NOT_THE_PHANTOMS`), and the
+    versions of jax, jaxlib, numpy and scipy."""
     import jaxlib
     import scipy
 
@@ -411,11 +412,18 @@ def _source_digest() -> str:
     for pkg in (heartfem, __import__("identify")):
         root = Path(pkg.__file__).parent
         for p in sorted(root.rglob("*")):
+            if p.parent.name == "identify" and p.stem in _NOT_THE_PHANTOMS:
+                continue
             if p.suffix in (".py", ".c", ".cc", ".h") and p.is_file():
                 h.update(p.relative_to(root.parent).as_posix().encode() + b"\0" + _code_of(p))
     h.update(f"jax {jax.__version__} jaxlib {jaxlib.__version__} numpy {np.__version__} scipy {scipy.__version__} "
              f"x64 {bool(jax.config.jax_enable_x64)}".encode())
     return h.hexdigest()
+
+
+#: identify's modules a phantom's numbers do not depend on (the fit and its reports): editing them
+#: keeps the cached studies
+_NOT_THE_PHANTOMS = frozenset({"job", "estimate", "fit", "cli", "view", "figures", "regional", "projector"})
 
 
 def _code_of(path: Path) -> bytes:
