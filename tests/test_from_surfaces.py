@@ -127,7 +127,9 @@ def test_reconstructed_surfaces_mesh(tmp_path, capsys):
     from identify.surfaces import reconstruct
 
     cfg = PhantomConfig(name="test_surfaces", geometry={"n_circ": 16, "n_long": 8, "n_trans": 2},
-                        cycle={"frames": 8}, scanner={"voxel": 6.4, "matrix": 28, "noise": True})
+                        material={"lam": 0.01, "mu": 1.6e-3, "phi": 1.0e-3, "psi": 1.0e-4},  # the paper's passive beat: the cheaper phantom
+                        cycle={"frames": 8, "average": False, "load": "suction", "substeps": 4},
+                        scanner={"voxel": 6.4, "matrix": 28, "noise": True})
     old = jax.config.jax_enable_x64
     jax.config.update("jax_enable_x64", True)
     try:

@@ -23,7 +23,8 @@ MARKERS = {"ENDO": 1, "EPI": 2, "BASE": 3}
 #: a coarse synthetic study: 4 gates of an 8 × 4 × 1 linear truth on a 28³ grid of 6.4 mm voxels, snapshots
 #: (a gate of 4 averages a quarter of the beat: gate 0 would hold most of the ejection)
 PHANTOM = {"name": "tiny", "geometry": {"n_circ": 8, "n_long": 4, "n_trans": 1},
-           "cycle": {"frames": 4, "substeps": 2, "average": False}, "scanner": {"matrix": 28}}
+           "material": {"lam": 0.01, "mu": 1.6e-3, "phi": 1.0e-3, "psi": 1.0e-4},  # the paper's passive beat: cheaper
+           "cycle": {"frames": 4, "substeps": 2, "average": False, "load": "suction"}, "scanner": {"matrix": 28}}
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +58,7 @@ def test_fit_runs_on_the_file_mesh_itself(study, monkeypatch):
     hf.write_mesh(folder / "wall.xdmf", mesh, layout="dolfinx", markers=MARKERS)
     (folder / "fit.toml").write_text('name = "from_file"\n[study]\nfile = "study.h5"\n'
                                      '[mesh]\npath = "wall.xdmf"\nmarkers = {ENDO = 1, EPI = 2, BASE = 3}\n'
-                                     '[forward]\nsubsteps = 2\n[fit]\nmax_iter = 1\n')
+                                     '[forward]\nsubsteps = 2\nload = "suction"\naverage = false\n[fit]\nmax_iter = 1\n')
     cfg, where = load_fit_config(folder / "fit.toml")
     models = []
 

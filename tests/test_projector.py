@@ -118,7 +118,8 @@ def test_reproduces_a_phantom_study_from_its_truth():
     from identify.phantom import make_phantom
 
     cfg = PhantomConfig(geometry={"n_circ": 8, "n_long": 4, "n_trans": 1, "order": 1},
-                        cycle={"frames": 4, "dynamics": "quasistatic", "substeps": 2, "average": False},
+                        material={"lam": 0.01, "mu": 1.6e-3, "phi": 1.0e-3, "psi": 1.0e-4},
+                        cycle={"frames": 4, "dynamics": "quasistatic", "substeps": 2, "average": False, "load": "suction"},
                         scanner={"matrix": 24, "noise": False}, uptake={"defect": {"factor": 0.4}})
     study = make_phantom(cfg)
     truth = study.truth

@@ -33,10 +33,11 @@ from identify.phantom import make_phantom
 from identify.spect import Grid, Study, StudyError
 from identify.surfaces import compare_to_truth, find_axis, reconstruct
 
-# snapshot gates: the bounds are those of the reconstruction itself (a gate mean's image is the mean of its
-# moving wall's images, not the image of its mean position: docs/identify.md measures that difference)
+# the reconstruction's own bounds: snapshot gates (a gate mean's image is the mean of its moving wall's
+# images, not the image of its mean position) of the paper's passive beat, the cheaper one to simulate
+# (configs/phantom_suction.toml; tests/test_spect.py checks the contracting phantom)
 BASE = PhantomConfig(name="test_surfaces", geometry={"n_circ": 16, "n_long": 8, "n_trans": 2},
-                     cycle={"frames": 8, "average": False})
+                     material={"lam": 0.01, "mu": 1.6e-3, "phi": 1.0e-3, "psi": 1.0e-4}, cycle={"frames": 8, "average": False, "load": "suction", "substeps": 4})
 FINE = BASE.replace(scanner={"voxel": 2.5, "matrix": 72, "noise": False})
 CLINICAL = BASE.replace(scanner={"voxel": 6.4, "matrix": 28, "noise": True})
 
