@@ -30,6 +30,7 @@ CHEAP_FIT = (
     'n_trans = 1\norder = 1\n[study.phantom.cycle]\nframes = 4\nsubsteps = 1\ndynamics = "quasistatic"\naverage = false\nload = "suction"\n'
     '[study.phantom.material]\nlam = 0.01\nmu = 1.6e-3\nphi = 1e-3\npsi = 1e-4\n[study.phantom.scanner]\nmatrix = 22\n[mesh]\nelements = 200\norder = 1\n[forward]\nsubsteps = 1\n'
     'dynamics = "quasistatic"\naverage = false\nload = "suction"\n[fit]\nstarts = 1\nmax_iter = 1\n'
+    'initial = { lam = 0.02, mu = 3.0e-3, phi = 4.0e-4, psi = 2.5e-4 }\n'
     '[output]\nfigures = false\n')
 
 
