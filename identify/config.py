@@ -17,6 +17,7 @@ import numpy as np
 from pydantic import BeforeValidator, Field, model_validator
 
 from heartfem.app.config import MeshFileKeys
+from heartfem.circulation import MMHG
 from heartfem.app.schema import Strict, read_toml, validated
 
 __all__ = [
@@ -142,7 +143,7 @@ class BeatKeys(Strict):
 
     def beat(self) -> dict:
         """The keys as :class:`identify.observe.CycleSpec` arguments (mm, s, MPa)."""
-        mmhg = 133.322e-6
+        mmhg = MMHG
         return dict(load=self.load, average=self.average, p_sys=self.p_sys, t_max=self.t_max, onset=self.onset,
                     duration=self.duration, helix=tuple(self.helix), R_p=self.r_p * mmhg / 1000.0,
                     C=self.compliance * 1000.0 / mmhg, Z_c=self.z_c * mmhg / 1000.0,
