@@ -25,7 +25,7 @@ from . import anp, stability, stepping
 from . import circulation
 from .circulation import Windkessel
 from .fibres import read_fibres
-from .unloading import UnloadingError, unload
+from .unloading import UnloadingError, reference_discretization, unload
 from . import shapes
 from .app.config import ConfigError, RunConfig, load_config
 from .io import read_hdf5, write_hdf5, write_xdmf
@@ -42,5 +42,5 @@ __all__ = [
     "Gravity", "FixedNodes", "NodalLoad", "Pressure", "SphereTool", "InteractiveTool", "ActiveStress", "RobinSupport",
     "Scene", "Model", "Modes", "Trajectory", "simulate", "StabilityError",
     "ConfigError", "RunConfig", "load_config", "write_xdmf", "write_hdf5", "read_hdf5",
-    "anp", "unload", "UnloadingError", "read_fibres", "circulation", "Windkessel",
+    "anp", "unload", "reference_discretization", "UnloadingError", "read_fibres", "circulation", "Windkessel",
 ]

@@ -24,6 +24,7 @@ starts from the unloaded reference sees it.  The solve runs on the host (SciPy S
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -38,7 +39,7 @@ from .jacobian import assemble_sparse, local_jacobians
 from .laws import params_like
 from .stepping.static import BandedSolver
 
-__all__ = ["unload", "UnloadingError", "reference_force", "pulled_back_frames"]
+__all__ = ["unload", "UnloadingError", "reference_force", "reference_discretization", "pulled_back_frames"]
 
 _LOADS = ("Pressure", "NodalLoad", "FixedNodes")
 
@@ -92,6 +93,39 @@ def reference_force(model, x, X, params):
     return jnp.zeros_like(x).at[tets].add(fe)
 
 
+def reference_discretization(model, X):
+    """``model``'s discretization with the reference geometry ``X (N, 3)`` [length] in place of its
+    mesh's points — traced (``X`` may be a tracer: the unloaded reference of θ), the connectivity,
+    quadrature rule, mass and effects unchanged.  Shape-function gradients ``∇N = J⁻ᵀ ∂N/∂ξ`` and
+    weights ``w_q det J / 6`` from ``J = Σ_k X_k ⊗ ∂N_k/∂ξ`` (isoparametric linear or quadratic tets,
+    the rule of the compiled model); the fibre frames, given on the mesh (the loaded geometry),
+    pulled back through ``F = ∂x/∂X`` (``f₀ ∝ F⁻¹ f``, as :func:`pulled_back_frames`).  Pass it as
+    ``simulate(model, ..., disc=)`` to run the model from that reference (BDF2 and the explicit
+    schemes read the discretization they are given).  FE scenes of the standard formulation only.
+    """
+    _check_formulation(model, "reference_discretization")
+    disc = model.disc
+    tets = np.asarray(model.mesh.tets)
+    dN, wq = _reference_rule(model.mesh)
+    n = dN.shape[0]
+    if len(disc.supports) != 1 or disc.weights[0].shape[0] != n * len(tets):
+        raise ValueError("reference_discretization: expected one quadrature group of the mesh's tets")
+    X = jnp.asarray(X)
+    dN, wq = jnp.asarray(dN, X.dtype), jnp.asarray(wq, X.dtype)
+    J = jnp.einsum("eki,nkj->enij", X[tets], dN)  # ∂X/∂ξ (E, n, 3, 3)
+    grad = jnp.einsum("enji,nkj->enki", jnp.linalg.inv(J), dN)  # ∇_X N (E, n, K, 3)
+    w = (wq[None, :] * jnp.linalg.det(J) / 6.0).reshape(-1)
+    grad = grad.reshape(-1, tets.shape[1], 3)
+    frames = disc.frames
+    if frames:
+        x = jnp.asarray(model.mesh.points, X.dtype)
+        F = jnp.einsum("qki,qkj->qij", x[jnp.asarray(disc.supports[0])], grad)
+        frames = (_pull_back(F, jnp.asarray(frames[0], X.dtype)),)
+    dt = disc.dtype
+    return dataclasses.replace(disc, grads=(grad.astype(dt),), weights=(w.astype(dt),), native=None, native_groups=(),
+                               frames=tuple(f.astype(dt) for f in frames))
+
+
 def _element_frames(model):
     f = model.disc.frame(0)
     if f is None:
@@ -100,9 +134,13 @@ def _element_frames(model):
     return jnp.asarray(f).reshape(model.mesh.n_tets, n, 3, 3)
 
 
-def _check(model):
+def _check_formulation(model, what="unload"):
     if model.patch is not None or model.disc.nodal is not None:
-        raise ValueError("unload: FE scenes of the standard formulation only (no EFG patch, no 'anp')")
+        raise ValueError(f"{what}: FE scenes of the standard formulation only (no EFG patch, no 'anp')")
+
+
+def _check(model):
+    _check_formulation(model)
     bad = [type(e).__name__ for e in model.scene.effects if type(e).__name__ not in _LOADS]
     if bad:
         raise ValueError(f"unload: the loads must not depend on the reference; supported effects are "
@@ -214,8 +252,6 @@ def unload(scene, params, *, t: float = 0.0, load_steps: int = 4, tol: float = 1
     key = (id(scene), float(t))
     hit = _PROBLEMS.get(key)
     if hit is None or hit[0] is not scene:
-        import dataclasses
-
         model = dataclasses.replace(scene, dtype="float64").compile("symplectic")
         hit = (scene, _Problem(model, t))  # the scene is kept: its id stays its own while cached
         _PROBLEMS[key] = hit

@@ -44,7 +44,7 @@ SYMBOLS = {"lam": "λ", "mu": "μ", "phi": "φ", "psi": "ψ", "t_max": "T_max", 
 #: off by a factor s moves the best fit of log θ by ``SCALING[name] · log s`` (identify.observe.CycleModel)
 SCALING = {"lam": 1.0, "mu": 1.0, "phi": 1.0, "psi": 1.0, "t_max": 1.0, "R_p": 1.0, "C": -1.0}
 
-__all__ = ["NAMES", "SYMBOLS", "SCALING", "Problem", "FitResult", "Uncertainty", "levenberg_marquardt", "lbfgs", "adam", "multistart",
+__all__ = ["NAMES", "SYMBOLS", "SCALING", "Problem", "jittable", "FitResult", "Uncertainty", "levenberg_marquardt", "lbfgs", "adam", "multistart",
            "laplace", "spread_starts", "fit_cohort", "stack_data", "optax_minimize"]
 
 
@@ -86,9 +86,24 @@ class Problem:
         return r, J
 
 
+def jittable(fn) -> bool:
+    """Whether a residual function may be traced whole under ``jax.jit`` (``fn.jittable``, default
+    True): one that solves on the host inside (the unloaded reference of
+    :class:`identify.observe.CycleModel`) is differentiated by ``jax.jvp`` outside a jit, its traced
+    parts jitted by itself."""
+    return bool(getattr(fn, "jittable", True))
+
+
+def _refuse_host(fn, what: str):
+    if not jittable(fn):
+        raise ValueError(f"{what}: this residual function solves on the host (an unloaded reference) and "
+                         "cannot be batched or jitted whole; use levenberg_marquardt")
+
+
 @functools.lru_cache(maxsize=4)  # a compiled cycle holds its mesh: keep a few
 def _jit_r(fn):
-    return jax.jit(lambda z, data: fn(z, data=data))
+    r = lambda z, data: fn(z, data=data)  # noqa: E731
+    return jax.jit(r) if jittable(fn) else r
 
 
 @functools.lru_cache(maxsize=4)  # a compiled cycle holds its mesh: keep a few
@@ -97,7 +112,7 @@ def _jit_rj(fn):
         push = lambda t: jax.jvp(lambda y: fn(y, data=data), (z,), (t,))  # noqa: E731
         return jax.vmap(push, out_axes=(None, -1))(jnp.eye(z.shape[0], dtype=z.dtype))
 
-    return jax.jit(rj)
+    return jax.jit(rj) if jittable(fn) else rj
 
 
 @dataclasses.dataclass
@@ -254,6 +269,7 @@ def optax_minimize(loss: Callable, z0, opt, *, max_iter: int, gtol: float, lines
 
 
 def _optax_loop(problem, z0, opt, max_iter, gtol, use_linesearch, name, progress):
+    _refuse_host(problem.fn, name)
     tic = time.perf_counter()
     z, value, it, reason, converged, history = optax_minimize(problem.loss, z0, opt, max_iter=max_iter, gtol=gtol,
                                                               linesearch=use_linesearch, progress=progress)
@@ -438,6 +454,8 @@ def stack_data(datas):
 
 @functools.lru_cache(maxsize=4)
 def _batched_rj(fn, mesh):
+    _refuse_host(fn, "fit_cohort")
+
     def one(z, data):
         push = lambda t: jax.jvp(lambda y: fn(y, data=data), (z,), (t,))  # noqa: E731
         return jax.vmap(push, out_axes=(None, -1))(jnp.eye(z.shape[0], dtype=z.dtype))

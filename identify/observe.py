@@ -70,6 +70,7 @@ from heartfem.circulation import MMHG, Windkessel, initial_solver_state
 from heartfem.effects import ActiveStress, FixedNodes, Pressure, twitch
 from heartfem.laws import NeoHookeanParams
 from heartfem.stepping import BDF2, Trajectory, gate_windows, simulate, window_weights
+from heartfem.unloading import UnloadingError, reference_discretization, unload
 from heartfem.mesh import TetMesh
 from heartfem.scene import Scene
 
@@ -121,6 +122,10 @@ class CycleSpec:
     aortic pressure at the R wave; all pressures are gauge pressures above the end-diastolic one
     (the ED frame is the stress-free reference: module docstring).  ``pressure_sd``: the log
     standard deviation of the pressure scale (the cuff), propagated into θ's intervals.
+    ``unloaded``: the active beat starts from the stress-free reference of the mesh under the
+    end-diastolic pressure ``edp`` [MPa] (:func:`heartfem.unload`, recomputed for every θ and
+    differentiable in it; module docstring) instead of taking the mesh as stress-free; the
+    pressures are then absolute (gauge + ``edp``).
     ``dynamics``: "viscoelastic" (damper and inertia), "quasistatic" (neither: equilibrium at each
     step, φ and ψ invisible) or "elastic-dynamic" (inertia, no damper).  ``max_iter`` None: 12
     (suction) or 30 (active; the coupled chord-Newton takes 5–13 iterations a step).
@@ -150,6 +155,8 @@ class CycleSpec:
     valve_width: float = 0.01 * MMHG
     p_art0: float = 72.0 * MMHG
     pressure_sd: float = 0.1
+    unloaded: bool = False
+    edp: float = 8.0 * MMHG
 
     def __post_init__(self):
         if self.base not in ("sliding", "fixed"):
@@ -166,7 +173,10 @@ class CycleSpec:
         for name in ("t_max", "duration", "R_p", "C", "R_mitral", "valve_width"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) > 0):
                 raise ValueError(f"CycleSpec.{name} must be positive and finite, got {getattr(self, name)}")
-        for name in ("Z_c", "R_aortic", "pressure_sd", "p_art0"):
+        if self.unloaded and self.load != "active":
+            raise ValueError("CycleSpec.unloaded: the unloaded reference is the active beat's (load = 'active'); "
+                             f"got load = {self.load!r}")
+        for name in ("Z_c", "R_aortic", "pressure_sd", "p_art0", "edp"):
             if not (np.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
                 raise ValueError(f"CycleSpec.{name} must be ≥ 0 and finite, got {getattr(self, name)}")
         if len(self.helix) != 2 or not all(np.isfinite(self.helix)):
@@ -237,14 +247,21 @@ class CycleModel:
             fib = {"helix_endo": float(spec.helix[0]), "helix_epi": float(spec.helix[1])}
             effects = (ActiveStress(*twitch(spec.t_max, spec.onset, spec.duration), fibres=fib),)
             extra["law"] = "neo_hookean"
-            # gauge pressures above EDP: the beat starts at the R wave, both valves shut, p = 0
+            # the beat starts at the R wave, both valves shut, at the end-diastolic pressure: 0 (gauge
+            # pressures above EDP, the mesh stress-free) or EDP (the unloaded reference). The circulation
+            # depends on pressure differences only, so both are the same flows
+            base = spec.edp if spec.unloaded else 0.0
             self.windkessel = Windkessel(R_p=spec.R_p, C=spec.C, Z_c=spec.Z_c, R_mitral=spec.R_mitral,
-                                         p_art0=spec.p_art0, p_atrial=0.0, faces="ENDO", p0=0.0,
+                                         p_art0=spec.p_art0 + base, p_atrial=base, p_out=base, faces="ENDO", p0=base,
                                          pressure_scale=max(spec.p_art0, 10.0 * MMHG), valves="smooth",
                                          R_aortic=spec.R_aortic, valve_width=spec.valve_width)
             integ["circulation"] = self.windkessel
         self.model = Scene(mesh, effects + _constraints(mesh, spec.base), density=spec.density, damping=damping,
                            dtype=dtype, **extra).compile(BDF2(**integ))
+        # the end-diastolic equilibrium the unloaded reference is found from: the wall under EDP alone
+        self._ed_scene = None if not spec.unloaded else Scene(
+            mesh, (Pressure("ENDO", values=(spec.edp,)),) + _constraints(mesh, spec.base), density=spec.density,
+            damping=False, dtype="float64", law="neo_hookean", **{k: v for k, v in extra.items() if k != "law"})
         self.checkpoint = bool(checkpoint)
         self._points_per_tet = len(quadrature_points(mesh)) // mesh.n_tets
         # the predicted surface points: every node of the ENDO / EPI faces, mid-edge nodes included
@@ -278,11 +295,24 @@ class CycleModel:
             return Params(lam, mu, phi, psi)
         return NeoHookeanParams(mu, lam + 2.0 * mu / 3.0, phi, psi)
 
-    def run(self, params: Params, nuisance=None, rr=None) -> Trajectory:
+    def reference(self, params: Params):
+        """The stress-free reference ``X (N, 3)`` [mm] of the mesh under the end-diastolic pressure for
+        θ = ``params`` (``spec.unloaded``; None otherwise): :func:`heartfem.unload` of the passive wall
+        (the mesh's law, its base held as in the beat), differentiable in θ (implicit-function
+        theorem, a host solve: not jittable).  It does not depend on the nuisances: a tension scale k
+        multiplies the moduli and EDP alike."""
+        if not self.spec.unloaded:
+            return None
+        if any(jnp.ndim(q) for q in params):
+            raise ValueError("CycleModel: the unloaded reference takes scalar θ (per-element θ is not unloaded yet)")
+        return unload(self._ed_scene, self.law_params(params))
+
+    def run(self, params: Params, nuisance=None, rr=None, reference=None) -> Trajectory:
         """The cycle's :class:`~heartfem.stepping.Trajectory` at its saves (every step when frames
         are gate means, else the gates; frame 0: the R wave). ``rr``: this beat's R–R [s] (default
         the spec's; traced Δt, so another R–R does not recompile); the gates stay the same fractions
-        of it, and the twitch keeps its duration in seconds."""
+        of it, and the twitch keeps its duration in seconds.  ``reference``: the unloaded reference
+        (``spec.unloaded``; default :meth:`reference` of θ)."""
         s, m = self.spec, self.model
         dt = s.dt if rr is None else rr / (s.frames * s.substeps)
         params = self._per_point(params)
@@ -295,26 +325,33 @@ class CycleModel:
         k = s.t_max / jnp.asarray(t_max)
         lp = self.law_params(params, k)
         dtype = m.dtype
+        base = s.edp if s.unloaded else 0.0  # the pressure at the R wave (module docstring)
         cp = self.windkessel.params(dtype)._replace(R_p=jnp.asarray(R_p, dtype) * k, C=jnp.asarray(C, dtype) / k,
                                                     Z_c=s.Z_c * k, R_mitral=s.R_mitral * k, R_aortic=s.R_aortic * k,
-                                                    valve_width=s.valve_width * k)
-        st0 = m.initial_state()
-        s0 = initial_solver_state(m, st0, lp, dt, 0.0, cp, p0=jnp.zeros((), dtype), p_art0=s.p_art0 * k)
+                                                    valve_width=s.valve_width * k, p_atrial=base * k, p_out=base * k)
+        st0 = m.initial_state()  # the mesh: the end-diastolic frame, at rest
+        disc = None
+        if s.unloaded:  # the wall's reference is the unloaded X(θ), its motion starts at the mesh
+            X = self.reference(params) if reference is None else reference
+            disc = reference_discretization(m, jnp.asarray(X, dtype))
+        mv = m if disc is None else m.with_disc(disc)
+        s0 = initial_solver_state(mv, st0, lp, dt, 0.0, cp, p0=base * k, p_art0=(s.p_art0 + base) * k)
         return simulate(m, st0, lp, dt, self.n_steps, self.save_every, checkpoint=self.checkpoint,
-                        solver_state=s0)
+                        solver_state=s0, disc=disc)
 
     def frames_of(self, x):
         """(F, ...) frames of saved values ``x (T, ...)``: the gate means, or the saves themselves."""
         return x if self.weights is None else jnp.tensordot(jnp.asarray(self.weights, x.dtype), x, axes=1)
 
-    def positions(self, params: Params, nuisance=None, nan_if_failed: bool = True) -> jax.Array:
+    def positions(self, params: Params, nuisance=None, nan_if_failed: bool = True, reference=None) -> jax.Array:
         """(F, N, 3) positions of the gates: their window means (``spec.average``) or the states at
         their starts (gate 0: rest).
 
         A simulation that failed (a step's Newton did not converge, an element inverted) returns
         NaN positions when ``nan_if_failed`` (the default; an optimiser then rejects the point).
+        ``reference``: the unloaded reference (``spec.unloaded``), computed from θ when None.
         """
-        res = self.run(params, nuisance)
+        res = self.run(params, nuisance, reference=reference)
         x = self.frames_of(res.x)
         if not nan_if_failed:
             return x
@@ -512,16 +549,30 @@ def residual_function(model: CycleModel, huber: float | None = None, k: int = 6)
     ``weight · (z[4:] − mean)`` (weight = σ / prior sd, σ the residuals' standard deviation [mm],
     so that ½‖r‖²/σ² is the negative log posterior; the weights are data: no recompilation)."""
 
-    def fn(z, data):
+    def fn(z, data, reference=None):
         theta = jnp.exp(z)
         nuisance = tuple(theta[4:]) if theta.shape[0] > 4 else None  # the active beat's (t_max, R_p, C)
+        x = model.positions(Params(*theta[:4]), nuisance, reference=reference)
         if isinstance(data, Observation):
-            return residuals(model.positions(Params(*theta[:4]), nuisance), model, data, huber, k)
+            return residuals(x, model, data, huber, k)
         obs, (mean, weight) = data  # a Gaussian prior on the nuisances' logs: rows weight · (z − mean)
-        r = residuals(model.positions(Params(*theta[:4]), nuisance), model, obs, huber, k)
-        return jnp.concatenate([r, weight * (z[4:] - mean)])
+        return jnp.concatenate([residuals(x, model, obs, huber, k), weight * (z[4:] - mean)])
 
-    return fn
+    if not model.spec.unloaded:
+        return fn
+    # the unloaded reference is a host solve (heartfem.unload: not jittable, differentiable): it runs
+    # outside, the rest is jitted with the reference as an argument
+    traced = jax.jit(fn)
+
+    def unloaded(z, data):
+        try:
+            X = model.reference(Params(*jnp.exp(z[:4])))
+        except UnloadingError:  # no stress-free reference at this θ: a failed simulation (NaN residuals)
+            X = jnp.full(model.mesh.points.shape, jnp.nan)
+        return traced(z, data, X)
+
+    unloaded.jittable = False
+    return unloaded
 
 
 def residuals(x_frames, model: CycleModel, obs: Observation, huber: float | None = None, k: int = 6):

@@ -94,3 +94,37 @@ def test_anisotropic_unloading_reloads_with_the_pulled_back_fibres(x64):
 
     assert reload(pulled_back_frames(scene, X)) < 1e-7
     assert reload("lv") > 1e-3
+
+
+def test_bdf2_runs_on_a_traced_reference_as_on_a_mesh_of_it(x64):
+    """A model of the loaded mesh run with ``disc=reference_discretization(model, X)`` is the model
+    compiled on a mesh whose points are X (fibres pulled back): the same trajectory and the same
+    θ-derivative, and reloading the unloaded reference returns the loaded mesh."""
+    from heartfem import laws
+    from heartfem.stepping import simulate
+    from heartfem.unloading import pulled_back_frames, reference_discretization
+
+    mesh = hf.shapes.lv_ellipsoid(n_circ=6, n_long=4, n_trans=1)
+    law = laws.get_law("guccione")
+    th = laws.GuccioneParams(C=2e-3, bf=8.0, bt=2.0, bfs=4.0, kappa=0.1)
+    ramp = (hf.FixedNodes("BASE"), hf.Pressure("ENDO", times=(0.0, 1.0), values=(0.0, 1e-3)))
+    loaded = hf.Scene(mesh, ramp, law=law, fibres="lv", dtype="float64", damping=False)
+    X = np.asarray(unload(dataclasses.replace(loaded, effects=LOADS), th))
+    ref = dataclasses.replace(mesh, points=X)
+    a = hf.Scene(ref, ramp, law=law, fibres=pulled_back_frames(loaded, X), dtype="float64",
+                 damping=False).compile(BDF2(inertia=False, tol=1e-11))
+    b = loaded.compile(BDF2(inertia=False, tol=1e-11))
+    disc = reference_discretization(b, jnp.asarray(X))
+
+    def run_a(C):
+        return simulate(a, a.initial_state(), th._replace(C=C), 0.5, 2).x
+
+    def run_b(C):
+        return simulate(b, b.initial_state(x=X), th._replace(C=C), 0.5, 2, disc=disc).x
+
+    xa, xb = run_a(th.C), run_b(th.C)
+    assert np.abs(np.asarray(xb[-1]) - mesh.points).max() < 1e-7  # reloaded to the loaded geometry
+    assert float(jnp.abs(xa - xb).max()) < 1e-9
+    da = jax.jvp(run_a, (th.C,), (1.0,))[1]
+    db = jax.jvp(run_b, (th.C,), (1.0,))[1]
+    assert float(jnp.abs(da - db).max()) < 1e-6 * float(jnp.abs(da).max())

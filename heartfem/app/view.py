@@ -46,7 +46,7 @@ import numpy as np
 from .. import efg
 from ..effects import InteractiveTool, SphereTool, ToolBound, resolve_nodes
 from ..scene import Scene
-from ..stepping import OK, REASONS, State
+from ..stepping import BDF2, OK, REASONS, State
 
 __all__ = ["ViewError", "ViewOptions", "Session", "ViewApp", "compile_count", "serve", "free_port", "require_viser",
            "warn_if_exposed", "start_server", "wait_until_stopped", "add_server_arguments", "check_server_arguments"]
@@ -192,6 +192,9 @@ class Session:
         base = Scene(mesh, others, density=cfg.material.density, damping=cfg.material.damping, dtype=dtype,
                      law=cfg.material.elastic_law(), formulation=cfg.material.formulation)
         self.refinement = None
+        if options.patch and isinstance(cfg.time.build_integrator(), BDF2):
+            raise ViewError(f"the {cfg.time.integrator} integrator steps FE scenes only; the moving "
+                            "patch needs an explicit scheme (semi_implicit, symplectic): use --no-patch")
         if options.patch:
             self.refinement = self._size_refinement(base)
             scene = dataclasses.replace(base, refinement=self.refinement, refinement_centre=tuple(self._trial[0]))
@@ -199,9 +202,6 @@ class Session:
             scene = base
         self.model = scene.compile(cfg.time.build_integrator())
         self.integrator_name = cfg.time.integrator
-        if not getattr(self.model.integrator, "traces_disc", True) and options.patch:
-            raise ViewError(f"the {self.integrator_name} integrator is bound to its discretization; the moving "
-                            "patch needs an explicit scheme (semi_implicit, symplectic): use --no-patch")
         self._tool = next(b for b in self.model.bound if isinstance(b, ToolBound))
         self.n_fe = mesh.n_nodes
         if self.model.patch is not None:

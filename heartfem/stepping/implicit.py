@@ -46,7 +46,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -244,12 +244,21 @@ def backward_euler(**options) -> BDF2:
     return BDF2(order=1, **options)
 
 
+class _Reference(NamedTuple):
+    """θ with another reference geometry's gradients, weights and fibre frames per group."""
+
+    params: object
+    grads: tuple
+    weights: tuple
+    frames: tuple
+
+
 class _BoundBDF2(Integrator):
     """:class:`BDF2` set up for one compiled model: free dofs, the tangent's sparsity pattern,
     the effects' local terms; the :class:`~heartfem.stepping.driver.Integrator` steps."""
 
     carries_state = True  # the BDF2 history and the chord matrix
-    traces_disc = False  # residual and tangent read the bound model's own discretization
+    traces_disc = True  # residual and tangent read the discretization of the model it steps (same supports)
 
     def __init__(self, spec: BDF2, model):
         if model.patch is not None:
@@ -321,14 +330,35 @@ class _BoundBDF2(Integrator):
         return self is other
 
     # ------------------------------------------------------------------ residual and tangent
+    def _with_reference(self, model, params):
+        """θ, or θ with the (traced) reference geometry of ``model``'s discretization when it is not
+        the bound one (another reference of the same mesh: :func:`heartfem.reference_discretization`)
+        — carried with θ through the solves, so their implicit derivatives reach it."""
+        disc, own = model.disc, self.model.disc
+        if disc is own:
+            return params
+        if [np.shape(a) for a in disc.supports] != [np.shape(a) for a in own.supports] or disc.nodal is not None:
+            raise ValueError("BDF2: another discretization must have the bound one's supports (another reference "
+                             "of the same mesh)")
+        return _Reference(params, tuple(disc.grads), tuple(disc.weights), tuple(disc.frames))
+
+    def _split(self, p):
+        """``(θ, discretization)`` of a solve's parameters (:meth:`_with_reference`)."""
+        if not isinstance(p, _Reference):
+            return p, self.model.disc
+        disc = dataclasses.replace(self.model.disc, grads=p.grads, weights=p.weights, frames=p.frames, native=None,
+                                   native_groups=())
+        return p.params, disc
+
     def _velocity(self, x, hx, alpha, dt):
         return (alpha * x + hx) / dt
 
     def residual(self, x, hx, hv, p: Params, t, dt, alpha):
         """``R(x)`` (N, 3) of one step (module docstring); zero where components are held."""
         m = self.model
+        p, disc = self._split(p)
         v = self._velocity(x, hx, alpha, dt)
-        f = internal_force(x, v, p, m.disc, m.damping)
+        f = internal_force(x, v, p, disc, m.damping)
         ext = m.external_force(x, v, t)
         r = -f if ext is None else -(f + ext)
         if self.inertia:
@@ -352,7 +382,7 @@ class _BoundBDF2(Integrator):
         """CSR data (nnz,) of ``∂R/∂x`` on the free dofs, from ``jax.jacfwd`` blocks; with a
         circulation, ``cavity_pressure`` p adds the follower-pressure stiffness ``−p ∂g/∂x``."""
         m = self.model
-        disc = m.disc
+        p, disc = self._split(p)
         sup, grad, w = disc.supports[0], disc.grads[0], disc.weights[0]
 
         frame = disc.frame(0)
@@ -778,6 +808,7 @@ class _BoundBDF2(Integrator):
     def step(self, model, state, solver_state, params, dt, t):
         """One step; a history made with another Δt (a run continued with a new step) restarts
         with backward Euler — the fixed-step BDF2 formula would be wrong there."""
+        params = self._with_reference(model, params)
         if self.circulation is not None:
             return self._step_c(state, solver_state, params, dt, t)
         xp, vp, mat, first, dt_hist = solver_state
