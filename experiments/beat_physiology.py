@@ -1,6 +1,7 @@
 """The built-in patient's beat as physiology: its pressure–volume loop, EF, wall thickening and what each parameter moves.
 
-    python -m experiments.beat_physiology [--cells 12x6x2] [--order 2] [--frames 16] [--substeps 8] [--out beat_physiology.json]
+    python -m experiments.beat_physiology [--cells 12x6x2] [--order 2] [--frames 16] [--substeps 8] [--unloaded]
+        [--out beat_physiology.json]
 
 docs/identify.md ("The physiological beat").  The default phantom's heart (configs/phantom_default.toml:
 its LV, θ, twitch, Windkessel and fibres) on ``identify.phantom.lv_mesh(CIRC, LONG, TRANS, order)``
@@ -13,10 +14,16 @@ The sensitivity of the gated surfaces to each parameter: ``jax.jacfwd`` of the g
 ENDO/EPI node positions in ``log`` (λ, μ, φ, ψ, T_max, R_p, C), as the RMS over nodes and gates
 of the normal displacement per unit log [mm] — what the fit can see of each.  Writes one JSON
 object and a figure (PV loop; pressures and volume over the beat) beside it.
+
+``--unloaded``: the beat starts from the wall's stress-free reference under the phantom's EDP
+(``CycleSpec(unloaded=True)``); the JSON then adds how far that reference lies from the mesh
+(``reference_mm``), what unloading costs (``unload_s``) and how far the gated surfaces of the
+unloaded beat lie from the stress-free-mesh beat's (``stress_free_difference_mm``, with its EF).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -33,13 +40,15 @@ NUISANCES = ("t_max", "R_p", "C")
 class Config(ExperimentConfig):
     """``cells``: ``CIRCxLONGxTRANS`` of the structured LV; ``order`` 1 or 2; ``frames``, ``substeps``:
     gates per beat and BDF2 steps per gate (the phantom's 16 and 8 by default); ``sensitivity``:
-    also the jacfwd of the gated surfaces; ``out``: the JSON file."""
+    also the jacfwd of the gated surfaces; ``unloaded``: the beat from the unloaded reference (and
+    its difference from the stress-free-mesh beat); ``out``: the JSON file."""
 
     cells: str = "12x6x2"
     order: int = Field(2, ge=1, le=2)
     frames: int = Field(16, ge=2)
     substeps: int = Field(8, ge=1)
     sensitivity: bool = True
+    unloaded: bool = False
     out: str | None = None
 
 
@@ -82,9 +91,16 @@ def _beat(cfg: Config, ctx) -> dict:
     c, n, t = parse_cells(cfg.cells)
     mesh = lv_mesh(g.endo, g.epi, g.base_z, c, n, t, order=cfg.order)
     spec = CycleSpec(frames=cfg.frames, rr=cy.rr, substeps=cfg.substeps, density=cy.density, dynamics=cy.dynamics,
-                     base=cy.base, tol=1e-9, **cy.beat())
+                     base=cy.base, tol=1e-9, **{**cy.beat(), "unloaded": cfg.unloaded})
     model = CycleModel(mesh, spec)
     theta = hf.Params(m.lam, m.mu, m.phi, m.psi)
+    extra = {}
+    if cfg.unloaded:
+        tic = time.perf_counter()
+        X = np.asarray(model.reference(theta))
+        d = np.linalg.norm(X - mesh.points, axis=1)
+        extra = {"reference_mm": {"max": float(d.max()), "rms": float(np.sqrt(np.mean(d**2)))},
+                 "unload_s": time.perf_counter() - tic, "edp_mmhg": spec.edp / circ.MMHG}
     tic = time.perf_counter()
     res = model.run(theta)
     model.check(res)
@@ -123,11 +139,23 @@ def _beat(cfg: Config, ctx) -> dict:
         "wall_volume_change": float((wall.max() - wall.min()) / wall[0]),
         "newton_max": int(np.asarray(res.iterations).max()),
         "cycle_s": seconds,
+        "unloaded": cfg.unloaded, **extra,
         "series": {"t_s": times.tolist(), "V_ml": V.tolist(), "p_mmhg": p.tolist(), "p_art_mmhg": pa.tolist(),
                    "phase": phase.tolist(), "V_gate_ml": Vg.tolist()},
     }
     ctx.log(f"{mesh.n_tets} tets: EDV {out['EDV_ml']:.1f} mL, ESV {out['ESV_ml']:.1f} mL, EF {out['EF']:.3f}, "
             f"p_max {out['p_max_mmhg']:.0f} mmHg, thickening {100 * out['thickening']:.0f} %, {seconds:.0f} s")
+    if cfg.unloaded:  # the same beat on the mesh taken as stress-free
+        free = CycleModel(mesh, dataclasses.replace(spec, unloaded=False))
+        rf = free.run(theta)
+        free.check(rf)
+        nodes = np.concatenate([model.endo_nodes, model.epi_nodes])
+        dx = np.linalg.norm(np.asarray(free.frames_of(rf.x))[:, nodes] - x[:, nodes], axis=-1)
+        Vf = np.asarray(rf.extra.V) / 1000.0
+        out["stress_free_difference_mm"] = {"max": float(dx.max()), "rms": float(np.sqrt(np.mean(dx**2))),
+                                            "EF_stress_free": float((Vf[0] - Vf.min()) / Vf[0])}
+        ctx.log(f"unloaded reference {out['reference_mm']['max']:.3f} mm from the mesh (max); gated surfaces "
+                f"{out['stress_free_difference_mm']['rms']:.3f} mm rms from the stress-free beat's")
     if cfg.sensitivity:
         names = ("lam", "mu", "phi", "psi") + NUISANCES
         z0 = jnp.log(jnp.asarray([*theta, *spec.nuisance]))
@@ -179,12 +207,13 @@ def _figure(out: dict, path: Path) -> None:
     fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4))
     a.plot(s["V_ml"], s["p_mmhg"], "-", color="tab:red")
     a.set_xlabel("cavity volume [mL]")
-    a.set_ylabel("cavity pressure above EDP [mmHg]")
+    gauge = "" if out.get("unloaded") else " above EDP"  # the unloaded beat's pressures are absolute
+    a.set_ylabel(f"cavity pressure{gauge} [mmHg]")
     a.set_title(f"pressure–volume loop: EF {100 * out['EF']:.0f} %, SV {out['SV_ml']:.0f} mL", fontsize=10)
     b.plot(s["t_s"], s["p_mmhg"], label="cavity")
     b.plot(s["t_s"], s["p_art_mmhg"], label="aorta")
     b.set_xlabel("time after the R wave [s]")
-    b.set_ylabel("pressure above EDP [mmHg]")
+    b.set_ylabel(f"pressure{gauge} [mmHg]")
     b2 = b.twinx()
     b2.plot(s["t_s"], s["V_ml"], color="tab:gray", lw=1, label="volume")
     b2.set_ylabel("cavity volume [mL]")
@@ -202,11 +231,12 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=16)
     ap.add_argument("--substeps", type=int, default=8)
     ap.add_argument("--no-sensitivity", action="store_true")
+    ap.add_argument("--unloaded", action="store_true")
     ap.add_argument("--out", default="beat_physiology.json")
     args = ap.parse_args(argv)
     run_options("beat_physiology", {"cells": args.cells, "order": args.order, "frames": args.frames,
                                     "substeps": args.substeps, "sensitivity": not args.no_sensitivity,
-                                    "out": args.out}, outputs=Path(args.out).parent)
+                                    "unloaded": args.unloaded, "out": args.out}, outputs=Path(args.out).parent)
     return 0
 
 

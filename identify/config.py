@@ -123,7 +123,9 @@ class BeatKeys(Strict):
     ``r_mitral``, ``r_aortic`` [mmHg·s/mL], ``compliance`` [mL/mmHg], the pressure ``valve_width``
     [mmHg] over which a valve opens; ``p_art0`` the aortic pressure at the R
     wave above the end-diastolic pressure [mmHg] (the cuff's diastolic minus EDP); ``pressure_sd``
-    the log standard deviation of that pressure scale."""
+    the log standard deviation of that pressure scale; ``unloaded``: the wall starts from the
+    stress-free reference of the mesh under the end-diastolic pressure ``edp`` [mmHg] (else the
+    mesh is taken as stress-free and pressures are gauge pressures above EDP)."""
 
     load: Literal["active", "suction"] = "active"
     average: bool = True
@@ -140,6 +142,14 @@ class BeatKeys(Strict):
     valve_width: float = Field(0.01, gt=0)
     p_art0: float = Field(72.0, ge=0)
     pressure_sd: float = Field(0.1, ge=0)
+    unloaded: bool = False
+    edp: float = Field(8.0, ge=0)
+
+    @model_validator(mode="after")
+    def _unloaded_is_active(self):
+        if self.unloaded and self.load != "active":
+            raise ValueError(f"unloaded = true is the contracting beat's (load = \"active\"), got load = \"{self.load}\"")
+        return self
 
     def beat(self) -> dict:
         """The keys as :class:`identify.observe.CycleSpec` arguments (mm, s, MPa)."""
@@ -148,7 +158,8 @@ class BeatKeys(Strict):
                     duration=self.duration, helix=tuple(self.helix), R_p=self.r_p * mmhg / 1000.0,
                     C=self.compliance * 1000.0 / mmhg, Z_c=self.z_c * mmhg / 1000.0,
                     R_mitral=self.r_mitral * mmhg / 1000.0, R_aortic=self.r_aortic * mmhg / 1000.0,
-                    valve_width=self.valve_width * mmhg, p_art0=self.p_art0 * mmhg, pressure_sd=self.pressure_sd)
+                    valve_width=self.valve_width * mmhg, p_art0=self.p_art0 * mmhg, pressure_sd=self.pressure_sd,
+                    unloaded=self.unloaded, edp=self.edp * mmhg)
 
 
 class CycleConfig(BeatKeys):
@@ -229,6 +240,14 @@ class PhantomConfig(Strict):
     placement: PlacementConfig = Field(default_factory=PlacementConfig)
     uptake: UptakeConfig = Field(default_factory=UptakeConfig)
     scanner: ScannerConfig = Field(default_factory=ScannerConfig)
+
+    @model_validator(mode="after")
+    def _stiff_defect_is_not_unloaded(self):
+        d = self.uptake.defect
+        if self.cycle.unloaded and d is not None and d.stiffness != 1.0:
+            raise ValueError("[cycle] unloaded = true takes one θ for the whole wall: a stiff defect "
+                             "([uptake.defect] stiffness ≠ 1) is not unloaded yet")
+        return self
 
     @classmethod
     def from_dict(cls, data: dict, source: str = "<config>") -> "PhantomConfig":
@@ -397,6 +416,13 @@ class FitConfig(Strict):
     forward: ForwardConfig = Field(default_factory=ForwardConfig)
     fit: FitOptions = Field(default_factory=FitOptions)
     output: OutputConfig = Field(default_factory=OutputConfig)
+
+    @model_validator(mode="after")
+    def _regions_are_not_unloaded(self):
+        if self.forward.unloaded and self.fit.regions is not None:
+            raise ValueError("[fit] regions (per-tet θ) cannot run on an unloaded forward model yet: set "
+                             "[forward] unloaded = false or drop [fit] regions")
+        return self
 
     @classmethod
     def from_dict(cls, data: dict, source: str = "<config>") -> "FitConfig":

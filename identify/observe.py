@@ -19,10 +19,20 @@ faster than the cycle and its damper makes explicit steps microseconds long). Tw
   aorta (R_p, C, Z_c) behind an aortic valve, an atrium behind a mitral valve — smooth valves that
   open with the pressure across them, so the motion is a smooth function of every parameter.
   Isovolumic contraction, ejection, isovolumic relaxation and filling follow. The beat starts at
-  the R wave from the mesh, the end-diastolic frame, taken as stress-free: pressures are gauge
-  pressures above the end-diastolic one (``p_art0`` the aortic pressure at the R wave minus EDP),
-  so the atrium sits at 0 and the loop closes at the mesh (the unloaded reference of issue 18
-  item 2, :func:`heartfem.unload`, is not yet in this beat: the ED wall stress is neglected).
+  the R wave from the mesh, the end-diastolic frame. By default the mesh is taken as stress-free:
+  pressures are gauge pressures above the end-diastolic one (``p_art0`` the aortic pressure at the
+  R wave minus EDP), so the atrium sits at 0 and the loop closes at the mesh, and the wall stress
+  of the filling pressure is neglected. With ``unloaded`` the mesh is the wall loaded by the
+  end-diastolic pressure ``edp``: its stress-free reference X(θ) is found for every θ by
+  :func:`heartfem.unload` (inverse elastostatics, Govindjee & Mihalic 1996; the base held as in the
+  beat), and the wall's law, damper and fibres are evaluated from X
+  (:func:`heartfem.reference_discretization`) while the motion starts at the mesh, in equilibrium
+  under EDP; pressures are then absolute (the atrium, the aorta's outflow and the R-wave cavity at
+  EDP: the circulation depends on pressure differences only, so its flows are the gauge beat's).
+  The active tension stays a second Piola stress on the imaged (ED) fibres, T f ⊗ f per ED volume:
+  the tension is measured from the end-diastolic sarcomere length. X(θ) is differentiable in θ
+  (implicit-function theorem) but a host solve: the fit runs it outside a jit
+  (:func:`residual_function`, :func:`identify.fit.jittable`).
   ``positions(θ, (T_max, R_p, C))`` takes the three as traced nuisances: the model runs at its own
   reference tension ``spec.t_max``, and a beat of tension T is the same motion with every stress
   scaled by k = spec.t_max / T (moduli, dampers, pressures; R × k, C / k) — exact but for inertia
