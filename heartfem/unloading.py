@@ -82,14 +82,29 @@ def _pull_back(F, frame):
     return xp.stack([f, sv, xp.cross(f, sv)], axis=-2)
 
 
+def _per_element(params, n_tets: int):
+    """θ with every leaf as one value per element ``(E,)``: scalars broadcast, ``(E,)`` leaves (a
+    regional θ) kept; anything else refused."""
+    leaves = []
+    for q in params:
+        q = jnp.asarray(q)
+        if q.ndim not in (0, 1) or (q.ndim == 1 and q.shape[0] != n_tets):
+            raise ValueError(f"unload: θ's leaves must be scalars or one value per element ({n_tets},), got shape "
+                             f"{tuple(q.shape)}")
+        leaves.append(jnp.broadcast_to(q, (n_tets,)))
+    return params_like(params, leaves)
+
+
 def reference_force(model, x, X, params):
     """Internal force ``(N, 3)`` of ``model``'s law at positions ``x`` with reference ``X`` (both
-    (N, 3)); equal to :func:`heartfem.forces.internal_force` when ``X`` is the mesh's rest state."""
+    (N, 3)); equal to :func:`heartfem.forces.internal_force` when ``X`` is the mesh's rest state.
+    θ: scalars, or ``(E,)`` leaves (one value per element)."""
     tets = jnp.asarray(model.mesh.tets, jnp.int32)
     dN, wq = (jnp.asarray(a, x.dtype) for a in _reference_rule(model.mesh))
     frames = _element_frames(model)
-    fe = jax.vmap(lambda xe, Xe, *fr: _element_force(xe, Xe, dN, wq, params, model.disc.law, *(fr or (None,))))(
-        x[tets], X[tets], *(() if frames is None else (frames,)))
+    pe = _per_element(params, model.mesh.n_tets)
+    fe = jax.vmap(lambda xe, Xe, p, *fr: _element_force(xe, Xe, dN, wq, p, model.disc.law, *(fr or (None,))))(
+        x[tets], X[tets], pe, *(() if frames is None else (frames,)))
     return jnp.zeros_like(x).at[tets].add(fe)
 
 
@@ -170,8 +185,8 @@ class _Problem:
         def blocks(X, p):
             xt, Xt = self.x[tets], X[tets]
             fr = () if frames is None else (frames,)
-            fn = lambda Xe, xe, *f: _element_force(xe, Xe, dN, wq, p, law, *(f or (None,)))  # noqa: E731
-            return local_jacobians(fn, Xt, xt, *fr)
+            fn = lambda Xe, xe, pe, *f: _element_force(xe, Xe, dN, wq, pe, law, *(f or (None,)))  # noqa: E731
+            return local_jacobians(fn, Xt, xt, _per_element(p, len(tets)), *fr)
 
         self.residual = jax.jit(residual)
         self.blocks = jax.jit(blocks)
@@ -239,7 +254,7 @@ def unload(scene, params, *, t: float = 0.0, load_steps: int = 4, tol: float = 1
 
     ``scene``: a :class:`heartfem.Scene` (float64 is used whatever its dtype) with Pressure,
     NodalLoad and FixedNodes effects; held components keep their positions.  ``params``: θ of its
-    law.  An anisotropic law's fibre frames are the scene's, given on the loaded mesh (as a
+    law, scalars or one value per element (``(E,)`` leaves: a regional θ).  An anisotropic law's fibre frames are the scene's, given on the loaded mesh (as a
     rule-based or imaged field is): the law reads them pulled back through the deformation
     (``f₀ ∝ F⁻¹ f``), and a scene on the reference should use :func:`pulled_back_frames`.  Differentiable in θ (custom_jvp; jvp,
     jacfwd and grad); not jittable.  Raises :class:`UnloadingError` naming the load step where

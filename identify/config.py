@@ -241,14 +241,6 @@ class PhantomConfig(Strict):
     uptake: UptakeConfig = Field(default_factory=UptakeConfig)
     scanner: ScannerConfig = Field(default_factory=ScannerConfig)
 
-    @model_validator(mode="after")
-    def _stiff_defect_is_not_unloaded(self):
-        d = self.uptake.defect
-        if self.cycle.unloaded and d is not None and d.stiffness != 1.0:
-            raise ValueError("[cycle] unloaded = true takes one θ for the whole wall: a stiff defect "
-                             "([uptake.defect] stiffness ≠ 1) is not unloaded yet")
-        return self
-
     @classmethod
     def from_dict(cls, data: dict, source: str = "<config>") -> "PhantomConfig":
         return validated(cls, data, source, PhantomConfigError)
@@ -418,10 +410,11 @@ class FitConfig(Strict):
     output: OutputConfig = Field(default_factory=OutputConfig)
 
     @model_validator(mode="after")
-    def _regions_are_not_unloaded(self):
-        if self.forward.unloaded and self.fit.regions is not None:
-            raise ValueError("[fit] regions (per-tet θ) cannot run on an unloaded forward model yet: set "
-                             "[forward] unloaded = false or drop [fit] regions")
+    def _unloaded_regions_by_lm(self):
+        r = self.fit.regions
+        if self.forward.unloaded and r is not None and r.method != "lm":
+            raise ValueError(f"[fit] regions method = \"{r.method}\" (reverse mode under a jit) cannot run the "
+                             "unloaded reference's host solve: use method = \"lm\" or [forward] unloaded = false")
         return self
 
     @classmethod

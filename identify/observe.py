@@ -90,7 +90,7 @@ from .surfaces import LVAxis, Reconstruction
 
 __all__ = ["WAVE_PHASE", "WAVE_VALUE", "LOADS", "NUISANCES", "volume_waveform", "CycleSpec", "CycleModel", "Observation", "signed_distance",
            "TRI6_SPLIT", "surface_triangles",
-           "residuals", "residual_function", "correlation_inflation", "check_gates", "heart_frame"]
+           "residuals", "residual_function", "with_host_reference", "correlation_inflation", "check_gates", "heart_frame"]
 
 # Normalised systolic load over one R–R interval (phase, w): a clinical LV volume curve turned
 # upside down (w = 1 − (V − V_es)/(V_ed − V_es)): ejection to end-systole at 0.35, rapid filling
@@ -307,14 +307,12 @@ class CycleModel:
 
     def reference(self, params: Params):
         """The stress-free reference ``X (N, 3)`` [mm] of the mesh under the end-diastolic pressure for
-        θ = ``params`` (``spec.unloaded``; None otherwise): :func:`heartfem.unload` of the passive wall
+        θ = ``params`` (scalars or (E,) leaves; ``spec.unloaded``; None otherwise): :func:`heartfem.unload` of the passive wall
         (the mesh's law, its base held as in the beat), differentiable in θ (implicit-function
         theorem, a host solve: not jittable).  It does not depend on the nuisances: a tension scale k
         multiplies the moduli and EDP alike."""
         if not self.spec.unloaded:
             return None
-        if any(jnp.ndim(q) for q in params):
-            raise ValueError("CycleModel: the unloaded reference takes scalar θ (per-element θ is not unloaded yet)")
         return unload(self._ed_scene, self.law_params(params))
 
     def run(self, params: Params, nuisance=None, rr=None, reference=None) -> Trajectory:
@@ -568,16 +566,24 @@ def residual_function(model: CycleModel, huber: float | None = None, k: int = 6)
         obs, (mean, weight) = data  # a Gaussian prior on the nuisances' logs: rows weight · (z − mean)
         return jnp.concatenate([residuals(x, model, obs, huber, k), weight * (z[4:] - mean)])
 
+    return with_host_reference(model, fn, lambda z: Params(*jnp.exp(z[:4])))
+
+
+def with_host_reference(model: CycleModel, fn, theta_of):
+    """A residual function ``fn(z, data, reference=None)`` as the fit takes it, ``(z, data) → r``:
+    ``fn`` itself when the beat has no unloaded reference, else a function that solves the
+    reference of θ = ``theta_of(z)`` on the host (:meth:`CycleModel.reference`: not jittable,
+    differentiable) and runs the jitted ``fn`` with it — marked ``jittable = False`` for
+    :class:`identify.fit.Problem`.  Where unloading fails the residuals are NaN (a failed
+    simulation, which the optimiser rejects)."""
     if not model.spec.unloaded:
         return fn
-    # the unloaded reference is a host solve (heartfem.unload: not jittable, differentiable): it runs
-    # outside, the rest is jitted with the reference as an argument
     traced = jax.jit(fn)
 
     def unloaded(z, data):
         try:
-            X = model.reference(Params(*jnp.exp(z[:4])))
-        except UnloadingError:  # no stress-free reference at this θ: a failed simulation (NaN residuals)
+            X = model.reference(theta_of(z))
+        except UnloadingError:
             X = jnp.full(model.mesh.points.shape, jnp.nan)
         return traced(z, data, X)
 

@@ -31,7 +31,7 @@ import numpy as np
 from heartfem import Params
 
 from .fit import NAMES, SYMBOLS, Problem, laplace, levenberg_marquardt, optax_minimize
-from .observe import CycleModel, correlation_inflation, residuals
+from .observe import CycleModel, correlation_inflation, residuals, with_host_reference
 
 __all__ = ["regional_params", "regional_loss", "regional_residual_function", "fit_regional", "region_map",
            "element_uptake", "uptake_regions", "prior_weight", "true_regions", "fit_defect"]
@@ -68,11 +68,13 @@ def regional_residual_function(model: CycleModel, regions, field: str = "mu", hu
     if hit is not None and hit[0] is model:
         return hit[1]
 
-    def fn(z, data):
+    def traced(z, data, reference=None):
         obs, alpha = data
-        r = residuals(model.positions(regional_params(z, regions, field), nuisance), model, obs, huber)
-        return jnp.concatenate([r, jnp.sqrt(alpha) * z[4:]])
+        x = model.positions(regional_params(z, regions, field), nuisance, reference=reference)
+        return jnp.concatenate([residuals(x, model, obs, huber), jnp.sqrt(alpha) * z[4:]])
 
+    # an unloaded beat solves the reference of the regional θ on the host (identify.observe)
+    fn = with_host_reference(model, traced, lambda z: regional_params(z, regions, field))
     if len(_RESIDUAL_FNS) >= 8:
         _RESIDUAL_FNS.pop(next(iter(_RESIDUAL_FNS)))
     _RESIDUAL_FNS[key] = (model, fn)
@@ -154,6 +156,9 @@ def fit_regional(model: CycleModel, regions, obs, z0, *, alpha: float = 1.0, fie
     iterations, reason)."""
     import optax
 
+    if model.spec.unloaded:
+        raise ValueError("fit_regional: reverse mode under optax's jit cannot run the unloaded reference's host "
+                         "solve; fit the regions by Levenberg–Marquardt (fit_defect(method='lm'))")
     loss = regional_loss(model, regions, obs, alpha, field, huber, nuisance)
     opt = optax.lbfgs(linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=20))
     z, value, it, reason, _, _ = optax_minimize(loss, z0, opt, max_iter=max_iter, gtol=gtol, linesearch=True,

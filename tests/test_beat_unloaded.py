@@ -84,16 +84,17 @@ def test_the_fit_differentiates_through_the_reference_outside_a_jit(model):
 
 
 def test_configs_refuse_what_is_not_unloaded_yet():
-    """The keys reach the beat in scene units; the combinations not built yet are refused by name."""
-    from identify.config import FitConfig, FitConfigError, PhantomConfig, PhantomConfigError
+    """The keys reach the beat in scene units; the combination that cannot run (a jitted reverse-mode
+    regional fit through the host solve) is refused by name."""
+    from identify.config import FitConfig, FitConfigError, PhantomConfig
 
     fw = FitConfig.from_dict({"forward": {"unloaded": True, "edp": 10.0}}).forward.beat()
     assert fw["unloaded"] and fw["edp"] == pytest.approx(10.0 * MMHG)
     with pytest.raises(FitConfigError, match="forward.*load"):
         FitConfig.from_dict({"forward": {"unloaded": True, "load": "suction"}})
-    with pytest.raises(FitConfigError, match="regions"):
-        FitConfig.from_dict({"forward": {"unloaded": True}, "fit": {"regions": {"method": "lm"}}})
-    with pytest.raises(PhantomConfigError, match="stiff defect"):
-        PhantomConfig.from_dict({"cycle": {"unloaded": True}, "uptake": {"defect": {"stiffness": 3.0}}})
+    with pytest.raises(FitConfigError, match="regions method"):
+        FitConfig.from_dict({"forward": {"unloaded": True}, "fit": {"regions": {"method": "lbfgs"}}})
+    FitConfig.from_dict({"forward": {"unloaded": True}, "fit": {"regions": {"method": "lm"}}})
+    assert PhantomConfig.from_dict({"cycle": {"unloaded": True}, "uptake": {"defect": {"stiffness": 3.0}}}).cycle.unloaded
     with pytest.raises(ValueError, match="active"):
         CycleSpec(load="suction", unloaded=True)

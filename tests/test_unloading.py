@@ -128,3 +128,27 @@ def test_bdf2_runs_on_a_traced_reference_as_on_a_mesh_of_it(x64):
     da = jax.jvp(run_a, (th.C,), (1.0,))[1]
     db = jax.jvp(run_b, (th.C,), (1.0,))[1]
     assert float(jnp.abs(da - db).max()) < 1e-6 * float(jnp.abs(da).max())
+
+
+def test_a_regional_theta_unloads_per_element_and_reloads(x64):
+    """θ with one value per element: equal values are the scalar θ's reference; a stiffer half
+    moves less and the reference reloads to the loaded mesh under the same regional θ."""
+    mesh = _loaded(1)
+    scene = hf.Scene(mesh, LOADS, dtype="float64", damping=False)
+    E = mesh.n_tets
+    X0 = np.asarray(unload(scene, THETA))
+    same = hf.Params(jnp.full(E, THETA.lam), jnp.full(E, THETA.mu), 0.0, 0.0)
+    assert np.abs(np.asarray(unload(scene, same)) - X0).max() < 1e-10
+    stiff = mesh.points[mesh.tets].mean(axis=1)[:, 0] > 0  # the half-wall at x > 0, μ × 3
+    th = hf.Params(jnp.full(E, THETA.lam), jnp.where(jnp.asarray(stiff), 3.0, 1.0) * THETA.mu, 0.0, 0.0)
+    X = np.asarray(unload(scene, th))
+    assert np.abs(X - X0).max() > 0.1
+    from heartfem.stepping import simulate
+
+    ramp = (hf.FixedNodes("BASE"), hf.Pressure("ENDO", times=(0.0, 1.0), values=(0.0, 1e-3)))
+    model = hf.Scene(dataclasses.replace(mesh, points=X), ramp, dtype="float64",
+                     damping=False).compile(BDF2(inertia=False, tol=1e-11))
+    x = np.asarray(simulate(model, model.initial_state(), th, 0.5, 2).x[-1])  # BDF2 takes a regional θ
+    assert np.abs(x - mesh.points).max() < 1e-7
+    with pytest.raises(ValueError, match="one value per element"):
+        unload(scene, hf.Params(jnp.ones(E + 1), THETA.mu))
