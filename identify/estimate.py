@@ -29,6 +29,8 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
+from heartfem.circulation import MMHG
+
 from .fit import NAMES, SYMBOLS, FitResult, Problem, Uncertainty, laplace, levenberg_marquardt, multistart, spread_starts
 from .observe import CycleModel, Observation, correlation_inflation, residual_function
 
@@ -110,6 +112,15 @@ def fit_cycle(model: CycleModel, obs: Observation, theta0, *, method: str = "lm"
             "What the images determine: the motion fixes every stress relative to the cavity pressure (θ, T_max and "
             "R_p over p, C times p); the pressure alone sets their absolute scale, and its uncertainty "
             f"({100 * scale_sd:.0f} % log-sd, forward.pressure_sd) is in every interval.")
+        if spec.unloaded:
+            unc.statements.append(
+                f"The end-diastolic mesh is the wall loaded by EDP = {spec.edp / MMHG:.3g} mmHg (forward.edp): its "
+                "stress-free reference is recomputed for every θ.")
+        else:
+            unc.statements.append(
+                "The end-diastolic mesh is taken as stress-free (forward.unloaded = false): the wall stress of the "
+                "filling pressure is neglected (on the built-in patient it moves the gated surfaces 0.46 mm RMS, "
+                "docs/identify.md).")
     else:
         unc.statements.append(
             "What the images determine: θ / p_sys (the suction's amplitude is given, not measured); every stiffness "
