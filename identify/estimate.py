@@ -34,7 +34,13 @@ from heartfem.circulation import MMHG
 from .fit import NAMES, SYMBOLS, FitResult, Problem, Uncertainty, laplace, levenberg_marquardt, multistart, spread_starts
 from .observe import CycleModel, Observation, correlation_inflation, residual_function
 
-__all__ = ["CycleFit", "fit_cycle"]
+__all__ = ["CycleFit", "fit_cycle", "nuisance_of"]
+
+
+def nuisance_of(z) -> tuple | None:
+    """The beat's fitted nuisances ``exp(z[4:])`` (the active beat's T_max, R_p, C) of a log-parameter
+    vector, or None when z holds θ only (the suction)."""
+    return tuple(float(v) for v in np.exp(np.asarray(z, np.float64)[4:])) or None
 
 
 @dataclasses.dataclass

@@ -46,7 +46,7 @@ from .figures import fit_figure, loss_figure
 from .fit import NAMES, SYMBOLS
 from .formats import read_study, write_study, write_surfaces
 from .geometry import point_to_surface
-from .estimate import fit_cycle
+from .estimate import fit_cycle, nuisance_of
 from .observe import CycleModel, CycleSpec, Observation, check_gates, heart_frame
 from .phantom import cached_phantom
 from .regional import fit_defect, regional_params, true_regions
@@ -240,7 +240,7 @@ def _run_fit(cfg, dest, out, folder, progress, log, verbose) -> FitReport:
             say(f"    regional: iteration {it}: loss {loss:.5g}, θ = " + ", ".join(f"{v:.4g}" for v in np.exp(z)))
 
         regional = fit_defect(model_r, rec, axis, obs, best.z[:4], sigma=unc.sigma, inflation=infl,
-                              nuisance=tuple(np.exp(best.z[4:])) or None,
+                              nuisance=nuisance_of(best.z),
                               threshold=rc.threshold, field=rc.field, prior_sd=rc.prior_sd, method=rc.method,
                               huber=cfg.fit.huber, max_iter=rc.max_iter, truth=truth, regions=given,
                               progress=report_r)
@@ -383,7 +383,7 @@ def _write_outputs(out: Path, summary, cfg, model, axis, best, rec, obs, study) 
         theta = regional_params(jnp.asarray(z), np.asarray(reg["regions"], np.int32), reg["field"])
     else:
         theta = Params(*jnp.exp(jnp.asarray(best.z[:4])))
-    nuisance = tuple(np.exp(best.z[4:])) or None
+    nuisance = nuisance_of(best.z)
     x = np.asarray(model.positions(theta, nuisance, nan_if_failed=False))
     t = model.spec.gate_times
     xw = axis.to_world(x)
