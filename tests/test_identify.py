@@ -191,19 +191,22 @@ def test_identify_fit_end_to_end_small(tmp_path):
     from identify.cli import main
 
     cfg = tmp_path / "small.toml"
+    # as small as every stage still works on: an 8 × 4 × 1 phantom (168 tets) through 6 gates, a
+    # ~300-tet fit mesh (at 200 gmsh's coarsest tets fail the dihedral check), one BDF2 step per
+    # gate in the fit and one LM iteration of each fit (the job, not the estimate, is the subject)
     cfg.write_text(
-        'name = "small"\n[study.phantom]\nname = "small"\n[study.phantom.geometry]\nn_circ = 12\nn_long = 6\n'
-        'n_trans = 1\norder = 1\n[study.phantom.cycle]\nframes = 8\nsubsteps = 2\n[study.phantom.scanner]\nmatrix = 28\n'
+        'name = "small"\n[study.phantom]\nname = "small"\n[study.phantom.geometry]\nn_circ = 8\nn_long = 4\n'
+        'n_trans = 1\norder = 1\n[study.phantom.cycle]\nframes = 6\nsubsteps = 2\n[study.phantom.scanner]\nmatrix = 28\n'
         '[study.phantom.uptake.defect]\nstiffness = 3.0\n'
-        '[mesh]\nelements = 400\norder = 1\n[forward]\nsubsteps = 2\n[fit]\nstarts = 1\nmax_iter = 2\n'
-        'regions = { method = "lm", max_iter = 2 }\n')
+        '[mesh]\nelements = 300\norder = 1\n[forward]\nsubsteps = 1\n[fit]\nstarts = 1\nmax_iter = 1\n'
+        'regions = { method = "lm", max_iter = 1 }\n')
     out = tmp_path / "out"
     assert main(["fit", str(cfg), "--out", str(out), "--quiet"]) == 0
     s = json.loads((out / "summary.json").read_text())
     for key in ("estimate", "ci95", "true", "seconds", "n_frames", "loss"):
         assert key in s
     # θ and the contracting beat's nuisances, each with its truth from the phantom's config
-    assert s["n_frames"] == 8 and s["names"] == [*NAMES, "t_max", "R_p", "C"] and set(s["estimate"]) == set(s["names"])
+    assert s["n_frames"] == 6 and s["names"] == [*NAMES, "t_max", "R_p", "C"] and set(s["estimate"]) == set(s["names"])
     assert s["true"]["lam"] == pytest.approx(0.5) and s["true"]["t_max"] == pytest.approx(0.3)
     assert set(s["ci95"]) == set(s["names"])
     assert all(np.isfinite(v) and v > 0 for v in s["estimate"].values())
@@ -211,7 +214,7 @@ def test_identify_fit_end_to_end_small(tmp_path):
     for f in ("fitted.h5", "fitted.xdmf", "loss.png", "surfaces.png"):
         assert (out / f).stat().st_size > 0
     rec = hf.read_hdf5(out / "fitted.h5")
-    assert rec.traj.x.shape == (8, rec.mesh.n_nodes, 3)
+    assert rec.traj.x.shape == (6, rec.mesh.n_nodes, 3)
     assert rec.attrs["estimate"] == pytest.approx(s["estimate"])
     reg = s["regional"]  # the stiff defect: segmented from the images, its ratio fitted with an interval
     assert reg["true_ratio"] == pytest.approx(3.0) and 0 < reg["tets"]["defect"] < reg["tets"]["total"] // 2
