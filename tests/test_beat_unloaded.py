@@ -90,6 +90,10 @@ def test_configs_refuse_what_is_not_unloaded_yet():
 
     fw = FitConfig.from_dict({"forward": {"unloaded": True, "edp": 10.0}}).forward.beat()
     assert fw["unloaded"] and fw["edp"] == pytest.approx(10.0 * MMHG)
+    from identify.config import load_fit_config
+
+    shipped, _ = load_fit_config("configs/identify_unloaded.toml")  # the truth and the fit both unloaded
+    assert shipped.forward.unloaded and PhantomConfig.from_dict(shipped.study.phantom).cycle.unloaded
     with pytest.raises(FitConfigError, match="forward.*load"):
         FitConfig.from_dict({"forward": {"unloaded": True, "load": "suction"}})
     with pytest.raises(FitConfigError, match="regions method"):
