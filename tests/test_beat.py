@@ -19,13 +19,23 @@ from identify.phantom import lv_mesh
 
 THETA = (0.5, 0.02, 0.05, 1.25e-3)  # the built-in patient's λ, μ, φ, ψ [MPa, MPa·s]
 SPEC = CycleSpec(frames=8, substeps=4, t_max=0.3, tol=1e-9)
+TH = Params(*THETA)
+
+
+def _o0(f, *args):
+    """``f`` jitted and compiled for ``args`` with LLVM at optimisation level 0 (call it with any
+    arguments of the same shapes): these tests are compile-bound — a beat on 126 tets runs in 0.4 s
+    and compiles in 13 s — and level 0 compiles in about 60 % of the time; it computes the same
+    function (tests/test_identify.py's cohort script does the same).  For the programs a test
+    compiles anew; the fixture's model runs eagerly, so its calls share simulate's cache."""
+    return jax.jit(f).lower(*args).compile({"xla_backend_optimization_level": 0})
 
 
 @pytest.fixture(scope="module")
 def beat(x64):
     """The default beat on a 6 × 4 × 1 P1 LV (126 tets): the model, the run, the gate frames."""
     model = CycleModel(lv_mesh(n_circ=6, n_long=4, n_trans=1), SPEC)
-    run = model.run(Params(*THETA))
+    run = model.run(TH)  # (simulate's cache: model.run and model.positions of this model, eagerly, run it again)
     return model, run
 
 
@@ -91,10 +101,10 @@ def test_frames_are_gate_means(beat):
     a, b = gate_windows(SPEC.rr, SPEC.frames)
     np.testing.assert_allclose(np.asarray(model.frames_of(jnp.ones_like(jnp.asarray(t)))), 1.0, rtol=1e-12)
     np.testing.assert_allclose(np.asarray(model.frames_of(jnp.asarray(t))), 0.5 * (a + b), rtol=1e-12)
-    x = model.positions(Params(*THETA))
+    x = model.positions(TH)
     np.testing.assert_allclose(np.asarray(x), np.asarray(model.frames_of(run.x)), rtol=1e-12, atol=1e-12)
     snap = CycleModel(model.mesh, dataclasses.replace(SPEC, average=False))
-    xs = snap.positions(Params(*THETA))
+    xs = _o0(snap.positions, TH)(TH)
     np.testing.assert_allclose(np.asarray(xs), np.asarray(run.x)[:: SPEC.substeps][: SPEC.frames], atol=1e-9)
     assert float(jnp.abs(x - xs).max()) > 0.3  # a gate's mean is not its snapshot (mm)
 
@@ -110,17 +120,19 @@ def test_the_nuisances_enter_through_an_exact_scale_symmetry(beat):
                              R_aortic=k * spec.R_aortic, valve_width=k * spec.valve_width)
     a, b = CycleModel(model.mesh, spec), CycleModel(model.mesh, hi)
     nu = (spec.t_max, spec.R_p, spec.C)
-    xa = a.positions(Params(*THETA), nu)
-    xb = b.positions(Params(*(k * np.asarray(THETA))), (k * nu[0], k * nu[1], nu[2] / k))
+    th_k, nu_k = Params(*(k * np.asarray(THETA))), (k * nu[0], k * nu[1], nu[2] / k)
+    pos_a = _o0(a.positions, TH, nu)  # one executable for xa and xc
+    xa = pos_a(TH, nu)
+    xb = _o0(b.positions, th_k, nu_k)(th_k, nu_k)
     assert float(jnp.abs(xa - xa[:1]).max()) > 3.0
     np.testing.assert_allclose(np.asarray(xb), np.asarray(xa), atol=1e-6)
     # and the pressure does anchor the scale: the same stresses against the lower pressure move otherwise
-    xc = a.positions(Params(*(k * np.asarray(THETA))), (k * nu[0], k * nu[1], nu[2] / k))
+    xc = pos_a(th_k, nu_k)
     assert float(jnp.abs(xc - xa).max()) > 0.5
     # with inertia the symmetry is not exact (the mass does not scale): a model whose reference
     # tension is 20 % off the beat's moves by a negligible 0.01 mm more
     shifted = CycleModel(model.mesh, dataclasses.replace(SPEC, t_max=1.2 * SPEC.t_max))
-    gap = float(jnp.abs(model.positions(Params(*THETA), nu) - shifted.positions(Params(*THETA), nu)).max())
+    gap = float(jnp.abs(model.positions(TH, nu) - _o0(shifted.positions, TH, nu)(TH, nu)).max())
     assert gap < 0.05, gap
 
 
@@ -132,7 +144,7 @@ def test_the_positions_derivative_in_the_nuisances_matches_central_differences(b
         return model.positions(Params(*jnp.exp(z[:4])), tuple(jnp.exp(z[4:])))[3]
 
     e = jnp.zeros(7).at[5].set(1.0)  # R_p: seen only through the smooth aortic valve and the aorta
-    _, jv = jax.jvp(f, (z,), (e,))
+    jv = _o0(lambda z: jax.jvp(f, (z,), (e,))[1], z)(z)
     h = 1e-5
     fd = (f(z + h * e) - f(z - h * e)) / (2 * h)
     assert float(jnp.abs(jv).max()) > 1e-2
