@@ -133,6 +133,22 @@ def one_step(beat):
     return run
 
 
+@pytest.fixture(scope="module")
+def jac_step(one_step):
+    """jacfwd of ``one_step``'s observation in z, compiled once for all three phases (the case is
+    traced) with LLVM at optimisation level 0: the tangent test is compile-bound, and level 0
+    compiles in about half the time; it computes the same function."""
+    compiled = []
+
+    def jac(z, case):
+        if not compiled:
+            f = jax.jit(jax.jacfwd(lambda z, c: one_step(z, c)[1]))
+            compiled.append(f.lower(z, case).compile({"xla_backend_optimization_level": 0}))
+        return compiled[0](z, case)
+
+    return jac
+
+
 def _case(traj, phase):
     """The beat's state in the middle of its first run of ``phase``."""
     ph = np.asarray(traj.extra.phase)
@@ -144,14 +160,14 @@ def _case(traj, phase):
 
 
 @pytest.mark.parametrize("phase", ["ejection", "isovolumic contraction", "filling"])
-def test_bordered_tangent_matches_central_differences(beat, one_step, phase):
+def test_bordered_tangent_matches_central_differences(beat, one_step, jac_step, phase):
     """jacfwd of two steps (backward Euler, then BDF2) w.r.t. μ, R_p and C — through the bordered
     implicit-function rule — equals central differences, in each kind of row."""
     case = _case(beat[2], phase)
     z0 = jnp.log(jnp.array([TH.mu, WK.R_p, WK.C]))
     tr, y = one_step(z0, case)
     assert tr.message == "ok" and np.all(np.asarray(tr.extra.phase) == int(case[2]))
-    J = np.asarray(jax.jacfwd(lambda z: one_step(z, case)[1])(z0))
+    J = np.asarray(jac_step(z0, case))
     h = 1e-4
     for i in range(3):
         e = np.zeros(3)
