@@ -172,10 +172,18 @@ def test_an_energy_law_runs_an_lv_beat_under_bdf2():
     scene = hf.Scene(mesh, (hf.FixedNodes("BASE"), hf.Pressure("ENDO", times=(0, 50), values=(0, 2e-4))),
                      dtype="float64", law="holzapfel_ogden", fibres="lv")
     model = scene.compile(hf.BDF2())
-    traj = hf.simulate(model, model.initial_state(), th, 10.0, 6, 3)
+    # both programs compiled with LLVM at optimisation level 0: the test is compile-bound (6 BDF2
+    # steps on 216 tets), level 0 compiles in about half the time and computes the same function
+    o0 = {"xla_backend_optimization_level": 0}
+
+    def run(p):
+        return hf.simulate(model, model.initial_state(), p, 10.0, 6, 3)
+
+    traj = jax.jit(run).lower(th).compile(o0)(th)
     assert traj.message == "ok"
     assert hf.cavity_volume(mesh, points=traj.x[-1]) > 1.01 * hf.cavity_volume(mesh)
-    d = jax.jacfwd(lambda a: hf.simulate(model, model.initial_state(), th._replace(a=a), 10.0, 6, 3).x[-1])(th.a)
+    a = jnp.asarray(th.a)
+    d = jax.jit(jax.jacfwd(lambda a: run(th._replace(a=a)).x[-1])).lower(a).compile(o0)(a)
     assert np.all(np.isfinite(np.asarray(d))) and float(jnp.abs(d).max()) > 0
 
 
