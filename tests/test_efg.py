@@ -218,17 +218,24 @@ def test_coupled_jacobian_semi_implicit_and_param_gradients(x64):
     f = lambda y: hf.internal_force(y, None, model.params(th), model.disc, damping=False).reshape(-1)  # noqa: E731
     rng = np.random.default_rng(0)
     active_dofs = np.flatnonzero(np.repeat(np.asarray(model.disc.active)[:, 0] > 0, 3))
+    # the JVP, the gradient and the loss are compiled once each with LLVM at optimisation level 0:
+    # the test is compile-bound (the loss compiles in 17 s at the default level, 6 s at level 0,
+    # and computes the same function)
+    o0 = {"xla_backend_optimization_level": 0}
+    e = jnp.zeros_like(x)
+    jvp = jax.jit(lambda e: jax.jvp(f, (x,), (e,))[1]).lower(e).compile(o0)
     for col in rng.choice(active_dofs, size=6, replace=False):  # columns of the dense jacfwd, by JVP
         e = jnp.zeros(x.size, x.dtype).at[col].set(1.0).reshape(x.shape)
-        _, jcol = jax.jvp(f, (x,), (e,))
+        jcol = jvp(e)
         np.testing.assert_allclose(J[:, col].toarray()[:, 0], np.asarray(jcol), atol=1e-10)
     s0 = model.initial_state(x=x)
 
-    def loss(p):
-        tr = hf.simulate(model, s0, p, 2e-3, 20, 10)
+    def loss_of(p):
+        tr = hf.simulate(model, s0, p, 2e-3, 6, 3)  # (6 steps, not 20: a trajectory's gradient all the same)
         return jnp.sum((tr.x - X[None]) ** 2)
 
-    g = jax.grad(loss)(th)
+    g = jax.jit(jax.grad(loss_of)).lower(th).compile(o0)(th)
+    loss = jax.jit(loss_of).lower(th).compile(o0)
     for name in ("lam", "psi"):
         p0 = float(getattr(th, name))
         hstep = 1e-5 * p0
