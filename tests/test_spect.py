@@ -114,7 +114,9 @@ def test_psf_fwhm_and_activity_levels():
     assert np.allclose(a[z > 22], 0.05)  # above the open valve plane: background only
 
 
-def test_perfusion_defect_lowers_the_sector_counts():
+def test_perfusion_defect_lowers_the_sector_counts(study):
+    # (the study fixture first: an uptake defect leaves the motion alone, so this phantom reuses the
+    # fixture's simulated cycle from identify.phantom's motion cache instead of simulating it again)
     with _x64():
         st = make_phantom(SMALL.replace(uptake={"defect": {"factor": 0.3}}, scanner={"noise": False}))
     tr = st.truth
