@@ -250,7 +250,8 @@ from identify.fit import fit_cohort
 from identify.observe import CycleModel, CycleSpec, Observation, residual_function
 from identify.phantom import lv_mesh
 truth = np.array([0.01, 1.6e-3, 1.0e-3, 1.0e-4])
-model = CycleModel(lv_mesh(n_circ=8, n_long=4, n_trans=1), CycleSpec(frames=4, substeps=2, load="suction", average=False, p_sys=1.5e-4, tol=1e-10))
+# (a 6 × 3 × 1 LV, 90 tets, 3 gates and 2 iterations: the paths' agreement, not the estimate, is the subject)
+model = CycleModel(lv_mesh(n_circ=6, n_long=3, n_trans=1), CycleSpec(frames=3, substeps=2, load="suction", average=False, p_sys=1.5e-4, tol=1e-10))
 x = np.asarray(model.positions(hf.Params(*truth)))
 obs = Observation.from_positions(model, x)
 rng = np.random.default_rng(0)
@@ -260,8 +261,8 @@ fn = residual_function(model)
 z0 = np.log(truth * 1.2)
 mesh = jax.sharding.Mesh(np.array(jax.devices()), ("batch",))
 # a fixed number of iterations: every path is deterministic, so all must agree step by step
-a = fit_cohort(fn, datas, z0, max_iter=4)
-b = fit_cohort(fn, datas, z0, max_iter=4, mesh=mesh)
+a = fit_cohort(fn, datas, z0, max_iter=2)
+b = fit_cohort(fn, datas, z0, max_iter=2, mesh=mesh)
 err = max(float(np.abs(p.z - q.z).max()) for p, q in zip(a, b))
 assert err < 1e-9, err
 from identify.fit import Problem, levenberg_marquardt
@@ -282,7 +283,7 @@ def test_cohort_fit_vmap_sharded_and_one_by_one_agree_on_4_cpu_devices():
     import sys
 
     # the script is compile-bound (three executables of the cycle's derivatives, each run a few times
-    # on 168 tets): LLVM at optimisation level 0 compiles them faster and computes the same numbers
+    # on 90 tets): LLVM at optimisation level 0 compiles them faster and computes the same numbers
     flags = "--xla_force_host_platform_device_count=4 --xla_backend_optimization_level=0"
     env = {**os.environ, "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip(), "JAX_PLATFORMS": "cpu"}
     out = subprocess.run([sys.executable, "-c", _SHARDED_COHORT], env=env, capture_output=True, text=True, timeout=600)
