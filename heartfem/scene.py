@@ -130,11 +130,16 @@ class Model:
         inv = (1.0 / disc.mass)[:, None]
         self._inv_mass = inv if disc.active is None else inv * disc.active
 
-    def with_disc(self, disc: Discretization) -> "Model":
+    #: whether :attr:`disc` is another discretization than the compiled one (:meth:`with_disc`)
+    other_disc = False
+
+    def with_disc(self, disc: Discretization, other: bool = True) -> "Model":
         """A view of this model running on another (traced) discretization of the same shapes —
-        how a moved EFG patch reuses the compiled step."""
+        how a moved EFG patch reuses the compiled step, and how BDF2 runs another reference
+        geometry.  ``other`` False: ``disc`` is this model's own, passed as a traced argument."""
         view = copy.copy(self)
         view._use(disc)
+        view.other_disc = bool(other)
         return view
 
     def place_patch(self, centre):

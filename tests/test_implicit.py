@@ -164,14 +164,15 @@ def test_bdf2_in_chunks_is_one_run(loaded):
 
 
 def test_newton_failure_is_reported_without_the_monitor_and_disc_is_refused(loaded):
-    """monitor=False keeps the steps' own result code (NOT_CONVERGED); BDF2, bound to its model's
-    discretization, refuses another one instead of ignoring it."""
+    """monitor=False keeps the steps' own result code (NOT_CONVERGED); BDF2 steps another reference
+    of its mesh (tests/test_unloading.py) but refuses a discretization with another mass, which its
+    bound mass matrix would ignore."""
     model = _column([hf.Gravity((0.0, 0.0, -400.0))], damping=False, integrator=BDF2(inertia=False, max_iter=1))
     for monitor in (True, False):
         res = hf.simulate(model, model.initial_state(), THETA, 0.1, 4, 1, monitor=monitor)
         assert int(res.reason) == NOT_CONVERGED and int(res.first_bad) == 1, monitor
     other = dataclasses.replace(loaded.disc, mass=2.0 * loaded.disc.mass)
-    with pytest.raises(ValueError, match="own discretization"):
+    with pytest.raises(ValueError, match="bound one's mass"):
         hf.simulate(loaded, loaded.initial_state(), THETA, 0.01, 2, 1, disc=other)
 
 

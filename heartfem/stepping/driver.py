@@ -193,18 +193,23 @@ def simulate(model, state0: State, params, dt, n_steps: int, save_every: int = 1
     # θ, Δt and t0 as arrays of the model dtype before the jit: Python floats and NumPy scalars
     # then share one executable
     params, dt, t0 = model.params(params), jnp.asarray(dt, model.dtype), jnp.asarray(t0, model.dtype)
+    other = disc is not None and disc is not model.disc  # decided here: inside the jit every disc is traced
+    if other and hasattr(model.integrator, "check_disc"):
+        model.integrator.check_disc(disc)
     traj, solver = _simulate(model, state0, params, dt, n_steps, save_every, t0, checkpoint, monitor,
-                             model.disc if disc is None else disc, solver_state, return_solver_state)
+                             model.disc if disc is None else disc, solver_state, return_solver_state, other)
     return (traj, solver) if return_solver_state else traj
 
 
 @functools.partial(jax.jit, static_argnames=("model", "n_steps", "save_every", "checkpoint", "monitor",
-                                             "return_solver_state"))
+                                             "return_solver_state", "other"))
 def _simulate(model, state0, params, dt, n_steps, save_every=1, t0=0.0, checkpoint=False, monitor=True, disc=None,
-              solver_state=None, return_solver_state=False):
+              solver_state=None, return_solver_state=False, other=False):
     # the discretization is an argument, not a constant folded into the program: XLA compiles
-    # much faster, and a moved EFG patch (same shapes) hits the cache
-    model = model.with_disc(disc)
+    # much faster, and a moved EFG patch (same shapes) hits the cache. ``other``: it is not the
+    # model's own (another reference geometry), which an integrator bound to its model's
+    # discretization (BDF2) then reads instead of its own
+    model = model.with_disc(disc, other=other)
     integ = model.integrator
     dt = jnp.asarray(dt, model.dtype)
     params = model.params(params)

@@ -334,13 +334,21 @@ class _BoundBDF2(Integrator):
         """θ, or θ with the (traced) reference geometry of ``model``'s discretization when it is not
         the bound one (another reference of the same mesh: :func:`heartfem.reference_discretization`)
         — carried with θ through the solves, so their implicit derivatives reach it."""
-        disc, own = model.disc, self.model.disc
-        if disc is own:
+        disc = model.disc
+        if disc is self.model.disc or not model.other_disc:
             return params
+        return _Reference(params, tuple(disc.grads), tuple(disc.weights), tuple(disc.frames))
+
+    def check_disc(self, disc) -> None:
+        """Refuse (``ValueError``) a discretization this BDF2 cannot step in place of its own: other
+        supports or formulation, or another mass (its mass matrix and tangent blocks are bound)."""
+        own = self.model.disc
         if [np.shape(a) for a in disc.supports] != [np.shape(a) for a in own.supports] or disc.nodal is not None:
             raise ValueError("BDF2: another discretization must have the bound one's supports (another reference "
                              "of the same mesh)")
-        return _Reference(params, tuple(disc.grads), tuple(disc.weights), tuple(disc.frames))
+        if disc.mass is not own.mass:
+            raise ValueError("BDF2: another discretization must keep the bound one's mass (the same array: "
+                             "heartfem.reference_discretization changes the reference geometry only)")
 
     def _split(self, p):
         """``(θ, discretization)`` of a solve's parameters (:meth:`_with_reference`)."""
