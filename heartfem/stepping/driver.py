@@ -193,8 +193,11 @@ def simulate(model, state0: State, params, dt, n_steps: int, save_every: int = 1
     # θ, Δt and t0 as arrays of the model dtype before the jit: Python floats and NumPy scalars
     # then share one executable
     params, dt, t0 = model.params(params), jnp.asarray(dt, model.dtype), jnp.asarray(t0, model.dtype)
-    other = disc is not None and disc is not model.disc  # decided here: inside the jit every disc is traced
-    if other and hasattr(model.integrator, "check_disc"):
+    # another discretization than the model's own, for an integrator bound to its own (BDF2), decided
+    # here: inside the jit every disc is traced. The explicit schemes read whichever they are given,
+    # and a moved EFG patch must not recompile
+    other = disc is not None and disc is not model.disc and hasattr(model.integrator, "check_disc")
+    if other:
         model.integrator.check_disc(disc)
     traj, solver = _simulate(model, state0, params, dt, n_steps, save_every, t0, checkpoint, monitor,
                              model.disc if disc is None else disc, solver_state, return_solver_state, other)
