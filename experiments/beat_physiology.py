@@ -94,7 +94,7 @@ def _beat(cfg: Config, ctx) -> dict:
                      base=cy.base, tol=1e-9, **{**cy.beat(), "unloaded": cfg.unloaded})
     model = CycleModel(mesh, spec)
     theta = hf.Params(m.lam, m.mu, m.phi, m.psi)
-    extra = {}
+    extra, X = {}, None
     if cfg.unloaded:
         tic = time.perf_counter()
         X = np.asarray(model.reference(theta))
@@ -102,7 +102,7 @@ def _beat(cfg: Config, ctx) -> dict:
         extra = {"reference_mm": {"max": float(d.max()), "rms": float(np.sqrt(np.mean(d**2)))},
                  "unload_s": time.perf_counter() - tic, "edp_mmhg": spec.edp / circ.MMHG}
     tic = time.perf_counter()
-    res = model.run(theta)
+    res = model.run(theta, reference=X)  # the reference above, not solved again
     model.check(res)
     seconds = time.perf_counter() - tic
     rec = res.extra

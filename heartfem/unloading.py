@@ -108,6 +108,22 @@ def reference_force(model, x, X, params):
     return jnp.zeros_like(x).at[tets].add(fe)
 
 
+def _reference_gradients(X, tets, dN):
+    """``(∇_X N (E, n, K, 3), det J (E, n))`` of the elements ``tets`` at the reference ``X (N, 3)``
+    (NumPy or JAX): ``J = Σ_k X_k ⊗ ∂N_k/∂ξ``, ``∇N = J⁻ᵀ ∂N/∂ξ`` at the rule's points ``dN (n, K, 3)``."""
+    xp = jnp if isinstance(X, jax.Array) else np
+    J = xp.einsum("eki,nkj->enij", X[tets], dN)  # ∂X/∂ξ
+    return xp.einsum("enji,nkj->enki", xp.linalg.inv(J), dN), xp.linalg.det(J)
+
+
+def _frames_at(x, grad, tets, frames):
+    """``frames (Q, 3, 3)`` given on the positions ``x`` pulled back to the reference whose gradients
+    are ``grad (E, n, K, 3)``: through ``F = Σ_k x_k ⊗ ∇_X N_k`` per point (:func:`_pull_back`)."""
+    xp = jnp if isinstance(grad, jax.Array) else np
+    F = xp.einsum("eki,enkj->enij", x[tets], grad).reshape(-1, 3, 3)
+    return _pull_back(F, frames)
+
+
 def reference_discretization(model, X):
     """``model``'s discretization with the reference geometry ``X (N, 3)`` [length] in place of its
     mesh's points — traced (``X`` may be a tracer: the unloaded reference of θ), the connectivity,
@@ -126,17 +142,14 @@ def reference_discretization(model, X):
     if len(disc.supports) != 1 or disc.weights[0].shape[0] != n * len(tets):
         raise ValueError("reference_discretization: expected one quadrature group of the mesh's tets")
     X = jnp.asarray(X)
-    dN, wq = jnp.asarray(dN, X.dtype), jnp.asarray(wq, X.dtype)
-    J = jnp.einsum("eki,nkj->enij", X[tets], dN)  # ∂X/∂ξ (E, n, 3, 3)
-    grad = jnp.einsum("enji,nkj->enki", jnp.linalg.inv(J), dN)  # ∇_X N (E, n, K, 3)
-    w = (wq[None, :] * jnp.linalg.det(J) / 6.0).reshape(-1)
-    grad = grad.reshape(-1, tets.shape[1], 3)
+    grad, det = _reference_gradients(X, tets, jnp.asarray(dN, X.dtype))
+    w = (jnp.asarray(wq, X.dtype)[None, :] * det / 6.0).reshape(-1)
     frames = disc.frames
     if frames:
         x = jnp.asarray(model.mesh.points, X.dtype)
-        F = jnp.einsum("qki,qkj->qij", x[jnp.asarray(disc.supports[0])], grad)
-        frames = (_pull_back(F, jnp.asarray(frames[0], X.dtype)),)
+        frames = (_frames_at(x, grad, tets, jnp.asarray(frames[0], X.dtype)),)
     dt = disc.dtype
+    grad = grad.reshape(-1, tets.shape[1], 3)
     return dataclasses.replace(disc, grads=(grad.astype(dt),), weights=(w.astype(dt),), native=None, native_groups=(),
                                frames=tuple(f.astype(dt) for f in frames))
 
@@ -239,13 +252,9 @@ def pulled_back_frames(scene, X) -> np.ndarray:
     if frames is None:
         raise ValueError("pulled_back_frames: the scene has no fibre frames (Scene(fibres=...))")
     mesh = model.mesh
-    dN, _ = _reference_rule(mesh)
-    Xe = np.asarray(X, np.float64)[np.asarray(mesh.tets)]
-    xe = np.asarray(mesh.points, np.float64)[np.asarray(mesh.tets)]
-    J = np.einsum("eki,nkj->enij", Xe, dN)  # ∂X/∂ξ
-    grad = np.einsum("enji,nkj->enki", np.linalg.inv(J), dN)  # ∇_X N
-    F = np.einsum("eki,enkj->enij", xe, grad).reshape(-1, 3, 3)
-    return np.asarray(_pull_back(F, np.asarray(frames, np.float64)))
+    tets = np.asarray(mesh.tets)
+    grad, _ = _reference_gradients(np.asarray(X, np.float64), tets, _reference_rule(mesh)[0])
+    return np.asarray(_frames_at(np.asarray(mesh.points, np.float64), grad, tets, np.asarray(frames, np.float64)))
 
 
 def unload(scene, params, *, t: float = 0.0, load_steps: int = 4, tol: float = 1e-9, max_iter: int = 25):

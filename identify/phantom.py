@@ -237,8 +237,9 @@ def gated_cycle(mesh: TetMesh, params, spec: CycleSpec | None = None, *, beats: 
     rng = np.random.default_rng(seed)
     rrs = rr * (1.0 + rr_sd * rng.standard_normal(beats)) if rr_sd > 0 else np.full(beats, rr)
     means, pressures, volumes, subs, iters = [], [], [], [], []
+    X = cm.reference(params)  # the unloaded reference (spec.unloaded; else None): one per θ, not per beat
     for rr_b in rrs:
-        res = cm.run(params, rr=float(rr_b))
+        res = cm.run(params, rr=float(rr_b), reference=X)
         cm.check(res)
         xs = np.asarray(res.x, np.float64)
         iters.append(int(np.asarray(res.iterations).max()))

@@ -171,7 +171,9 @@ def simulate(model, state0: State, params, dt, n_steps: int, save_every: int = 1
     so a blow-up never runs on to NaN silently.
 
     ``disc``: run on this discretization instead of the model's own (traced; same shapes), e.g. a
-    moved EFG patch (:meth:`Model.place_patch`) — no recompilation.
+    moved EFG patch (:meth:`Model.place_patch`) — no recompilation — or another reference geometry
+    of the mesh (:func:`heartfem.reference_discretization`; BDF2 refuses other supports or another
+    mass by name).
 
     ``solver_state``: start from this solver state (the one a previous run handed back) instead of
     the integrator's ``init``; ``return_solver_state=True`` returns ``(trajectory, solver_state)``
@@ -182,9 +184,6 @@ def simulate(model, state0: State, params, dt, n_steps: int, save_every: int = 1
     that would not fit in memory (:class:`heartfem.resources.ResourceError`).  Traced Δt and θ
     (under ``jit``, ``vmap``, ``grad``, ``jacfwd``) are not checked.
     """
-    if disc is not None and disc is not model.disc and not getattr(model.integrator, "traces_disc", True):
-        raise ValueError(f"the {model.integrator.name} integrator runs on its model's own discretization "
-                         "(it is bound to it); compile a model of the scene you want instead of passing disc=")
     if n_steps < 1 or save_every < 1 or n_steps % save_every:
         raise ValueError(f"n_steps ({n_steps}) must be a positive multiple of save_every ({save_every})")
     check_step(dt, "simulate")

@@ -258,7 +258,6 @@ class _BoundBDF2(Integrator):
     the effects' local terms; the :class:`~heartfem.stepping.driver.Integrator` steps."""
 
     carries_state = True  # the BDF2 history and the chord matrix
-    traces_disc = True  # residual and tangent read the discretization of the model it steps (same supports)
 
     def __init__(self, spec: BDF2, model):
         if model.patch is not None:
