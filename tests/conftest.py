@@ -7,16 +7,36 @@ import jax
 import numpy as np
 import pytest
 
+from heartfem.app.schema import x64 as float64
+
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
 
 @pytest.fixture
 def x64():
     """Enable float64 for one test and restore the previous setting afterwards."""
-    old = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", True)
-    yield
-    jax.config.update("jax_enable_x64", old)
+    with float64(True):
+        yield
+
+
+@pytest.fixture(scope="module")
+def x64_module():
+    """float64 for a whole module (its module-scoped fixtures build float64 models), restored after."""
+    with float64(True):
+        yield
+
+
+@pytest.fixture(scope="session")
+def compile_o0():
+    """``compile_o0(f, *args)``: ``f`` jitted and compiled for ``args`` with LLVM at optimisation
+    level 0 (call the result with any arguments of the same shapes).  For compile-bound tests —
+    long time-stepping programs on tiny meshes — level 0 compiles in about half the time and
+    computes the same function (tests/test_identify.py's cohort script sets the same level)."""
+
+    def compile_(f, *args):
+        return jax.jit(f).lower(*args).compile({"xla_backend_optimization_level": 0})
+
+    return compile_
 
 
 @pytest.fixture

@@ -22,29 +22,12 @@ SPEC = CycleSpec(frames=8, substeps=4, t_max=0.3, tol=1e-9)
 TH = Params(*THETA)
 
 
-def _o0(f, *args):
-    """``f`` jitted and compiled for ``args`` with LLVM at optimisation level 0 (call it with any
-    arguments of the same shapes): these tests are compile-bound — a beat on 126 tets runs in 0.4 s
-    and compiles in 13 s — and level 0 compiles in about 60 % of the time; it computes the same
-    function (tests/test_identify.py's cohort script does the same).  For the programs a test
-    compiles anew; the fixture's model runs eagerly, so its calls share simulate's cache."""
-    return jax.jit(f).lower(*args).compile({"xla_backend_optimization_level": 0})
-
-
 @pytest.fixture(scope="module")
-def beat(x64):
+def beat(x64_module):
     """The default beat on a 6 × 4 × 1 P1 LV (126 tets): the model, the run, the gate frames."""
     model = CycleModel(lv_mesh(n_circ=6, n_long=4, n_trans=1), SPEC)
     run = model.run(TH)  # (simulate's cache: model.run and model.positions of this model, eagerly, run it again)
     return model, run
-
-
-@pytest.fixture(scope="module")
-def x64():
-    old = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", True)
-    yield
-    jax.config.update("jax_enable_x64", old)
 
 
 def test_the_beat_contracts_ejects_relaxes_and_refills(beat):
@@ -93,7 +76,7 @@ def test_the_windkessel_takes_the_ejected_volume(beat):
     assert V[-1] - V[0] == pytest.approx(inflow - out, abs=0.01 * out)
 
 
-def test_frames_are_gate_means(beat):
+def test_frames_are_gate_means(beat, compile_o0):
     """A constant gives itself, a linear motion its window's midpoint (the model's window weights)."""
     model, run = beat
     t = np.asarray(run.t)
@@ -104,12 +87,12 @@ def test_frames_are_gate_means(beat):
     x = model.positions(TH)
     np.testing.assert_allclose(np.asarray(x), np.asarray(model.frames_of(run.x)), rtol=1e-12, atol=1e-12)
     snap = CycleModel(model.mesh, dataclasses.replace(SPEC, average=False))
-    xs = _o0(snap.positions, TH)(TH)
+    xs = compile_o0(snap.positions, TH)(TH)
     np.testing.assert_allclose(np.asarray(xs), np.asarray(run.x)[:: SPEC.substeps][: SPEC.frames], atol=1e-9)
     assert float(jnp.abs(x - xs).max()) > 0.3  # a gate's mean is not its snapshot (mm)
 
 
-def test_the_nuisances_enter_through_an_exact_scale_symmetry(beat):
+def test_the_nuisances_enter_through_an_exact_scale_symmetry(beat, compile_o0):
     """The beat with every stress × 2 (θ, T_max, the pressures; R × 2, C / 2) moves the same: the
     model's T_max nuisance (run at its own reference tension) is that symmetry. Inertia breaks it,
     so the check runs quasi-statically."""
@@ -121,9 +104,9 @@ def test_the_nuisances_enter_through_an_exact_scale_symmetry(beat):
     a, b = CycleModel(model.mesh, spec), CycleModel(model.mesh, hi)
     nu = (spec.t_max, spec.R_p, spec.C)
     th_k, nu_k = Params(*(k * np.asarray(THETA))), (k * nu[0], k * nu[1], nu[2] / k)
-    pos_a = _o0(a.positions, TH, nu)  # one executable for xa and xc
+    pos_a = compile_o0(a.positions, TH, nu)  # one executable for xa and xc
     xa = pos_a(TH, nu)
-    xb = _o0(b.positions, th_k, nu_k)(th_k, nu_k)
+    xb = compile_o0(b.positions, th_k, nu_k)(th_k, nu_k)
     assert float(jnp.abs(xa - xa[:1]).max()) > 3.0
     np.testing.assert_allclose(np.asarray(xb), np.asarray(xa), atol=1e-6)
     # and the pressure does anchor the scale: the same stresses against the lower pressure move otherwise
@@ -132,11 +115,11 @@ def test_the_nuisances_enter_through_an_exact_scale_symmetry(beat):
     # with inertia the symmetry is not exact (the mass does not scale): a model whose reference
     # tension is 20 % off the beat's moves by a negligible 0.01 mm more
     shifted = CycleModel(model.mesh, dataclasses.replace(SPEC, t_max=1.2 * SPEC.t_max))
-    gap = float(jnp.abs(model.positions(TH, nu) - _o0(shifted.positions, TH, nu)(TH, nu)).max())
+    gap = float(jnp.abs(model.positions(TH, nu) - compile_o0(shifted.positions, TH, nu)(TH, nu)).max())
     assert gap < 0.05, gap
 
 
-def test_the_positions_derivative_in_the_nuisances_matches_central_differences(beat):
+def test_the_positions_derivative_in_the_nuisances_matches_central_differences(beat, compile_o0):
     model, _ = beat
     z = jnp.log(jnp.asarray([*THETA, SPEC.t_max, SPEC.R_p, SPEC.C]))
 
@@ -144,7 +127,7 @@ def test_the_positions_derivative_in_the_nuisances_matches_central_differences(b
         return model.positions(Params(*jnp.exp(z[:4])), tuple(jnp.exp(z[4:])))[3]
 
     e = jnp.zeros(7).at[5].set(1.0)  # R_p: seen only through the smooth aortic valve and the aorta
-    jv = _o0(lambda z: jax.jvp(f, (z,), (e,))[1], z)(z)
+    jv = compile_o0(lambda z: jax.jvp(f, (z,), (e,))[1], z)(z)
     h = 1e-5
     fd = (f(z + h * e) - f(z - h * e)) / (2 * h)
     assert float(jnp.abs(jv).max()) > 1e-2

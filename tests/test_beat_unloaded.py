@@ -4,7 +4,6 @@ starts there in equilibrium — differentiably, so θ's derivative sees the refe
 
 import dataclasses
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -24,15 +23,7 @@ SPEC = CycleSpec(frames=4, substeps=2, unloaded=True, edp=8.0 * MMHG, onset=0.25
 
 
 @pytest.fixture(scope="module")
-def x64():
-    old = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", True)
-    yield
-    jax.config.update("jax_enable_x64", old)
-
-
-@pytest.fixture(scope="module")
-def model(x64):
+def model(x64_module):
     return CycleModel(lv_mesh(n_circ=6, n_long=4, n_trans=1), SPEC)
 
 

@@ -134,7 +134,7 @@ def one_step(beat):
 
 
 @pytest.fixture(scope="module")
-def jac_step(one_step):
+def jac_step(one_step, compile_o0):
     """jacfwd of ``one_step``'s observation in z, compiled once for all three phases (the case is
     traced) with LLVM at optimisation level 0: the tangent test is compile-bound, and level 0
     compiles in about half the time; it computes the same function."""
@@ -142,8 +142,7 @@ def jac_step(one_step):
 
     def jac(z, case):
         if not compiled:
-            f = jax.jit(jax.jacfwd(lambda z, c: one_step(z, c)[1]))
-            compiled.append(f.lower(z, case).compile({"xla_backend_optimization_level": 0}))
+            compiled.append(compile_o0(jax.jacfwd(lambda z, c: one_step(z, c)[1]), z, case))
         return compiled[0](z, case)
 
     return jac

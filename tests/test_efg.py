@@ -206,7 +206,7 @@ def test_moving_the_patch_reuses_the_compiled_step_and_round_trips_fields(x64, r
 
 
 @pytest.mark.slow
-def test_coupled_jacobian_semi_implicit_and_param_gradients(x64):
+def test_coupled_jacobian_semi_implicit_and_param_gradients(x64, compile_o0):
     from heartfem.jacobian import disc_force_jacobian
 
     mesh, model = _coupled_model(damping=True, effects=(hf.FixedNodes("bottom"),), integrator="semi_implicit",
@@ -221,9 +221,8 @@ def test_coupled_jacobian_semi_implicit_and_param_gradients(x64):
     # the JVP, the gradient and the loss are compiled once each with LLVM at optimisation level 0:
     # the test is compile-bound (the loss compiles in 17 s at the default level, 6 s at level 0,
     # and computes the same function)
-    o0 = {"xla_backend_optimization_level": 0}
     e = jnp.zeros_like(x)
-    jvp = jax.jit(lambda e: jax.jvp(f, (x,), (e,))[1]).lower(e).compile(o0)
+    jvp = compile_o0(lambda e: jax.jvp(f, (x,), (e,))[1], e)
     for col in rng.choice(active_dofs, size=6, replace=False):  # columns of the dense jacfwd, by JVP
         e = jnp.zeros(x.size, x.dtype).at[col].set(1.0).reshape(x.shape)
         jcol = jvp(e)
@@ -234,8 +233,8 @@ def test_coupled_jacobian_semi_implicit_and_param_gradients(x64):
         tr = hf.simulate(model, s0, p, 2e-3, 6, 3)  # (6 steps, not 20: a trajectory's gradient all the same)
         return jnp.sum((tr.x - X[None]) ** 2)
 
-    g = jax.jit(jax.grad(loss_of)).lower(th).compile(o0)(th)
-    loss = jax.jit(loss_of).lower(th).compile(o0)
+    g = compile_o0(jax.grad(loss_of), th)(th)
+    loss = compile_o0(loss_of, th)
     for name in ("lam", "psi"):
         p0 = float(getattr(th, name))
         hstep = 1e-5 * p0

@@ -28,14 +28,6 @@ def _run(model, params, dt, n_steps, save_every):
     return hf.simulate(model, model.initial_state(), params, dt, n_steps, save_every)
 
 
-def _o0(f, *args):
-    """``f`` jitted and compiled for ``args`` with LLVM at optimisation level 0: the derivative test is
-    compile-bound (three executables of 12 BDF2 steps on a 24-tet column), and level 0 compiles them
-    in about half the time; it computes the same function (tests/test_identify.py's cohort script
-    does the same)."""
-    return jax.jit(f).lower(*args).compile({"xla_backend_optimization_level": 0})
-
-
 def _loads():
     mesh = hf.shapes.column(1)
     top = np.flatnonzero(np.isclose(mesh.points[:, 2], mesh.points[:, 2].max()))
@@ -95,15 +87,15 @@ def test_backward_euler_is_first_order(loaded, reference):
 
 
 @pytest.mark.slow
-def test_jacfwd_and_grad_match_finite_differences(loaded):
+def test_jacfwd_and_grad_match_finite_differences(loaded, compile_o0):
     X = loaded.mesh.points
 
     def obs(z):
         return (_run(loaded, hf.Params(*jnp.exp(z)), 0.01, 12, 4).x[1:] - X[None]).reshape(-1)
 
     z0 = jnp.log(jnp.array(THETA))
-    J = np.asarray(_o0(jax.jacfwd(obs), z0)(z0))
-    f = _o0(obs, z0)
+    J = np.asarray(compile_o0(jax.jacfwd(obs), z0)(z0))
+    f = compile_o0(obs, z0)
     h = 1e-5
     for k in range(4):
         e = np.zeros(4)
@@ -113,7 +105,7 @@ def test_jacfwd_and_grad_match_finite_differences(loaded):
     assert np.abs(J).min(axis=0).max() >= 0 and np.all(np.abs(J).max(axis=0) > 0)  # every θ moves it
     # reverse mode goes through the same tangent rule (custom_linear_solve transposes the solve)
     w = np.random.default_rng(0).normal(size=J.shape[0])
-    g = _o0(jax.grad(lambda z: jnp.dot(obs(z), w)), z0)(z0)
+    g = compile_o0(jax.grad(lambda z: jnp.dot(obs(z), w)), z0)(z0)
     assert np.allclose(np.asarray(g), J.T @ w, rtol=1e-8, atol=1e-12)
 
 

@@ -104,13 +104,6 @@ def test_new_params_or_dt_do_not_recompile(x64):
     assert hf.simulate._cache_size() == n + 1
 
 
-def _o0(f, *args):
-    """``f`` jitted and compiled for ``args`` with LLVM at optimisation level 0: the gradient test is
-    compile-bound (four executables of 150 steps on a 24-tet column), and level 0 compiles them in
-    half the time; it computes the same function (tests/test_identify.py's cohort script does the same)."""
-    return jax.jit(f).lower(*args).compile({"xla_backend_optimization_level": 0})
-
-
 def _loss_factory(model, s0, n_steps=150, save_every=30, checkpoint=False):
     def loss(th):
         tr = hf.simulate(model, s0, th, 2e-3, n_steps, save_every, checkpoint=checkpoint)
@@ -121,14 +114,16 @@ def _loss_factory(model, s0, n_steps=150, save_every=30, checkpoint=False):
 
 @pytest.mark.parametrize("integrator", ["symplectic", "semi_implicit"])
 @pytest.mark.slow
-def test_trajectory_gradient_matches_finite_differences(x64, integrator):
+def test_trajectory_gradient_matches_finite_differences(x64, integrator, compile_o0):
     mesh, model = _column_model(integrator, damping=True)
     s0 = _perturbed(model, mesh)
     th = hf.Params(250.0, 100.0, 0.5, 0.3)
-    loss = _o0(_loss_factory(model, s0), th)  # one executable for all eight differences
-    g = _o0(jax.grad(_loss_factory(model, s0)), th)(th)
-    jf = _o0(jax.jacfwd(_loss_factory(model, s0)), th)(th)
-    gc = _o0(jax.grad(_loss_factory(model, s0, checkpoint=True)), th)(th)
+    # the gradient test is compile-bound (four executables of 150 steps on a 24-tet column): each is
+    # compiled once at optimisation level 0, one executable for all eight differences
+    loss = compile_o0(_loss_factory(model, s0), th)
+    g = compile_o0(jax.grad(_loss_factory(model, s0)), th)(th)
+    jf = compile_o0(jax.jacfwd(_loss_factory(model, s0)), th)(th)
+    gc = compile_o0(jax.grad(_loss_factory(model, s0, checkpoint=True)), th)(th)
     for i, name in enumerate(hf.Params._fields):
         p = float(th[i])
         h = 1e-5 * p

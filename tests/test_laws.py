@@ -163,7 +163,7 @@ def test_bad_frames_and_missing_fibres_are_refused():
         hf.Scene(mesh, (), law="guccione", dtype="float64", fibres=np.tile(np.eye(3), (3, 1, 1))).compile()
 
 
-def test_an_energy_law_runs_an_lv_beat_under_bdf2():
+def test_an_energy_law_runs_an_lv_beat_under_bdf2(compile_o0):
     """The pressurised LV with the Holzapfel–Ogden law and rule-based fibres, BDF2 through the
     one driver: it converges, inflates, and the jacfwd derivative w.r.t. θ is finite."""
     mesh = hf.shapes.lv_ellipsoid(n_circ=8, n_long=5, n_trans=1)
@@ -174,16 +174,14 @@ def test_an_energy_law_runs_an_lv_beat_under_bdf2():
     model = scene.compile(hf.BDF2())
     # both programs compiled with LLVM at optimisation level 0: the test is compile-bound (6 BDF2
     # steps on 216 tets), level 0 compiles in about half the time and computes the same function
-    o0 = {"xla_backend_optimization_level": 0}
-
     def run(p):
         return hf.simulate(model, model.initial_state(), p, 10.0, 6, 3)
 
-    traj = jax.jit(run).lower(th).compile(o0)(th)
+    traj = compile_o0(run, th)(th)
     assert traj.message == "ok"
     assert hf.cavity_volume(mesh, points=traj.x[-1]) > 1.01 * hf.cavity_volume(mesh)
     a = jnp.asarray(th.a)
-    d = jax.jit(jax.jacfwd(lambda a: run(th._replace(a=a)).x[-1])).lower(a).compile(o0)(a)
+    d = compile_o0(jax.jacfwd(lambda a: run(th._replace(a=a)).x[-1]), a)(a)
     assert np.all(np.isfinite(np.asarray(d))) and float(jnp.abs(d).max()) > 0
 
 
