@@ -374,7 +374,30 @@ class RegionsConfig(Strict):
     max_iter: int = Field(60, ge=1)
 
 
+class CountsOptions(Strict):
+    """``fit.loss = "counts"`` (identify.counts): the activity model fitted beside θ and the beat's
+    nuisances. ``uptake``: the wall's uptake field, "uniform" (one level) or "linear" (log uptake
+    linear in the heart frame's height and in cos φ, sin φ around the axis: 4 coefficients);
+    ``wall``: fit a correction of the end-diastolic wall the mesh was built from (ENDO and EPI
+    offsets along the wall's normal [mm], the stress-free reference moving with them:
+    identify.counts.wall_offset_basis); ``fwhm``: fit the PSF's width too (default: the scanner's, ``study.fwhm`` or the study's own);
+    ``margin`` [mm]: the voxels compared are those within this distance of the end-diastolic
+    heart's bounding box (the rest hold background only); ``gate_average``: each gate's expected
+    counts are the mean of its window's sub-gate images (False: the image of the mean positions,
+    ~4× cheaper, an approximation)."""
+
+    uptake: Literal["uniform", "linear"] = "linear"
+    wall: bool = False
+    fwhm: bool = False
+    margin: float = Field(25.0, gt=0)
+    gate_average: bool = True
+
+
 class FitOptions(Strict):
+    # the data the fit compares with: the reconstructed surfaces (distances, mm) or the counts
+    # themselves (the Poisson deviance of every voxel of every gate: identify.counts)
+    loss: Literal["surfaces", "counts"] = "surfaces"
+    counts: CountsOptions = Field(default_factory=CountsOptions)
     method: Literal["lm", "lbfgs", "adam"] = "lm"
     starts: int = Field(1, ge=1, le=16)
     spread: float = Field(2.0, ge=1.0)
@@ -415,6 +438,21 @@ class FitConfig(Strict):
         if self.forward.unloaded and r is not None and r.method != "lm":
             raise ValueError(f"[fit] regions method = \"{r.method}\" (reverse mode under a jit) cannot run the "
                              "unloaded reference's host solve: use method = \"lm\" or [forward] unloaded = false")
+        return self
+
+    @model_validator(mode="after")
+    def _counts_by_lm(self):
+        f = self.fit
+        if f.loss == "counts":
+            if f.method != "lm":
+                raise ValueError(f"[fit] loss = \"counts\" is fitted by Levenberg–Marquardt on deviance residuals: "
+                                 f"method = \"{f.method}\" is not available for it; use method = \"lm\"")
+            if f.regions is not None:
+                raise ValueError("[fit] loss = \"counts\" does not fit regions yet: remove [fit.regions] or use "
+                                 "loss = \"surfaces\"")
+            if f.huber is not None:
+                raise ValueError("[fit] huber applies to surface distances; the counts' deviance residuals are "
+                                 "already the likelihood's: remove huber or use loss = \"surfaces\"")
         return self
 
     @classmethod

@@ -52,7 +52,8 @@ class Problem:
     """Residuals of a log-parameter vector z (p,): ``residual(z)``, ``residual_and_jacobian(z)``
     (jitted) and the scalar ``loss(z)`` whose reverse-mode gradient is the forward-mode ``Jᵀr``.
 
-    ``fn(z, data) → r`` is a traced residual function; ``data`` (a pytree of arrays, e.g. an
+    ``fn(z, data) → r`` is a traced residual function (with ``fn.rj(z, data) → (r, J)`` when it
+    has its own Jacobian; else ``J`` by forward mode over every component of z); ``data`` (a pytree of arrays, e.g. an
     :class:`identify.observe.Observation`) is a traced argument, so problems that differ only in
     their data values share one compiled function.
     """
@@ -108,6 +109,10 @@ def _jit_r(fn):
 
 @functools.lru_cache(maxsize=4)  # a compiled cycle holds its mesh: keep a few
 def _jit_rj(fn):
+    own = getattr(fn, "rj", None)  # a residual function that knows a cheaper Jacobian (identify.counts)
+    if own is not None:
+        return jax.jit(own) if jittable(fn) else own
+
     def rj(z, data):
         push = lambda t: jax.jvp(lambda y: fn(y, data=data), (z,), (t,))  # noqa: E731
         return jax.vmap(push, out_axes=(None, -1))(jnp.eye(z.shape[0], dtype=z.dtype))

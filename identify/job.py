@@ -46,6 +46,7 @@ from .figures import fit_figure, loss_figure
 from .fit import NAMES, SYMBOLS
 from .formats import read_study, write_study, write_surfaces
 from .geometry import point_to_surface
+from .counts import CountsModel, fit_counts
 from .estimate import fit_cycle, nuisance_of
 from .observe import CycleModel, CycleSpec, Observation, check_gates, heart_frame
 from .phantom import cached_phantom
@@ -88,13 +89,15 @@ class FitReport(dict):
 
     def table(self) -> str:
         true = self.get("true")
-        lines = [f"{'':6}{'true':>11}{'estimate':>12}{'95 % interval':>27}"]
+        lines = [f"{'':10}{'true':>11}{'estimate':>12}{'95 % interval':>27}"]
         for k in self.get("names", NAMES):
             t = f"{true[k]:11.4g}" if true and k in true else f"{'—':>11}"
             lo, hi = self["ci95"][k]
             ci = f"[{lo:.4g}, {hi:.4g}]" if np.isfinite(lo) else "not identified"
-            lines.append(f"{SYMBOLS[k]:6}{t}{self['estimate'][k]:12.4g}{ci:>27}")
-        lines.append(f"{self['n_frames']} frames, loss {self['loss']:.4g} mm², residual sd {self['sigma_mm']:.3f} mm, "
+            lines.append(f"{SYMBOLS.get(k, k):10}{t}{self['estimate'][k]:12.4g}{ci:>27}")
+        spread = (f"deviance / dof {self['dispersion']:.3g}" if self.get("loss_kind") == "counts" else
+                  f"residual sd {self['sigma_mm']:.3f} mm")
+        lines.append(f"{self['n_frames']} frames, loss {self['loss']:.4g}{'' if self.get('loss_kind') == 'counts' else ' mm²'}, {spread}, "
                      f"{self['method']} stopped on '{self['reason']}' after {self['iterations']} iterations; "
                      f"{self['seconds']:.1f} s in all")
         lines.extend("  " + s for s in self["statements"])
@@ -110,7 +113,7 @@ class FitReport(dict):
                 lo, hi = reg["ci95"][k]
                 ci = f"[{lo:.4g}, {hi:.4g}]" if np.isfinite(lo) else "not identified"
                 label = f"{SYMBOLS[reg['field']]}d/{SYMBOLS[reg['field']]}" if k == name else SYMBOLS[k]
-                lines.append(f"{label:6}{t}{reg['estimate'][k]:12.4g}{ci:>27}")
+                lines.append(f"{label:10}{t}{reg['estimate'][k]:12.4g}{ci:>27}")
         if reg:
             lines.extend("  " + s for s in reg["statements"][:1])
         return "\n".join(lines)
@@ -224,6 +227,9 @@ def _run_fit(cfg, dest, out, folder, progress, log, verbose) -> FitReport:
         say(f"    start {k + 1} of {n_starts} ({cfg.fit.method}) from " + _values(names, z) + first)
 
     # 5. the estimate, then its uncertainty (Laplace; the residuals' correlation; the pressure scale)
+    if cfg.fit.loss == "counts":  # the counts themselves (identify.counts), not the surfaces
+        return _report_counts(cfg, dest, model, study, axis, rec, obs, truth, F, mesh, mesh_info, stages, stage,
+                              tic0, say, report)
     fitted = fit_cycle(model, obs, (ini.lam, ini.mu, ini.phi, ini.psi), method=cfg.fit.method, starts=n_starts,
                        spread=cfg.fit.spread, max_iter=cfg.fit.max_iter, max_step=cfg.fit.max_step,
                        huber=cfg.fit.huber, correlated=cfg.fit.correlated, nuisance_sd=cfg.fit.nuisance_sd,
@@ -269,6 +275,47 @@ def _run_fit(cfg, dest, out, folder, progress, log, verbose) -> FitReport:
     return summary
 
 
+def _report_counts(cfg, dest, model, study, axis, rec, obs, truth, F, mesh, mesh_info, stages, stage, tic0,
+                   say, report) -> FitReport:
+    """Step 5 of the job for ``fit.loss = "counts"``: θ, the beat's nuisances and the activity fitted
+    to the study's counts (:func:`identify.counts.fit_counts`), then the summary and the outputs."""
+    co, ini = cfg.fit.counts, cfg.fit.initial
+    cm = CountsModel(model, study, axis, uptake=co.uptake, fwhm=cfg.study.fwhm, fit_fwhm=co.fwhm, margin=co.margin,
+                     gate_average=co.gate_average, frames=cfg.fit.frames, wall=co.wall)
+    say(f"    counts: {len(cm.frames)} gates × {int(np.prod(cm.grid.shape)):,} voxels (grid cropped to "
+        f"{cm.grid.shape}), {sum(cm.projector.n_points):,} quadrature points per mesh")
+    say("    Levenberg–Marquardt on the deviance residuals (its first iteration compiles the Jacobian)")
+    fitted = fit_counts(cm, (ini.lam, ini.mu, ini.phi, ini.psi), nuisance_sd=cfg.fit.nuisance_sd,
+                        max_iter=cfg.fit.max_iter, max_step=cfg.fit.max_step, progress=report)
+    stage("fit")
+    best, unc, names = fitted.best, fitted.unc, fitted.names
+    seconds = time.perf_counter() - tic0
+    summary = FitReport(
+        name=cfg.name, names=list(names), estimate=dict(zip(names, cm.values(best.z).tolist())),
+        ci95={k: list(v) for k, v in unc.ci95.items()}, true=_true_values(truth, names), loss_kind="counts",
+        seconds=seconds, n_frames=int(F), loss=float(best.loss), method=best.method, reason=best.reason,
+        iterations=int(best.iterations), converged=bool(best.converged), sigma_mm=None,
+        dispersion=fitted.dispersion, n_residuals=fitted.n_data, statements=unc.statements,
+        uncertainty=unc.as_dict(), stages=stages, evaluations=fitted.evaluations,
+        counts={"grid": list(cm.grid.shape), "gates": list(cm.frames), "points": list(cm.projector.n_points),
+                "uptake": co.uptake, "fwhm_mm": cm.fwhm, "fit_fwhm": co.fwhm, "gate_average": co.gate_average},
+        mesh={"tets": mesh.n_tets, "nodes": mesh.n_nodes, "order": mesh.order, **mesh_info},
+        starts=[{"initial": dict(zip(names, cm.values(best.start).tolist())),
+                 "estimate": dict(zip(names, cm.values(best.z).tolist())), "loss": best.loss, "reason": best.reason,
+                 "iterations": best.iterations}],
+        loss_history=[float(v) for v in best.history], runs_history=[[float(v) for v in best.history]],
+        study=study.source, config=cfg.model_dump(mode="json"),
+    )
+    if dest is not None:
+        mech = dataclasses.replace(best, z=best.z[:4 + len(model.spec.nuisance_names)])
+        rest = cm.rest(jnp.asarray(best.z[:cm.n_mech]))
+        _write_outputs(Path(dest), summary, cfg, model, axis, mech, rec, obs, study, rest=rest)
+        summary["seconds"] = time.perf_counter() - tic0
+        with open(Path(dest) / "summary.json", "w") as fh:
+            json.dump(jsonable(dict(summary)), fh, indent=1)
+    return summary
+
+
 def _values(names, z) -> str:
     return ", ".join(f"{SYMBOLS.get(k, k)} = {v:.4g}" for k, v in zip(names, np.exp(np.asarray(z))))
 
@@ -285,6 +332,11 @@ def _true_values(truth, names) -> dict | None:
 
         beat = CycleConfig(**cycle).beat()
         out.update({k: float(beat[k]) for k in names[4:] if k in beat})
+    uptake = (truth.info or {}).get("config", {}).get("uptake")
+    if uptake is not None and "blood" in names:  # the counts loss's activity, relative to healthy wall (1)
+        out.update(blood=float(uptake["blood"]), background=float(uptake["background"]))
+        if uptake.get("defect") is None:  # a uniform wall: every uptake factor 1
+            out.update({k: 1.0 for k in names if k.startswith("uptake_")})
     return out
 
 
@@ -375,7 +427,7 @@ def file_mesh(cfg: FitConfig, folder: Path | None, rec, axis, voxel: float,
     return mesh, info
 
 
-def _write_outputs(out: Path, summary, cfg, model, axis, best, rec, obs, study) -> None:
+def _write_outputs(out: Path, summary, cfg, model, axis, best, rec, obs, study, rest=None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     reg = summary.get("regional")
     if reg and "estimate" in reg:  # the regional model is the better one: its trajectory is written
@@ -384,7 +436,7 @@ def _write_outputs(out: Path, summary, cfg, model, axis, best, rec, obs, study) 
     else:
         theta = Params(*jnp.exp(jnp.asarray(best.z[:4])))
     nuisance = nuisance_of(best.z)
-    x = np.asarray(model.positions(theta, nuisance, nan_if_failed=False))
+    x = np.asarray(model.positions(theta, nuisance, nan_if_failed=False, rest=rest))
     t = model.spec.gate_times
     xw = axis.to_world(x)
     m = model.mesh

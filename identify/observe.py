@@ -315,16 +315,21 @@ class CycleModel:
             return None
         return unload(self._ed_scene, self.law_params(params))
 
-    def run(self, params: Params, nuisance=None, rr=None, reference=None) -> Trajectory:
+    def run(self, params: Params, nuisance=None, rr=None, reference=None, rest=None) -> Trajectory:
         """The cycle's :class:`~heartfem.stepping.Trajectory` at its saves (every step when frames
         are gate means, else the gates; frame 0: the R wave). ``rr``: this beat's R–R [s] (default
         the spec's; traced Δt, so another R–R does not recompile); the gates stay the same fractions
         of it, and the twitch keeps its duration in seconds.  ``reference``: the unloaded reference
-        (``spec.unloaded``; default :meth:`reference` of θ)."""
+        (``spec.unloaded``; default :meth:`reference` of θ).  ``rest`` (N, 3): the end-diastolic
+        positions when they are not the mesh's (a corrected wall, :mod:`identify.counts`; traced,
+        equal to the mesh on its constrained nodes): the motion starts there, and the wall is
+        stress-free there (the active beat, ``spec.unloaded`` false)."""
         s, m = self.spec, self.model
         dt = s.dt if rr is None else rr / (s.frames * s.substeps)
         params = self._per_point(params)
         if self.windkessel is None:
+            if rest is not None:
+                raise ValueError("CycleModel.run: rest (a corrected end-diastolic wall) needs the active beat")
             return simulate(m, m.initial_state(), self.law_params(params), dt, self.n_steps, self.save_every,
                             checkpoint=self.checkpoint)
         # the model runs at its own peak tension s.t_max; a beat of tension T is the same motion with every
@@ -339,6 +344,12 @@ class CycleModel:
                                                     valve_width=s.valve_width * k, p_atrial=base * k, p_out=base * k)
         st0 = m.initial_state()  # the mesh: the end-diastolic frame, at rest
         disc = None
+        if rest is not None:
+            if s.unloaded:
+                raise ValueError("CycleModel.run: rest (a corrected end-diastolic wall) is the stress-free reference "
+                                 "of a beat without the unloaded reference (spec.unloaded false)")
+            st0 = m.initial_state(rest)
+            disc = reference_discretization(m, jnp.asarray(rest, dtype))
         if s.unloaded:  # the wall's reference is the unloaded X(θ), its motion starts at the mesh
             X = self.reference(params) if reference is None else reference
             disc = reference_discretization(m, jnp.asarray(X, dtype))
@@ -351,15 +362,17 @@ class CycleModel:
         """(F, ...) frames of saved values ``x (T, ...)``: the gate means, or the saves themselves."""
         return x if self.weights is None else jnp.tensordot(jnp.asarray(self.weights, x.dtype), x, axes=1)
 
-    def positions(self, params: Params, nuisance=None, nan_if_failed: bool = True, reference=None) -> jax.Array:
+    def positions(self, params: Params, nuisance=None, nan_if_failed: bool = True, reference=None,
+                  rest=None) -> jax.Array:
         """(F, N, 3) positions of the gates: their window means (``spec.average``) or the states at
         their starts (gate 0: rest).
 
         A simulation that failed (a step's Newton did not converge, an element inverted) returns
         NaN positions when ``nan_if_failed`` (the default; an optimiser then rejects the point).
-        ``reference``: the unloaded reference (``spec.unloaded``), computed from θ when None.
+        ``reference``: the unloaded reference (``spec.unloaded``), computed from θ when None;
+        ``rest``: a corrected end-diastolic wall (:meth:`run`).
         """
-        res = self.run(params, nuisance, reference=reference)
+        res = self.run(params, nuisance, reference=reference, rest=rest)
         x = self.frames_of(res.x)
         if not nan_if_failed:
             return x

@@ -424,7 +424,7 @@ def _source_digest() -> str:
 
 #: identify's modules a phantom's numbers do not depend on (the fit and its reports): editing them
 #: keeps the cached studies
-_NOT_THE_PHANTOMS = frozenset({"job", "estimate", "fit", "cli", "view", "figures", "regional", "projector"})
+_NOT_THE_PHANTOMS = frozenset({"job", "estimate", "fit", "cli", "view", "figures", "regional", "projector", "counts"})
 
 
 def _code_of(path: Path) -> bytes:
