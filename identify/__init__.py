@@ -17,6 +17,7 @@ one module per idea:
 - :mod:`identify.fit`: Levenberg–Marquardt, optax L-BFGS and Adam, multi-start, Laplace uncertainty;
 - :mod:`identify.regional`: per-region θ fields fitted by reverse mode;
 - :mod:`identify.projector`: the differentiable gated-SPECT projector (expected counts of a mesh);
+- :mod:`identify.counts`: the counts likelihood — θ fitted to the voxels by their Poisson deviance;
 - :mod:`identify.job`: the main job ``identify fit`` (:func:`run_fit`);
 - :mod:`identify.figures`: the per-study and per-fit figures;
 - :mod:`identify.cli`: the ``identify`` command;
@@ -27,6 +28,7 @@ from .config import FitConfig, FitConfigError, PhantomConfig, PhantomConfigError
 from .fit import FitResult, Problem, Uncertainty, laplace, levenberg_marquardt, multistart
 from .formats import read_study, read_surfaces, write_study, write_surfaces
 from .geometry import TriSurface, closest_on_triangles, enclosed_volume, surface_distance
+from .counts import CountsFit, CountsModel, deviance_residuals, fit_counts
 from .estimate import CycleFit, fit_cycle
 from .job import run_fit
 from .observe import (
@@ -52,5 +54,5 @@ __all__ = [
     "make_phantom", "lv_mesh", "gated_cycle",
     "CycleModel", "CycleSpec", "Observation", "residuals", "residual_function", "signed_distance", "volume_waveform",
     "Problem", "FitResult", "Uncertainty", "levenberg_marquardt", "multistart", "laplace",
-    "run_fit", "fit_cycle", "CycleFit", "Projector", "Activity", "ProjectorError", "crop_grid",
+    "run_fit", "fit_cycle", "CycleFit", "CountsModel", "CountsFit", "fit_counts", "deviance_residuals", "Projector", "Activity", "ProjectorError", "crop_grid",
 ]

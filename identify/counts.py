@@ -49,6 +49,7 @@ import numpy as np
 
 from heartfem.laws import Params
 
+from .estimate import beat_statements, prior_statements
 from .fit import NAMES, FitResult, Problem, Uncertainty, laplace, levenberg_marquardt
 from .observe import CycleModel
 from .projector import Activity, Projector, crop_grid
@@ -385,13 +386,18 @@ def fit_counts(cm: CountsModel, theta0, nuisance0=None, *, nuisance_sd: dict | N
     problem = cm.problem(data)
     best = levenberg_marquardt(problem, z0, max_iter=max_iter, max_step=max_step,
                                progress=None if progress is None else (lambda it, loss, z: progress(0, it, loss, z)))
+    if best.r is None:
+        raise FloatingPointError(f"fit.loss = 'counts': {best.reason} (θ, nuisances = "
+                                 f"{np.round(cm.values(z0[:cm.n_mech]), 6).tolist()}); start elsewhere (fit.initial)")
     n_prior = len(spec.nuisance_names)
-    n_data = int(best.r.size - n_prior) if best.r is not None else 0
-    dispersion = float(best.r[:n_data] @ best.r[:n_data] / max(n_data - best.z.size, 1)) if best.r is not None else math.nan
+    n_data = int(best.r.size - n_prior)
+    dispersion = float(best.r[:n_data] @ best.r[:n_data] / max(n_data - best.z.size, 1))
     scale_sd = spec.pressure_sd if spec.load == "active" else 0.0
     unc = laplace(best.z, best.r, best.J, names=cm.names, sigma=1.0, scale_sd=scale_sd)
     for k in cm.linear:  # a value [mm], not a log: its interval is z ± 1.96 se
         unc.ci95[cm.names[k]] = (float(best.z[k] - 1.96 * unc.se[k]), float(best.z[k] + 1.96 * unc.se[k]))
+    unc.statements.extend(prior_statements(unc, spec.nuisance_names, prior_sd, best.z, np.log(nuis)))
+    unc.statements.extend(beat_statements(spec))
     unc.statements.append(
         f"The intervals come from the counts' Fisher information (Poisson, unit dispersion); the deviance per "
         f"degree of freedom is {dispersion:.3g} (1 when the model explains the counts to their noise"

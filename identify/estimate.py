@@ -34,7 +34,7 @@ from heartfem.circulation import MMHG
 from .fit import NAMES, SYMBOLS, FitResult, Problem, Uncertainty, laplace, levenberg_marquardt, multistart, spread_starts
 from .observe import CycleModel, Observation, correlation_inflation, residual_function
 
-__all__ = ["CycleFit", "fit_cycle", "nuisance_of"]
+__all__ = ["CycleFit", "beat_statements", "prior_statements", "fit_cycle", "nuisance_of"]
 
 
 def nuisance_of(z) -> tuple | None:
@@ -59,6 +59,48 @@ class CycleFit:
     n_data: int
     polished: bool
     evaluations: int
+
+
+def prior_statements(unc: Uncertainty, names, prior_sd, z=None, centre=None, first: int = 4) -> list[str]:
+    """Statements on the nuisances ``names`` (z components from ``first``): one whose estimate lies
+    more than 3 prior sd from its prior's ``centre`` (log) was pulled there by the images against
+    the prior — a sign that the model misses them, not a measurement; else one whose posterior sd
+    is more than 0.7 of its prior's ``prior_sd``: the images say little about it."""
+    out = []
+    for j, k in enumerate(names):
+        far = None if z is None else (float(z[first + j]) - float(centre[j])) / prior_sd[j]
+        if far is not None and abs(far) > 3.0:
+            out.append(f"{SYMBOLS[k]} lies {abs(far):.1f} prior sd {'above' if far > 0 else 'below'} its prior's centre "
+                       f"(×{math.exp(far * prior_sd[j]):.3g}): the images pull it there against the prior, which "
+                       "signals a model that misses them (mesh, fibres, circulation) — read every estimate of this "
+                       "fit with that in mind.")
+            continue
+        ratio = unc.se[first + j] / prior_sd[j]
+        if ratio > 0.7:
+            out.append(f"{SYMBOLS[k]} is set mostly by its prior (posterior sd {ratio:.2f} of the prior's "
+                       f"{prior_sd[j]:.2g} in log): the images say little about it.")
+    return out
+
+
+def beat_statements(spec) -> list[str]:
+    """Plain words on what a fit of the beat ``spec`` (:class:`identify.observe.CycleSpec`) can know
+    from images alone: the pressure scale (active beat) or the given suction, and whether the
+    end-diastolic mesh was taken as stress-free or unloaded."""
+    scale_sd = spec.pressure_sd if spec.load == "active" else 0.0
+    if spec.load != "active":
+        return ["What the images determine: θ / p_sys (the suction's amplitude is given, not measured); every "
+                "stiffness printed is scaled by it."]
+    out = ["What the images determine: the motion fixes every stress relative to the cavity pressure (θ, T_max and "
+           "R_p over p, C times p); the pressure alone sets their absolute scale, and its uncertainty "
+           f"({100 * scale_sd:.0f} % log-sd, forward.pressure_sd) is in every interval."]
+    if spec.unloaded:
+        out.append(f"The end-diastolic mesh is the wall loaded by EDP = {spec.edp / MMHG:.3g} mmHg (forward.edp): its "
+                   "stress-free reference is recomputed for every θ.")
+    else:
+        out.append("The end-diastolic mesh is taken as stress-free (forward.unloaded = false): the wall stress of the "
+                   "filling pressure is neglected (on the built-in patient it moves the gated surfaces 0.46 mm RMS, "
+                   "docs/identify.md).")
+    return out
 
 
 def fit_cycle(model: CycleModel, obs: Observation, theta0, *, method: str = "lm", starts: int = 1,
@@ -108,29 +150,8 @@ def fit_cycle(model: CycleModel, obs: Observation, theta0, *, method: str = "lm"
             on_stage("polish")
     scale_sd = spec.pressure_sd if spec.load == "active" else 0.0
     unc = laplace(best.z, best.r, best.J, names=names, inflation=infl, scale_sd=scale_sd, sigma=sigma)
-    for j, k in enumerate(spec.nuisance_names):
-        ratio = unc.se[4 + j] / prior_sd[j]
-        if ratio > 0.7:
-            unc.statements.append(f"{SYMBOLS[k]} is set mostly by its prior (posterior sd {ratio:.2f} of the prior's "
-                                  f"{prior_sd[j]:.2g} in log): the images say little about it.")
-    if spec.load == "active":
-        unc.statements.append(
-            "What the images determine: the motion fixes every stress relative to the cavity pressure (θ, T_max and "
-            "R_p over p, C times p); the pressure alone sets their absolute scale, and its uncertainty "
-            f"({100 * scale_sd:.0f} % log-sd, forward.pressure_sd) is in every interval.")
-        if spec.unloaded:
-            unc.statements.append(
-                f"The end-diastolic mesh is the wall loaded by EDP = {spec.edp / MMHG:.3g} mmHg (forward.edp): its "
-                "stress-free reference is recomputed for every θ.")
-        else:
-            unc.statements.append(
-                "The end-diastolic mesh is taken as stress-free (forward.unloaded = false): the wall stress of the "
-                "filling pressure is neglected (on the built-in patient it moves the gated surfaces 0.46 mm RMS, "
-                "docs/identify.md).")
-    else:
-        unc.statements.append(
-            "What the images determine: θ / p_sys (the suction's amplitude is given, not measured); every stiffness "
-            "printed is scaled by it.")
+    unc.statements.extend(prior_statements(unc, spec.nuisance_names, prior_sd, best.z, z0[4:]))
+    unc.statements.extend(beat_statements(spec))
     unc.statements.append(
         f"The intervals are statistical: the residuals' measured correlation widens them ×{math.sqrt(infl):.2g}; "
         "they do not include the bias of the model itself (mesh resolution, time step, reconstructed surfaces).")

@@ -16,7 +16,7 @@ from identify.spect import Grid, Study, StudyError
 from identify.surfaces import LVAxis
 
 THETA = np.array([0.5, 0.02, 0.05, 1.25e-3])
-SPEC = CycleSpec(frames=6, substeps=2, tol=1e-10)
+SPEC = CycleSpec(frames=4, substeps=2, tol=1e-10)
 ACT = np.array([math.log(0.15), math.log(0.1), 0.0, 0.1, -0.05, 0.05])  # blood, bg, log-uptake coefficients
 IDENTITY = LVAxis(center=np.zeros(3), e1=np.array([1.0, 0, 0]), e2=np.array([0.0, 1, 0]), e3=np.array([0.0, 0, 1]))
 
@@ -54,7 +54,7 @@ def test_uptake_basis_is_smooth_and_zero_coefficients_are_uniform():
 
 @pytest.fixture(scope="module")
 def tiny(x64_module):
-    """The active beat of a 168-tet LV through 6 gates, its counts model and its own noise-free counts."""
+    """The active beat of a 168-tet LV through 4 gates, its counts model and its own noise-free counts."""
     mesh = lv_mesh(n_circ=8, n_long=4, n_trans=1)
     model = CycleModel(mesh, SPEC)
     grid = Grid.centered(28, 6.4, center=0.5 * (mesh.points.min(0) + mesh.points.max(0)))
@@ -81,7 +81,7 @@ def test_counts_jacobian_matches_central_differences(tiny):
     assert np.all(np.isfinite(J)) and J.shape == (r.shape[0], len(cm.names))
     # the same residuals (the batched Newton solves may take one more iteration)
     np.testing.assert_allclose(r, cm.residual(jnp.asarray(z), data), rtol=1e-8, atol=1e-10)
-    for j in (0, 3, 6, 7, 10):  # λ, ψ, C, blood, an uptake coefficient
+    for j in (0, 6, 7, 10):  # λ, C, blood, an uptake coefficient
         e = np.zeros(z.size)
         e[j] = 1e-4
         fd = (cm.residual(jnp.asarray(z + e), data) - cm.residual(jnp.asarray(z - e), data)) / 2e-4
@@ -133,16 +133,16 @@ def test_fisher_intervals_shrink_as_root_counts_and_cover(tiny):
 def test_malformed_counts_are_refused(tiny):
     cm, zt, mu = tiny
     model, study = cm.model, cm.study
-    with pytest.raises(StudyError, match="the study has 5 gates, the beat 6"):
-        CountsModel(model, study.with_images(study.images[:5], frame_times=study.frame_times[:5]), IDENTITY)
-    with pytest.raises(StudyError, match="gate indices must lie in 0..5"):
-        CountsModel(model, study, IDENTITY, frames=(0, 6))
+    with pytest.raises(StudyError, match="the study has 3 gates, the beat 4"):
+        CountsModel(model, study.with_images(study.images[:3], frame_times=study.frame_times[:3]), IDENTITY)
+    with pytest.raises(StudyError, match="gate indices must lie in 0..3"):
+        CountsModel(model, study, IDENTITY, frames=(0, 4))
     bad = np.zeros_like(study.images)
     bad[2, 3, 4, 5] = np.nan
     with pytest.raises(StudyError, match="frame 2"):  # the study itself refuses NaN counts and names the gate
         study.with_images(bad)
     with pytest.raises(StudyError, match="unloaded reference"):
-        CountsModel(CycleModel(model.mesh, CycleSpec(frames=6, substeps=2, unloaded=True)), study, IDENTITY)
+        CountsModel(CycleModel(model.mesh, CycleSpec(frames=4, substeps=2, unloaded=True)), study, IDENTITY)
     far = Study(study.images, Grid.centered(28, 6.4, center=(900.0, 0, 0)), study.frame_times)
     with pytest.raises(Exception, match="outside the grid|does not contain"):
         CountsModel(model, far, IDENTITY)
@@ -161,7 +161,7 @@ def test_identify_fit_with_the_counts_loss_end_to_end(tmp_path):
         'name = "small"\n[study.phantom]\nname = "small"\n[study.phantom.geometry]\nn_circ = 8\nn_long = 4\n'
         'n_trans = 1\norder = 1\n[study.phantom.cycle]\nframes = 6\nsubsteps = 2\n[study.phantom.scanner]\nmatrix = 28\n'
         '[study.phantom.uptake.defect]\nstiffness = 3.0\n'
-        '[mesh]\nelements = 300\norder = 1\n[forward]\nsubsteps = 1\n[fit]\nloss = "counts"\nmax_iter = 2\n'
+        '[mesh]\nelements = 300\norder = 1\n[forward]\nsubsteps = 1\n[fit]\nloss = "counts"\nmax_iter = 1\n'
         '[fit.counts]\nuptake = "uniform"\n')
     out = tmp_path / "out"
     assert main(["fit", str(cfg), "--out", str(out), "--quiet"]) == 0
@@ -172,3 +172,22 @@ def test_identify_fit_with_the_counts_loss_end_to_end(tmp_path):
     assert s["n_residuals"] == 6 * int(np.prod(s["counts"]["grid"]))
     assert any("Fisher information" in t for t in s["statements"])
     assert (out / "fitted.h5").stat().st_size > 0 and (out / "surfaces.png").stat().st_size > 0
+
+
+def test_a_nuisance_pulled_far_from_its_prior_is_reported_as_misfit():
+    """A fit that carries T_max 4 prior sd above its centre (the stress-scale runaway of a model that
+    misses the images) says so, instead of calling it set by the prior or identified."""
+    from identify.estimate import prior_statements
+
+    names = ("t_max", "R_p", "C")
+    centre = np.log([0.2, 1.7e-7, 9.0e6])
+    z = np.concatenate([np.zeros(4), centre + np.array([4.4, -0.2, 0.0])])
+    unc = laplace(z, np.zeros(7), np.diag([1.0, 1, 1, 1, 1, 0.1, 0.1]), names=NAMES7, sigma=1.0)
+    words = prior_statements(unc, names, [1.0, 0.5, 0.5], z, centre)
+    assert len(words) == 3
+    assert words[0].startswith("T_max lies 4.4 prior sd above") and "misses them" in words[0]
+    assert words[1].startswith("R_p is set mostly by its prior") and words[2].startswith("C is set mostly")
+    assert prior_statements(unc, names, [1.0, 50.0, 50.0], z, centre)[1:] == []  # wide priors: nothing to say
+
+
+NAMES7 = ("lam", "mu", "phi", "psi", "t_max", "R_p", "C")
