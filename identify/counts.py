@@ -179,6 +179,10 @@ class CountsModel:
         margin: [mm] around the rest heart of the compared voxels.
         gate_average: each gate the mean of its window's images (else the image of the mean positions).
         frames: the compared gates (default all).
+        wall: fit the ED wall's offsets too (:func:`wall_offset_basis`).
+
+    Attributes: ``grid`` the compared (cropped) grid and ``crop`` its index slices into the study's
+    images; ``projector``; ``names`` z's parameters; ``n_mech`` how many of them move the wall.
     """
 
     model: CycleModel
@@ -210,7 +214,7 @@ class CountsModel:
         R, c = np.asarray(self.axis.R, np.float64), np.asarray(self.axis.center, np.float64)
         self._R, self._c = R, c
         world = self.axis.to_world(mesh.points)
-        self.grid, self._crop = crop_grid(self.study.grid, world, self.margin)
+        self.grid, self.crop = crop_grid(self.study.grid, world, self.margin)
         self.projector = Projector(mesh, self.grid, fwhm=self.fwhm)
         self.basis = uptake_basis(mesh, self.uptake)
         fixed = mesh.node_set("BASE") if "BASE" in mesh.node_sets else mesh.face_set_nodes("BASE")
@@ -234,7 +238,7 @@ class CountsModel:
         """The study's compared voxels (float64; or those of ``images (F, X, Y, Z)`` on the study's grid)
         and the nuisance priors (default: none)."""
         images = self.study.images if images is None else images
-        y = np.asarray(images, np.float64)[list(self.frames)][(slice(None), *self._crop)]
+        y = np.asarray(images, np.float64)[list(self.frames)][(slice(None), *self.crop)]
         if not np.all(np.isfinite(y)) or np.any(y < 0):
             raise StudyError(f"{self.study.source}: the counts must be finite and ≥ 0 (a voxel holds "
                              f"{'NaN/inf' if not np.all(np.isfinite(y)) else 'a negative value'})")
