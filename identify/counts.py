@@ -352,10 +352,13 @@ class CountsModel:
         return Problem(self.residual_function(), data)
 
     def residual_function(self):
-        """``fn(z, data) → r`` with ``fn.rj(z, data) → (r, J)`` (the two-part Jacobian of the module docstring)."""
-        fn = lambda z, data: self._residual(z, data)  # noqa: E731
-        fn.rj = self._rj
-        return fn
+        """``fn(z, data) → r`` with ``fn.rj(z, data) → (r, J)`` (the two-part Jacobian of the module
+        docstring); the same function every call, so problems of this model share their compilation."""
+        if getattr(self, "_fn", None) is None:
+            fn = lambda z, data: self._residual(z, data)  # noqa: E731
+            fn.rj = self._rj
+            self._fn = fn
+        return self._fn
 
 
 @dataclasses.dataclass

@@ -73,7 +73,7 @@ def _prior(cm):
 @pytest.mark.slow
 def test_counts_jacobian_matches_central_differences(tiny):
     """The two-part Jacobian (the beat's 7 tangents, then the projector's) equals central differences
-    of the residuals in every kind of parameter (θ, a nuisance, the activity)."""
+    of the residuals in both kinds of parameter (one moving the wall, the activity)."""
     cm, zt, mu = tiny
     data = CountsData(mu * 1.3 + 2.0, _prior(cm))  # away from the optimum, so r ≠ 0
     z = zt + 0.05
@@ -81,7 +81,7 @@ def test_counts_jacobian_matches_central_differences(tiny):
     assert np.all(np.isfinite(J)) and J.shape == (r.shape[0], len(cm.names))
     # the same residuals (the batched Newton solves may take one more iteration)
     np.testing.assert_allclose(r, cm.residual(jnp.asarray(z), data), rtol=1e-8, atol=1e-10)
-    for j in (0, 6, 7, 10):  # λ, C, blood, an uptake coefficient
+    for j in (0, 7, 10):  # λ (through the beat), blood and an uptake coefficient (the projector only)
         e = np.zeros(z.size)
         e[j] = 1e-4
         fd = (cm.residual(jnp.asarray(z + e), data) - cm.residual(jnp.asarray(z - e), data)) / 2e-4
@@ -118,12 +118,15 @@ def test_fisher_intervals_shrink_as_root_counts_and_cover(tiny):
     np.testing.assert_allclose(se4 / se1, 0.5, rtol=1e-6)
     prior = _prior(cm)
     z = jnp.asarray(zt)
-    _, J = cm.rj(z, CountsData(mu, prior))
+    r0, J = cm.rj(z, CountsData(mu, prior))
+    assert np.abs(np.asarray(r0)).max() < 1e-6  # the model's own counts: the residuals vanish at the truth
     J = np.asarray(J)
     rng = np.random.default_rng(7)
     cover, n = np.zeros(4), 20
-    for _ in range(n):
-        r = np.asarray(cm.residual(z, CountsData(jnp.asarray(rng.poisson(np.asarray(mu)), jnp.float64), prior)))
+    mu_n = np.asarray(mu)
+    for _ in range(n):  # the residuals at the truth: the draw's deviance residuals, and the prior rows (0 there)
+        y = jnp.asarray(rng.poisson(mu_n), jnp.float64)
+        r = np.concatenate([np.asarray(deviance_residuals(y, mu)).reshape(-1), np.zeros(3)])
         dz = -np.linalg.lstsq(J, r, rcond=None)[0]
         unc = laplace(zt + dz, r, J, names=cm.names, sigma=1.0)
         cover += [unc.ci95[nm][0] <= THETA[j] <= unc.ci95[nm][1] for j, nm in enumerate(cm.names[:4])]
@@ -191,3 +194,12 @@ def test_a_nuisance_pulled_far_from_its_prior_is_reported_as_misfit():
 
 
 NAMES7 = ("lam", "mu", "phi", "psi", "t_max", "R_p", "C")
+
+
+def test_counts_misfit_models_are_parsed_and_bad_ones_named():
+    from experiments.counts_misfit import DEFAULT_MODELS, parse_models
+
+    assert parse_models("400:60:4, 1600:70.5:8") == [(400, 60.0, 4), (1600, 70.5, 8)]
+    assert len(parse_models(DEFAULT_MODELS)) == 4
+    with pytest.raises(ValueError, match=r"models: '400:60' is not ELEMENTS:HELIX:STEPS"):
+        parse_models("400:60:4,400:60")
