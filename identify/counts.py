@@ -49,7 +49,7 @@ import numpy as np
 
 from heartfem.laws import Params
 
-from .estimate import beat_statements, prior_statements
+from .estimate import NUISANCE_SD, beat_statements, pressure_scale_sd, prior_statements
 from .fit import NAMES, FitResult, Problem, Uncertainty, laplace, levenberg_marquardt
 from .observe import CycleModel
 from .projector import Activity, Projector, crop_grid
@@ -211,8 +211,7 @@ class CountsModel:
         self.fwhm = float(self.fwhm or meta.get("fwhm_mm") or 10.0)
         self.counts_per_ml = float(meta.get("counts_per_ml") or 1000.0)
         mesh = self.model.mesh
-        R, c = np.asarray(self.axis.R, np.float64), np.asarray(self.axis.center, np.float64)
-        self._R, self._c = R, c
+        self._R, self._c = np.asarray(self.axis.R, np.float64), np.asarray(self.axis.center, np.float64)
         world = self.axis.to_world(mesh.points)
         self.grid, self.crop = crop_grid(self.study.grid, world, self.margin)
         self.projector = Projector(mesh, self.grid, fwhm=self.fwhm)
@@ -224,24 +223,20 @@ class CountsModel:
         self.n_mech = 4 + len(spec.nuisance_names) + (len(WALL) if self.wall else 0)
         #: the components of z that are values, not logs (the wall offsets [mm], the uptake's shape)
         self.linear = tuple(k for k, nm in enumerate(self.names) if nm in WALL)
-        if self.gate_average and self.model.weights is not None:
-            W = np.asarray(self.model.weights, np.float64)
-        else:
-            W = np.eye(spec.frames)
+        # each gate the mean of its window's saved images, or one image of the gate's mean positions
+        self._sub_gates = bool(self.gate_average and self.model.weights is not None)
+        W = np.asarray(self.model.weights, np.float64) if self._sub_gates else np.eye(spec.frames)
         self._support = _gate_support(W[list(self.frames)])
         self.rj = jax.jit(self._rj)
         self.residual = jax.jit(self._residual)
+        self.residual.rj = self.rj  # the fit's Problem takes both compiled as they are
 
     # ---- data and starts ------------------------------------------------------------------------
 
-    def data(self, prior_mean=None, prior_sd=None, images=None) -> CountsData:
-        """The study's compared voxels (float64; or those of ``images (F, X, Y, Z)`` on the study's grid)
-        and the nuisance priors (default: none)."""
-        images = self.study.images if images is None else images
-        y = np.asarray(images, np.float64)[list(self.frames)][(slice(None), *self.crop)]
-        if not np.all(np.isfinite(y)) or np.any(y < 0):
-            raise StudyError(f"{self.study.source}: the counts must be finite and ≥ 0 (a voxel holds "
-                             f"{'NaN/inf' if not np.all(np.isfinite(y)) else 'a negative value'})")
+    def data(self, prior_mean=None, prior_sd=None) -> CountsData:
+        """The study's compared voxels (float64; finite and ≥ 0: :class:`~identify.spect.Study`
+        checks them) and the nuisance priors (default: none)."""
+        y = np.asarray(self.study.images, np.float64)[list(self.frames)][(slice(None), *self.crop)]
         n = len(self.model.spec.nuisance_names)
         mean = np.zeros(n) if prior_mean is None else np.log(np.asarray(prior_mean, np.float64))
         weight = np.zeros(n) if prior_sd is None else 1.0 / np.asarray(prior_sd, np.float64)
@@ -292,7 +287,7 @@ class CountsModel:
         """``(G, X, Y, Z)`` expected counts of the compared gates from the saves ``xs (T, N, 3)``."""
         pr = self.projector
         act = self.activity(za)
-        if not (self.gate_average and self.model.weights is not None):
+        if not self._sub_gates:
             xs = self.model.frames_of(xs)
         xw = xs @ jnp.asarray(self._R.T, xs.dtype) + jnp.asarray(self._c, xs.dtype)[None, None, :]
         idx, wt = (jnp.asarray(a) for a in self._support)
@@ -319,14 +314,12 @@ class CountsModel:
         return z[:self.n_mech], z[self.n_mech:]
 
     def _counts_residuals(self, xs, za, data: CountsData):
-        mu = self.expected(xs, za)
-        r = deviance_residuals(data.counts, mu).reshape(-1)
-        mean, weight = data.prior
-        return r, mean, weight
+        return deviance_residuals(data.counts, self.expected(xs, za)).reshape(-1)
 
     def _residual(self, z, data: CountsData):
         zm, za = self._split(z)
-        r, mean, weight = self._counts_residuals(self.saves(zm), za, data)
+        mean, weight = data.prior
+        r = self._counts_residuals(self.saves(zm), za, data)
         return jnp.concatenate([r, weight * (zm[4:4 + mean.shape[0]] - mean)])
 
     def _rj(self, z, data: CountsData):
@@ -338,7 +331,7 @@ class CountsModel:
         ta = jnp.concatenate([jnp.zeros((pa, pm), z.dtype), jnp.eye(pa, dtype=z.dtype)], axis=1)
 
         def counts_r(x, a):
-            return self._counts_residuals(x, a, data)[0]
+            return self._counts_residuals(x, a, data)
 
         r, J = jax.vmap(lambda u, v: jax.jvp(counts_r, (xs, za), (u, v)), in_axes=(-1, -1), out_axes=(None, -1))(tx, ta)
         mean, weight = data.prior
@@ -353,12 +346,8 @@ class CountsModel:
 
     def residual_function(self):
         """``fn(z, data) → r`` with ``fn.rj(z, data) → (r, J)`` (the two-part Jacobian of the module
-        docstring); the same function every call, so problems of this model share their compilation."""
-        if getattr(self, "_fn", None) is None:
-            fn = lambda z, data: self._residual(z, data)  # noqa: E731
-            fn.rj = self._rj
-            self._fn = fn
-        return self._fn
+        docstring): :attr:`residual` itself, compiled once per model and shared by its problems."""
+        return self.residual
 
 
 @dataclasses.dataclass
@@ -383,7 +372,7 @@ def fit_counts(cm: CountsModel, theta0, nuisance0=None, *, nuisance_sd: dict | N
     the mechanics; the activity starts from :meth:`CountsModel.activity_start`; ``z0`` overrides the
     whole start.  ``nuisance_sd``: the nuisances' log prior sd (default T_max 1.0, R_p and C 0.5)."""
     spec = cm.model.spec
-    sd = {"t_max": 1.0, "R_p": 0.5, "C": 0.5, **(nuisance_sd or {})}
+    sd = {**NUISANCE_SD, **(nuisance_sd or {})}
     nuis = spec.nuisance if nuisance0 is None else tuple(nuisance0)
     prior_sd = [sd[k] for k in spec.nuisance_names]
     data = cm.data(nuis if spec.nuisance_names else None, prior_sd if spec.nuisance_names else None)
@@ -399,8 +388,7 @@ def fit_counts(cm: CountsModel, theta0, nuisance0=None, *, nuisance_sd: dict | N
     n_prior = len(spec.nuisance_names)
     n_data = int(best.r.size - n_prior)
     dispersion = float(best.r[:n_data] @ best.r[:n_data] / max(n_data - best.z.size, 1))
-    scale_sd = spec.pressure_sd if spec.load == "active" else 0.0
-    unc = laplace(best.z, best.r, best.J, names=cm.names, sigma=1.0, scale_sd=scale_sd)
+    unc = laplace(best.z, best.r, best.J, names=cm.names, sigma=1.0, scale_sd=pressure_scale_sd(spec))
     for k in cm.linear:  # a value [mm], not a log: its interval is z ± 1.96 se
         unc.ci95[cm.names[k]] = (float(best.z[k] - 1.96 * unc.se[k]), float(best.z[k] + 1.96 * unc.se[k]))
     unc.statements.extend(prior_statements(unc, spec.nuisance_names, prior_sd, best.z, np.log(nuis)))

@@ -34,7 +34,17 @@ from heartfem.circulation import MMHG
 from .fit import NAMES, SYMBOLS, FitResult, Problem, Uncertainty, laplace, levenberg_marquardt, multistart, spread_starts
 from .observe import CycleModel, Observation, correlation_inflation, residual_function
 
-__all__ = ["CycleFit", "beat_statements", "prior_statements", "fit_cycle", "nuisance_of"]
+__all__ = ["CycleFit", "NUISANCE_SD", "beat_statements", "prior_statements", "pressure_scale_sd", "fit_cycle", "nuisance_of"]
+
+
+#: the log sd of the beat's nuisance priors when the caller gives none (T_max, then the Windkessel's R_p, C)
+NUISANCE_SD = {"t_max": 1.0, "R_p": 0.5, "C": 0.5}
+
+
+def pressure_scale_sd(spec) -> float:
+    """The log sd of the pressure scale every stress of ``spec``'s beat is relative to: the active
+    beat's ``pressure_sd``; 0 for the suction (its amplitude is given)."""
+    return spec.pressure_sd if spec.load == "active" else 0.0
 
 
 def nuisance_of(z) -> tuple | None:
@@ -86,7 +96,7 @@ def beat_statements(spec) -> list[str]:
     """Plain words on what a fit of the beat ``spec`` (:class:`identify.observe.CycleSpec`) can know
     from images alone: the pressure scale (active beat) or the given suction, and whether the
     end-diastolic mesh was taken as stress-free or unloaded."""
-    scale_sd = spec.pressure_sd if spec.load == "active" else 0.0
+    scale_sd = pressure_scale_sd(spec)
     if spec.load != "active":
         return ["What the images determine: θ / p_sys (the suction's amplitude is given, not measured); every "
                 "stiffness printed is scaled by it."]
@@ -116,7 +126,7 @@ def fit_cycle(model: CycleModel, obs: Observation, theta0, *, method: str = "lm"
     """
     spec = model.spec
     names = NAMES + spec.nuisance_names
-    sd = {"t_max": 1.0, "R_p": 0.5, "C": 0.5, **(nuisance_sd or {})}
+    sd = {**NUISANCE_SD, **(nuisance_sd or {})}
     z0 = np.log([*np.asarray(theta0, np.float64), *(spec.nuisance if nuisance0 is None else nuisance0)])
     fn = residual_function(model, huber)
     n_prior = len(spec.nuisance_names)
@@ -148,8 +158,7 @@ def fit_cycle(model: CycleModel, obs: Observation, theta0, *, method: str = "lm"
         sigma, infl, corr = spread_of(best)
         if on_stage is not None:
             on_stage("polish")
-    scale_sd = spec.pressure_sd if spec.load == "active" else 0.0
-    unc = laplace(best.z, best.r, best.J, names=names, inflation=infl, scale_sd=scale_sd, sigma=sigma)
+    unc = laplace(best.z, best.r, best.J, names=names, inflation=infl, scale_sd=pressure_scale_sd(spec), sigma=sigma)
     unc.statements.extend(prior_statements(unc, spec.nuisance_names, prior_sd, best.z, z0[4:]))
     unc.statements.extend(beat_statements(spec))
     unc.statements.append(

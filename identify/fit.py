@@ -101,8 +101,15 @@ def _refuse_host(fn, what: str):
                          "cannot be batched or jitted whole; use levenberg_marquardt")
 
 
+def _jitted(fn) -> bool:
+    """Whether ``fn`` is a ``jax.jit`` function already (jitting it again would compile it again)."""
+    return callable(getattr(fn, "lower", None))
+
+
 @functools.lru_cache(maxsize=4)  # a compiled cycle holds its mesh: keep a few
 def _jit_r(fn):
+    if _jitted(fn):  # compiled already (identify.counts): its executables are shared, not compiled again
+        return fn
     r = lambda z, data: fn(z, data=data)  # noqa: E731
     return jax.jit(r) if jittable(fn) else r
 
@@ -111,7 +118,7 @@ def _jit_r(fn):
 def _jit_rj(fn):
     own = getattr(fn, "rj", None)  # a residual function that knows a cheaper Jacobian (identify.counts)
     if own is not None:
-        return jax.jit(own) if jittable(fn) else own
+        return jax.jit(own) if jittable(fn) and not _jitted(own) else own
 
     def rj(z, data):
         push = lambda t: jax.jvp(lambda y: fn(y, data=data), (z,), (t,))  # noqa: E731
