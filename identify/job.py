@@ -267,12 +267,7 @@ def _run_fit(cfg, dest, out, folder, progress, log, verbose) -> FitReport:
     )
     if regional is not None:
         summary["regional"] = regional
-    if dest is not None:
-        _write_outputs(Path(dest), summary, cfg, model, axis, best, rec, obs, study)
-        summary["seconds"] = time.perf_counter() - tic0
-        with open(Path(dest) / "summary.json", "w") as fh:
-            json.dump(jsonable(dict(summary)), fh, indent=1)
-    return summary
+    return _finish(summary, dest, tic0, cfg, model, axis, best, rec, obs, study)
 
 
 def _report_counts(cfg, dest, model, study, axis, rec, obs, truth, F, mesh, mesh_info, stages, stage, tic0,
@@ -306,10 +301,16 @@ def _report_counts(cfg, dest, model, study, axis, rec, obs, truth, F, mesh, mesh
         loss_history=[float(v) for v in best.history], runs_history=[[float(v) for v in best.history]],
         study=study.source, config=cfg.model_dump(mode="json"),
     )
+    mech = dataclasses.replace(best, z=best.z[:4 + len(model.spec.nuisance_names)])
+    return _finish(summary, dest, tic0, cfg, model, axis, mech, rec, obs, study,
+                   rest=cm.rest(jnp.asarray(best.z[:cm.n_mech])))
+
+
+def _finish(summary, dest, tic0, *outputs, rest=None) -> FitReport:
+    """The job's last step for either loss: the outputs (:func:`_write_outputs` of ``outputs``) and
+    summary.json in ``dest`` (none without it), the total time updated."""
     if dest is not None:
-        mech = dataclasses.replace(best, z=best.z[:4 + len(model.spec.nuisance_names)])
-        rest = cm.rest(jnp.asarray(best.z[:cm.n_mech]))
-        _write_outputs(Path(dest), summary, cfg, model, axis, mech, rec, obs, study, rest=rest)
+        _write_outputs(Path(dest), summary, *outputs, rest=rest)
         summary["seconds"] = time.perf_counter() - tic0
         with open(Path(dest) / "summary.json", "w") as fh:
             json.dump(jsonable(dict(summary)), fh, indent=1)
